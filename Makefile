@@ -1,0 +1,37 @@
+# Two commands do everything on a fresh machine: `make repro` and `make test`.
+# Both go through `make setup`, which creates .venv (and installs the one system library
+# open3d needs when it is missing) and nothing else.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup test repro repro-ict bench clean-data
+
+setup: $(STAMP)
+
+$(STAMP): requirements/base.txt tools/opencv-shim/pyproject.toml pyproject.toml tools/install_system_deps.sh
+	bash tools/install_system_deps.sh
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -r requirements/base.txt ./tools/opencv-shim
+	$(BIN)/python -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(BIN)/python -m pip check
+	$(BIN)/python tools/check_env.py
+	touch $(STAMP)
+
+test: setup
+	$(BIN)/python -m pytest -q tests
+
+repro: setup
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
+
+repro-ict: setup
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --name ict -S data.source=ict
+
+bench: setup
+	$(BIN)/python -m bench.frontend --out bench/results/frontend.json
+
+clean-data:
+	rm -rf data metrics previews

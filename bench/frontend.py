@@ -1,0 +1,74 @@
+"""Benchmark the front half of registration per scan at paper density (~1.5M vertices).
+
+Times acquire (scanner simulation, for information), render, landmarks, backproject and
+rigid_align on full-size synthetic scans with the same per-scan steps the stages run, in
+one process, and writes the figures to a JSON file.
+
+    python -m bench.frontend --out bench/results/frontend.json [--vertices 1500000] [--scans 2]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nphm_core.atomic import write_json
+from nphm_core.frontend import BackprojectStep, LandmarkStep, RenderStep, RigidAlignStep
+from nphm_core.layout import Layout, ScanId
+from nphm_core.params import BackprojectParams, DataParams, LandmarksParams, RenderParams, RigidAlignParams, ScannerParams
+from nphm_core.scan_io import load_scan
+from nphm_core.sources.acquire import SimulatedAcquisition, build_template_model
+
+
+def run(vertices: int, scans: int, workdir: Path) -> dict:
+    layout = Layout(workdir)
+    data = DataParams(subjects=scans, expressions=["neutral_open"], scanner=ScannerParams(vertices=vertices))
+    build_template_model(data, workdir, seed=0).save(layout.template_model())
+    steps = {
+        "acquire": SimulatedAcquisition(layout, data, seed=0),
+        "render": RenderStep(layout, RenderParams()),
+        "landmarks": LandmarkStep(layout, LandmarksParams().detector, LandmarksParams().min_confidence),
+        "backproject": BackprojectStep(layout, BackprojectParams(), "mm"),
+        "rigid_align": RigidAlignStep(layout, RigidAlignParams()),
+    }
+    seconds: dict[str, list[float]] = {name: [] for name in steps}
+    sizes = []
+    for subject in range(scans):
+        scan_id = ScanId(f"{subject:03d}", "neutral_open")
+        for name, step in steps.items():
+            start = time.perf_counter()
+            step(scan_id)
+            seconds[name].append(time.perf_counter() - start)
+        sizes.append(len(load_scan(layout.scan_mesh(scan_id)).vertices))
+    return {
+        "benchmark": "frontend per scan",
+        "scan_vertices_mean": float(np.mean(sizes)),
+        "scans": scans,
+        "seconds_per_scan": {name: float(np.median(values)) for name, values in seconds.items()},
+        "seconds_all": seconds,
+        "front_half_seconds_per_scan": float(sum(np.median(seconds[n]) for n in ("render", "landmarks", "backproject", "rigid_align"))),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+        "note": "median over scans; the first scan includes loading MediaPipe; scan load/save I/O included",
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("bench/results/frontend.json"))
+    parser.add_argument("--vertices", type=int, default=1_500_000)
+    parser.add_argument("--scans", type=int, default=2)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="nphm-bench-") as workdir:
+        results = run(args.vertices, args.scans, Path(workdir))
+    write_json(args.out, results)
+    print(json.dumps(results["seconds_per_scan"], indent=2))
+
+
+if __name__ == "__main__":
+    main()

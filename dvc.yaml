@@ -1,0 +1,103 @@
+# The pipeline DAG. Per-scan outputs persist between runs: each stage's runner reuses a
+# scan's result when its params, code and upstream result are unchanged, so a killed or
+# partly failed run redoes only what is missing (see nphm_core/runner.py).
+stages:
+  acquire:
+    cmd: python -m stages.acquire
+    deps:
+      - stages/acquire.py
+      - stages/_common.py
+      - nphm_core
+    params:
+      - base
+      - data
+    outs:
+      - data/acquire:
+          persist: true
+      - data/ground_truth:
+          persist: true
+    metrics:
+      - metrics/acquire.json:
+          cache: false
+
+  render:
+    cmd: python -m stages.render
+    deps:
+      - stages/render.py
+      - stages/_common.py
+      - nphm_core
+      - data/acquire
+    params:
+      - base
+      - render
+    outs:
+      - data/render:
+          persist: true
+      - previews/render:
+          persist: true
+    metrics:
+      - metrics/render.json:
+          cache: false
+
+  landmarks:
+    cmd: python -m stages.landmarks
+    deps:
+      - stages/landmarks.py
+      - stages/_common.py
+      - nphm_core
+      - data/render
+    params:
+      - base
+      - landmarks
+    outs:
+      - data/landmarks:
+          persist: true
+      - previews/landmarks:
+          persist: true
+    metrics:
+      - metrics/landmarks.json:
+          cache: false
+
+  backproject:
+    cmd: python -m stages.backproject
+    deps:
+      - stages/backproject.py
+      - stages/_common.py
+      - nphm_core
+      - data/acquire
+      - data/render
+      - data/landmarks
+      - data/ground_truth
+    params:
+      - base
+      - backproject
+      - data.scan_units
+    outs:
+      - data/backproject:
+          persist: true
+      - previews/backproject:
+          persist: true
+    metrics:
+      - metrics/backproject.json:
+          cache: false
+
+  rigid_align:
+    cmd: python -m stages.rigid_align
+    deps:
+      - stages/rigid_align.py
+      - stages/_common.py
+      - nphm_core
+      - data/acquire
+      - data/backproject
+      - data/ground_truth
+    params:
+      - base
+      - rigid_align
+    outs:
+      - data/rigid_align:
+          persist: true
+      - previews/rigid_align:
+          persist: true
+    metrics:
+      - metrics/rigid_align.json:
+          cache: false

@@ -1,0 +1,1 @@
+"""NPHM pipeline library: geometry, models, scan sources and I/O (no CLI code)."""

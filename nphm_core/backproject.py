@@ -1,0 +1,112 @@
+"""Lift 2D landmarks to 3D points on the scan by casting rays through their pixels."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from nphm_core.errors import ScanError
+from nphm_core.geometry.raycast import MeshRaycaster
+from nphm_core.params import BackprojectParams
+from nphm_core.render import Camera
+
+MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+
+OUTER_EYE_DISTANCE_MM = 91.5
+"""Mean outer-eye-corner distance of an adult head (FLAME's mean face)."""
+
+OK, MISSED, SILHOUETTE, GRAZING, NOT_DETECTED = "ok", "missed", "silhouette", "grazing", "not_detected"
+
+
+@dataclasses.dataclass
+class LiftedLandmarks:
+    """points: (68, 3) float64 scanner frame, scan units, NaN where dropped;
+    status: (68,) one of ok / missed / silhouette / grazing / not_detected."""
+
+    points: np.ndarray
+    status: np.ndarray
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.status == OK
+
+    def counts(self) -> dict[str, int]:
+        return {name: int((self.status == name).sum()) for name in (OK, MISSED, SILHOUETTE, GRAZING, NOT_DETECTED)}
+
+
+def backproject(
+    raycaster: MeshRaycaster,
+    camera: Camera,
+    depth: np.ndarray,
+    pixels: np.ndarray,
+    params: BackprojectParams,
+    mm_per_unit: float,
+) -> LiftedLandmarks:
+    """First surface hit of the ray through each landmark pixel.
+
+    A landmark is dropped when its ray misses the scan, when the surface is seen at more
+    than ``max_incidence_deg`` from its normal, or when the depth map jumps by more than
+    ``max_depth_jump_mm`` within ``edge_window_px`` of it (a silhouette or hole edge,
+    where a pixel of error lands on a very different 3D point).
+
+    Args:
+        raycaster: the scan's ray-casting scene.
+        camera: the render's camera.
+        depth: (H, W) the render's depth map, scan units, 0 where empty.
+        pixels: (68, 2) landmark pixel positions; NaN rows were not detected.
+        params: thresholds.
+        mm_per_unit: millimetres per scan unit.
+    """
+    status = np.full(len(pixels), OK, dtype=object)
+    points = np.full((len(pixels), 3), np.nan)
+    detected = np.isfinite(pixels).all(axis=1)
+    status[~detected] = NOT_DETECTED
+    index = np.flatnonzero(detected)
+    rays = camera.pixel_rays(pixels[index])
+    hits = raycaster.cast(camera.centre[None], rays)
+
+    missed = ~hits.hit
+    cosine = np.abs((hits.normal * rays).sum(axis=1)) / np.linalg.norm(rays, axis=1)
+    grazing = hits.hit & (cosine < np.cos(np.deg2rad(params.max_incidence_deg)))
+    edge = hits.hit & _near_depth_jump(depth, pixels[index], hits.t, params.edge_window_px, params.max_depth_jump_mm / mm_per_unit)
+
+    status[index[missed]] = MISSED
+    status[index[grazing]] = GRAZING
+    status[index[edge & ~grazing]] = SILHOUETTE
+    good = index[hits.hit]
+    points[good] = camera.centre + rays[hits.hit] * hits.t[hits.hit, None]
+    points[status != OK] = np.nan
+    return LiftedLandmarks(points, status.astype(str))
+
+
+def _near_depth_jump(depth: np.ndarray, pixels: np.ndarray, hit_depth: np.ndarray, radius: int, max_jump: float) -> np.ndarray:
+    """(N,) True where the depth map within ``radius`` px differs from the hit by more than ``max_jump``."""
+    height, width = depth.shape
+    centre = np.rint(pixels).astype(int)
+    offsets = np.arange(-radius, radius + 1)
+    du, dv = np.meshgrid(offsets, offsets)
+    cols = np.clip(centre[:, 0:1] + du.ravel()[None], 0, width - 1)
+    rows = np.clip(centre[:, 1:2] + dv.ravel()[None], 0, height - 1)
+    window = depth[rows, cols]
+    jump = np.where(window > 0, np.abs(window - hit_depth[:, None]), np.inf)
+    return (jump > max_jump).any(axis=1)
+
+
+def check_units(points: np.ndarray, valid: np.ndarray, declared: str, source: str) -> float:
+    """Outer-eye distance (iBUG 36-45) in mm; ScanError when the declared units are implausible.
+
+    A scan stored in metres but declared as mm has eyes ~0.09 "mm" apart; that is caught
+    here rather than producing a transform 1000x off.
+    """
+    if not (valid[36] and valid[45]):
+        return float("nan")
+    distance_units = float(np.linalg.norm(points[36] - points[45]))
+    implied_mm_per_unit = OUTER_EYE_DISTANCE_MM / max(distance_units, 1e-12)
+    guess = min(MM_PER_UNIT, key=lambda unit: abs(np.log(MM_PER_UNIT[unit] / implied_mm_per_unit)))
+    ratio = implied_mm_per_unit / MM_PER_UNIT[declared]
+    if not 1 / 2.5 < ratio < 2.5:
+        raise ScanError(
+            f"{source}: outer eye corners are {distance_units:.4g} units apart, so the scan looks like it is in "
+            f"{guess}, not {declared} as data.scan_units says"
+        )
+    return distance_units * MM_PER_UNIT[declared]

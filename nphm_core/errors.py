@@ -1,0 +1,13 @@
+"""Errors that stop one scan (or one subject) and are recorded, not raised past the runner."""
+
+
+class ScanError(Exception):
+    """A problem with one input item, reported as a single line in the stage report.
+
+    The runner catches it, records ``str(error)`` as the item's failure reason and goes on
+    with the other items. The message should name the file and the problem.
+    """
+
+
+class ParamsError(ValueError):
+    """A ``params.yaml`` section that does not validate; the message names the key."""

@@ -1,0 +1,1 @@
+"""Geometry operations, one concept per module."""

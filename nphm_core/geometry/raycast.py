@@ -1,0 +1,88 @@
+"""Ray casting against a triangle mesh with open3d's RaycastingScene (Embree)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import open3d as o3d
+
+
+@dataclasses.dataclass
+class RayHits:
+    """Result of casting N rays.
+
+    Attributes:
+        t: (N,) float32 ray parameter of the first hit (inf where the ray missed); with a
+            unit direction this is a distance, with a direction of unit optical-axis
+            component it is depth.
+        face: (N,) int64 hit triangle id, -1 where missed.
+        bary: (N, 3) float32 barycentric weights of the hit in that triangle.
+        normal: (N, 3) float32 geometric normal of the hit triangle.
+    """
+
+    t: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray
+    normal: np.ndarray
+
+    @property
+    def hit(self) -> np.ndarray:
+        return np.isfinite(self.t)
+
+
+class MeshRaycaster:
+    """Build once per mesh (~1 s at 1.5M faces), then cast millions of rays per second."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
+        )
+
+    def cast(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
+        """Cast (N, 3) rays; origins and directions in the mesh's frame."""
+        rays = np.concatenate([np.broadcast_to(origins, directions.shape), directions], axis=1)
+        result = self._scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)))
+        t = result["t_hit"].numpy()
+        face = result["primitive_ids"].numpy().astype(np.int64)
+        uv = result["primitive_uvs"].numpy()
+        hit = np.isfinite(t)
+        face[~hit] = -1
+        bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
+        return RayHits(t=t, face=face, bary=bary, normal=result["primitive_normals"].numpy())
+
+
+def visible_vertices(
+    raycaster: MeshRaycaster,
+    vertices: np.ndarray,
+    normals: np.ndarray,
+    camera_centres: np.ndarray,
+    max_incidence_deg: float,
+    tolerance: float,
+) -> np.ndarray:
+    """Which vertices at least one camera sees, unoccluded and not at a grazing angle.
+
+    Args:
+        raycaster: the mesh the vertices belong to.
+        vertices: (N, 3) positions; normals: (N, 3) unit outward normals.
+        camera_centres: (C, 3) camera positions, same frame.
+        max_incidence_deg: a vertex seen at a larger angle to its normal does not count.
+        tolerance: a hit this close (same units) before the vertex counts as the vertex.
+
+    Returns:
+        (N,) bool.
+    """
+    seen = np.zeros(len(vertices), dtype=bool)
+    cos_limit = np.cos(np.deg2rad(max_incidence_deg))
+    for centre in camera_centres:
+        offsets = vertices - centre
+        distance = np.linalg.norm(offsets, axis=1)
+        directions = offsets / distance[:, None]
+        facing = -(directions * normals).sum(axis=1) > cos_limit
+        candidates = np.flatnonzero(facing & ~seen)
+        if candidates.size == 0:
+            continue
+        hits = raycaster.cast(np.broadcast_to(centre, (candidates.size, 3)), directions[candidates])
+        seen[candidates[hits.t >= distance[candidates] - tolerance]] = True
+    return seen

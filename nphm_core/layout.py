@@ -1,0 +1,126 @@
+"""The one place that names every artifact of the pipeline (DeepSDF's "workspace" idea).
+
+    data/<stage>/<subject>/<expression>/<artifact>   per-scan artifacts
+    data/<stage>/report.json                         per-item status of a stage
+    data/ground_truth/<subject>/<expression>/...      simulated-scanner truth (metrics only)
+    metrics/<stage>.json                              DVC metrics
+    previews/<stage>/<subject>_<expression>.png       pictures to look at
+
+Nothing else in the project builds artifact paths by hand.
+"""
+from __future__ import annotations
+
+import dataclasses
+import re
+from pathlib import Path
+
+STAGES = ("acquire", "render", "landmarks", "backproject", "rigid_align")
+"""Per-scan stages in pipeline order; ``stages.inspect`` walks them (later stages add themselves)."""
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+@dataclasses.dataclass(frozen=True, order=True)
+class ScanId:
+    """One scan: a subject and one of its expressions, written ``subject/expression``."""
+
+    subject: str
+    expression: str
+
+    def __post_init__(self) -> None:
+        for part in (self.subject, self.expression):
+            if not _NAME.match(part):
+                raise ValueError(f"invalid scan id part {part!r}: use letters, digits, '_', '-', '.'")
+
+    def __str__(self) -> str:
+        return f"{self.subject}/{self.expression}"
+
+    @classmethod
+    def parse(cls, text: str) -> "ScanId":
+        parts = text.strip("/").split("/")
+        if len(parts) != 2:
+            raise ValueError(f"expected <subject>/<expression>, got {text!r}")
+        return cls(*parts)
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Artifact paths under a project root."""
+
+    root: Path
+
+    # Stages and their folders -----------------------------------------------------------
+    def stage_dir(self, stage: str) -> Path:
+        return self.root / "data" / stage
+
+    def scan_dir(self, stage: str, scan: ScanId) -> Path:
+        return self.stage_dir(stage) / scan.subject / scan.expression
+
+    def record(self, stage: str, scan: ScanId) -> Path:
+        """Per-item status record, written as soon as the item finishes."""
+        return self.scan_dir(stage, scan) / "record.json"
+
+    def report(self, stage: str) -> Path:
+        return self.stage_dir(stage) / "report.json"
+
+    def metrics(self, stage: str) -> Path:
+        return self.root / "metrics" / f"{stage}.json"
+
+    def preview_dir(self, stage: str) -> Path:
+        return self.root / "previews" / stage
+
+    def preview(self, stage: str, scan: ScanId) -> Path:
+        return self.preview_dir(stage) / f"{scan.subject}_{scan.expression}.png"
+
+    def contact_sheet(self, scan: ScanId) -> Path:
+        return self.root / "previews" / "inspect" / f"{scan.subject}_{scan.expression}.png"
+
+    # acquire ------------------------------------------------------------------------------
+    def scan_mesh(self, scan: ScanId) -> Path:
+        """Raw scan, scanner frame and units, binary PLY with vertex colours."""
+        return self.scan_dir("acquire", scan) / "scan.ply"
+
+    def template_model(self) -> Path:
+        """FLAME-format model whose mean face defines the canonical frame."""
+        return self.stage_dir("acquire") / "template_model.pkl"
+
+    def ground_truth_dir(self) -> Path:
+        return self.root / "data" / "ground_truth"
+
+    def ground_truth(self, scan: ScanId) -> Path:
+        """Scanner truth of one scan; read only by metrics, never by a stage's computation."""
+        return self.ground_truth_dir() / scan.subject / scan.expression / "truth.npz"
+
+    # render -------------------------------------------------------------------------------
+    def render_rgb(self, scan: ScanId) -> Path:
+        return self.scan_dir("render", scan) / "rgb.png"
+
+    def render_depth(self, scan: ScanId) -> Path:
+        """(H, W) float32 depth along the optical axis, scan units; 0 where nothing was hit."""
+        return self.scan_dir("render", scan) / "depth.npy"
+
+    def camera(self, scan: ScanId) -> Path:
+        return self.scan_dir("render", scan) / "camera.json"
+
+    # landmarks / backproject / rigid_align -----------------------------------------------
+    def landmarks_2d(self, scan: ScanId) -> Path:
+        return self.scan_dir("landmarks", scan) / "landmarks2d.json"
+
+    def landmarks_3d(self, scan: ScanId) -> Path:
+        return self.scan_dir("backproject", scan) / "landmarks3d.json"
+
+    def transform(self, scan: ScanId) -> Path:
+        """Similarity raw scan -> canonical frame: x' = s R x + t."""
+        return self.scan_dir("rigid_align", scan) / "transform.json"
+
+    def aligned_scan(self, scan: ScanId) -> Path:
+        """The scan in the NPHM canonical frame."""
+        return self.scan_dir("rigid_align", scan) / "scan_canonical.ply"
+
+    # listing ------------------------------------------------------------------------------
+    def scans_with_records(self, stage: str) -> list[ScanId]:
+        """Every scan that has a record in ``stage`` (sorted)."""
+        found = []
+        for path in sorted(self.stage_dir(stage).glob("*/*/record.json")):
+            found.append(ScanId(path.parent.parent.name, path.parent.name))
+        return found

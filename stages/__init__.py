@@ -1,0 +1,1 @@
+"""Thin CLIs, one per DVC stage: parse params, map over scans, call nphm_core."""

@@ -1,0 +1,61 @@
+"""What every stage CLI shares: arguments, logging, params sections, layout, exit status."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+from pathlib import Path
+
+from nphm_core.atomic import write_json
+from nphm_core.errors import ParamsError
+from nphm_core.layout import Layout
+from nphm_core.params import BaseParams, Section, describe_section, load_params_file, parse_section
+from nphm_core.runner import StageReport, code_fingerprint
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclasses.dataclass
+class StageContext:
+    layout: Layout
+    base: BaseParams
+    sections: dict[str, Section]
+    code: str
+
+
+def start(stage: str, doc: str, sections: dict[str, type[Section]], argv: list[str] | None = None) -> StageContext:
+    """Parse the CLI, set up logging, validate ``base`` and the stage's sections.
+
+    Exits with status 2 and one line on stderr when params do not validate.
+    """
+    every = {"base": BaseParams, **sections}
+    parser = argparse.ArgumentParser(
+        prog=f"python -m stages.{stage}",
+        description=doc,
+        epilog="params.yaml keys read by this stage:\n" + "\n".join(describe_section(n, m) for n, m in every.items()),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"), help="params file (default: params.yaml)")
+    parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root holding data/ metrics/ previews/")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging (tracebacks of failed items)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        raw = load_params_file(args.params)
+        parsed = {name: parse_section(raw, name, model) for name, model in every.items()}
+    except ParamsError as error:
+        print(f"{stage}: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+    code = code_fingerprint(PROJECT_ROOT / "nphm_core", PROJECT_ROOT / "stages" / f"{stage}.py")
+    return StageContext(Layout(args.root.resolve()), parsed.pop("base"), parsed, code)
+
+
+def finish(context: StageContext, report: StageReport, metrics: dict) -> None:
+    """Write the stage's metrics; exit non-zero only when items existed and none succeeded."""
+    write_json(context.layout.metrics(report.stage), metrics)
+    summary = report.summary()
+    logging.getLogger(report.stage).info("%s: %s -> %s", report.stage, summary, context.layout.metrics(report.stage))
+    if report.records and not report.ok_items:
+        print(f"{report.stage}: every item failed; see {context.layout.report(report.stage)}", file=sys.stderr)
+        raise SystemExit(1)

@@ -1,0 +1,39 @@
+"""Stage ``acquire``: scans from the chosen source into data/acquire (truth into data/ground_truth)."""
+from __future__ import annotations
+
+import shutil
+
+from nphm_core.params import DataParams
+from nphm_core.runner import ItemRecord, fingerprint, run_stage
+from nphm_core.metrics import basic_metrics
+from nphm_core.sources.acquire import (
+    FolderAcquisition,
+    SimulatedAcquisition,
+    build_template_model,
+    folder_scan_ids,
+    resolve_path,
+    simulated_scan_ids,
+)
+from stages._common import finish, start
+
+
+def main(argv: list[str] | None = None) -> None:
+    context = start("acquire", __doc__, {"data": DataParams}, argv)
+    data, layout, seed = context.sections["data"], context.layout, context.base.seed
+    build_template_model(data, layout.root, seed).save(layout.template_model())
+    skipped: list[ItemRecord] = []
+    if data.source == "folder":
+        shutil.rmtree(layout.ground_truth_dir(), ignore_errors=True)  # stale truth would be read as this data's
+        items, skipped = folder_scan_ids(resolve_path(layout.root, data.root))
+        work = FolderAcquisition(layout, resolve_path(layout.root, data.root))
+    else:
+        items = simulated_scan_ids(data)
+        work = SimulatedAcquisition(layout, data, seed)
+    report = run_stage(
+        "acquire", layout, work, fingerprint(data, seed, context.code), context.base.executor, items=items, skipped=skipped
+    )
+    finish(context, report, basic_metrics(report))
+
+
+if __name__ == "__main__":
+    main()

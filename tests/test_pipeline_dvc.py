@@ -1,0 +1,80 @@
+"""End to end: acquire -> rigid_align on a tiny synthetic set, through `dvc repro`."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from conftest import PROJECT_ROOT
+
+pytestmark = pytest.mark.slow
+
+FRONT_STAGES = ["acquire", "render", "landmarks", "backproject", "rigid_align"]
+
+
+def _project_copy(tmp_path: Path, overrides: dict) -> Path:
+    root = tmp_path / "project"
+    root.mkdir()
+    for name in ("nphm_core", "stages"):
+        shutil.copytree(PROJECT_ROOT / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("dvc.yaml", ".dvcignore"):
+        shutil.copy(PROJECT_ROOT / name, root / name)
+    params = yaml.safe_load((PROJECT_ROOT / "params.yaml").read_text())
+    for dotted, value in overrides.items():
+        section = params
+        *parents, key = dotted.split(".")
+        for parent in parents:
+            section = section[parent]
+        section[key] = value
+    (root / "params.yaml").write_text(yaml.safe_dump(params))
+    return root
+
+
+def _run(root: Path, *args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
+    return subprocess.run([str(Path(sys.executable).parent / "dvc"), *args], cwd=root, env=env, capture_output=True, text=True, timeout=900)
+
+
+TINY = {
+    "base.executor.workers": 2,
+    "data.subjects": 2,
+    "data.expressions": ["neutral_open", "smile"],
+    "data.scanner.vertices": 20000,
+}
+
+
+def test_dvc_repro_front_half_on_tiny_synthetic_set(tmp_path):
+    root = _project_copy(tmp_path, TINY)
+    assert _run(root, "init", "--no-scm", "-q").returncode == 0
+    result = _run(root, "repro", "rigid_align")
+    assert result.returncode == 0, result.stderr[-3000:]
+    for stage in FRONT_STAGES:
+        assert f"Running stage '{stage}'" in result.stdout + result.stderr
+        metrics = json.loads((root / "metrics" / f"{stage}.json").read_text())
+        assert metrics["seconds_per_scan"] > 0
+    landmarks = json.loads((root / "metrics/landmarks.json").read_text())
+    assert landmarks["scans"] == 4 and landmarks["detection_rate"] >= 0.75
+    rigid = json.loads((root / "metrics/rigid_align.json").read_text())
+    assert rigid["rotation_error_deg_median"] < 5.0
+    assert rigid["scale_error_pct_median"] < 8.0
+    transform = json.loads((root / "data/rigid_align/000/smile/transform.json").read_text())
+    assert transform["s"] == pytest.approx(0.004, rel=0.1)
+
+    # Nothing changed: DVC runs nothing.
+    again = _run(root, "repro", "rigid_align")
+    assert again.returncode == 0 and "Running stage" not in again.stdout
+
+    # One stage's params changed: that stage and those after it rerun; upstream ones do not.
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    params["rigid_align"]["inlier_mm"] = 7.5
+    (root / "params.yaml").write_text(yaml.safe_dump(params))
+    partial = _run(root, "repro", "rigid_align")
+    assert partial.returncode == 0, partial.stderr[-2000:]
+    assert "Running stage 'rigid_align'" in partial.stdout
+    assert "Running stage 'render'" not in partial.stdout
