@@ -53,4 +53,4 @@ rigid_align:
     brows: 0.3
     nose: 1.0
     eyes: 1.0
-    mouth: 0.1
+    mouth: 0.3

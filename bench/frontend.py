@@ -4,7 +4,7 @@ Times acquire (scanner simulation, for information), render, landmarks, backproj
 rigid_align on full-size synthetic scans with the same per-scan steps the stages run, in
 one process, and writes the figures to a JSON file.
 
-    python -m bench.frontend --out bench/results/frontend.json [--vertices 1500000] [--scans 2]
+    python -m bench.frontend --out bench/results/frontend.json [--vertices 1500000] [--scans 2] [--source ict]
 """
 from __future__ import annotations
 
@@ -26,9 +26,10 @@ from nphm_core.scan_io import load_scan
 from nphm_core.sources.acquire import SimulatedAcquisition, build_template_model
 
 
-def run(vertices: int, scans: int, workdir: Path) -> dict:
+def run(vertices: int, scans: int, source: str, workdir: Path) -> dict:
     layout = Layout(workdir)
-    data = DataParams(subjects=scans, expressions=["neutral_open"], scanner=ScannerParams(vertices=vertices))
+    ict_path = str(Path(__file__).resolve().parents[1] / DataParams().ict_path)
+    data = DataParams(source=source, subjects=scans, expressions=["neutral_open"], ict_path=ict_path, scanner=ScannerParams(vertices=vertices))
     build_template_model(data, workdir, seed=0).save(layout.template_model())
     steps = {
         "acquire": SimulatedAcquisition(layout, data, seed=0),
@@ -48,6 +49,7 @@ def run(vertices: int, scans: int, workdir: Path) -> dict:
         sizes.append(len(load_scan(layout.scan_mesh(scan_id)).vertices))
     return {
         "benchmark": "frontend per scan",
+        "source": source,
         "scan_vertices_mean": float(np.mean(sizes)),
         "scans": scans,
         "seconds_per_scan": {name: float(np.median(values)) for name, values in seconds.items()},
@@ -63,9 +65,10 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("bench/results/frontend.json"))
     parser.add_argument("--vertices", type=int, default=1_500_000)
     parser.add_argument("--scans", type=int, default=2)
+    parser.add_argument("--source", choices=["synthetic", "ict"], default="synthetic")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="nphm-bench-") as workdir:
-        results = run(args.vertices, args.scans, Path(workdir))
+        results = run(args.vertices, args.scans, args.source, Path(workdir))
     write_json(args.out, results)
     print(json.dumps(results["seconds_per_scan"], indent=2))
 

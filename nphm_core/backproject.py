@@ -45,9 +45,11 @@ def backproject(
     """First surface hit of the ray through each landmark pixel.
 
     A landmark is dropped when its ray misses the scan, when the surface is seen at more
-    than ``max_incidence_deg`` from its normal, or when the depth map jumps by more than
-    ``max_depth_jump_mm`` within ``edge_window_px`` of it (a silhouette or hole edge,
-    where a pixel of error lands on a very different 3D point).
+    than ``max_incidence_deg`` from its normal, or when it sits on a silhouette: empty
+    pixels within ``edge_window_px`` (the outline of the head or of a hole), or a hit more
+    than ``max_depth_jump_mm`` behind the nearest surface in that window (the ray slipped
+    past an edge, e.g. off the lip into the mouth). A landmark on the near side of an inner
+    edge (eyelid over the eyeball, lip over the open mouth) is kept.
 
     Args:
         raycaster: the scan's ray-casting scene.
@@ -80,7 +82,8 @@ def backproject(
 
 
 def _near_depth_jump(depth: np.ndarray, pixels: np.ndarray, hit_depth: np.ndarray, radius: int, max_jump: float) -> np.ndarray:
-    """(N,) True where the depth map within ``radius`` px differs from the hit by more than ``max_jump``."""
+    """(N,) True where the window of ``radius`` px holds empty pixels, or a surface more
+    than ``max_jump`` in front of the hit."""
     height, width = depth.shape
     centre = np.rint(pixels).astype(int)
     offsets = np.arange(-radius, radius + 1)
@@ -88,8 +91,9 @@ def _near_depth_jump(depth: np.ndarray, pixels: np.ndarray, hit_depth: np.ndarra
     cols = np.clip(centre[:, 0:1] + du.ravel()[None], 0, width - 1)
     rows = np.clip(centre[:, 1:2] + dv.ravel()[None], 0, height - 1)
     window = depth[rows, cols]
-    jump = np.where(window > 0, np.abs(window - hit_depth[:, None]), np.inf)
-    return (jump > max_jump).any(axis=1)
+    empty = (window <= 0).any(axis=1)
+    nearest = np.where(window > 0, window, np.inf).min(axis=1)
+    return empty | (hit_depth - nearest > max_jump)
 
 
 def check_units(points: np.ndarray, valid: np.ndarray, declared: str, source: str) -> float:

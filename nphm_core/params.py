@@ -106,7 +106,7 @@ class LandmarkGroupWeights(Section):
     brows: float = Field(0.3, ge=0.0, description="iBUG 17-26.")
     nose: float = Field(1.0, ge=0.0, description="iBUG 27-35.")
     eyes: float = Field(1.0, ge=0.0, description="iBUG 36-47.")
-    mouth: float = Field(0.1, ge=0.0, description="iBUG 48-64 (the jaw opens in the canonical expression).")
+    mouth: float = Field(0.3, ge=0.0, description="iBUG 48-64 (the jaw opens in the canonical expression).")
 
 
 class RigidAlignParams(Section):

@@ -19,8 +19,10 @@ def midpoint_subdivide(faces: np.ndarray, attributes: np.ndarray) -> tuple[np.nd
         attributes: (V + E, C), E the number of unique edges.
     """
     num_vertices = attributes.shape[0]
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    unique_edges, edge_of = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True)
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1).astype(np.int64)
+    # One int64 key per edge: a 1-D unique is much faster than a row-wise one.
+    keys, edge_of = np.unique(edges[:, 0] * num_vertices + edges[:, 1], return_inverse=True)
+    unique_edges = np.stack([keys // num_vertices, keys % num_vertices], axis=1)
     midpoint = (num_vertices + edge_of.reshape(3, -1)).T  # (F, 3): mid(01), mid(12), mid(20)
     a, b, c = faces.T
     ab, bc, ca = midpoint.T

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.util
+from pathlib import Path
 
 import numpy as np
 
@@ -34,12 +36,20 @@ def _mediapipe_face_mesh(min_confidence: float):
     )
 
 
+DLIB_PREDICTOR_FILE = "models/shape_predictor_68_face_landmarks.dat"
+
+
 @functools.lru_cache(maxsize=1)
 def _dlib_models():
     import dlib
-    import face_recognition_models
 
-    return dlib.get_frontal_face_detector(), dlib.shape_predictor(face_recognition_models.pose_predictor_model_location())
+    # Locate the model without importing face_recognition_models: its __init__ needs
+    # pkg_resources, which current setuptools no longer ships.
+    spec = importlib.util.find_spec("face_recognition_models")
+    if spec is None or not spec.submodule_search_locations:
+        raise ScanError("dlib detector needs the face_recognition_models package (pip install face_recognition_models)")
+    predictor = Path(list(spec.submodule_search_locations)[0]) / DLIB_PREDICTOR_FILE
+    return dlib.get_frontal_face_detector(), dlib.shape_predictor(str(predictor))
 
 
 def detect_mediapipe(rgb: np.ndarray, min_confidence: float) -> Detection:

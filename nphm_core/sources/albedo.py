@@ -61,8 +61,8 @@ def paint_albedo(
         color[regions == Region.EYE] = SOCKET
 
     for brow in (landmarks[17:22, :2], landmarks[22:27, :2]):
-        # Brows sit a little above the iBUG brow line, which follows their lower edge.
-        paint(_segment_distance(xy, brow + [0.0, 0.002]) < 0.0035, BROWS)
+        # A band ~8 mm tall centred just below the iBUG brow line.
+        paint(_segment_distance(xy, brow - [0.0, 0.001]) < 0.004, BROWS)
     paint(Polygon(landmarks[48:60, :2]).contains_points(xy), LIPS)
     for eye in (landmarks[36:42, :2], landmarks[42:48, :2]):
         outline = Polygon(eye)

@@ -20,11 +20,11 @@ import fast_simplification
 import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
-import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from nphm_core.geometry.noise import fourier_noise
+from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, visible_vertices
 from nphm_core.geometry.subdivide import midpoint_subdivide
 from nphm_core.morphable import NPHM_UNITS_PER_METRE, MorphableModel, Region
@@ -34,6 +34,10 @@ from nphm_core.scan_io import Scan
 logger = logging.getLogger(__name__)
 
 MM_PER_METRE = 1000.0
+
+REMESH_MARGIN = 1.2
+"""Decimation keeps relatively more vertices where the surface curves (hair, ears), which
+the cameras see less of: the kept vertex count measured ~0.84 of the area-based estimate."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,9 +131,15 @@ def simulate_scan(
     colour = albedo * style.skin_gain[None]
     colour = colour * (1.0 - hair[:, None]) + style.hair_color[None] * hair[:, None]
 
-    faces, fine = _subdivide_to(model.faces, np.column_stack([posed, rest, colour, hair]), 2 * 2 * params.vertices)
+    rotation, translation = random_pose(params, rng)
+    to_raw = lambda points: MM_PER_METRE * points @ rotation.T + translation  # noqa: E731 - tiny local transform
+
+    # Remesh to more than the target so that what the cameras see ends near it.
+    visible = _visible_fraction(to_raw(posed), model.faces, params)
+    target_vertices = int(REMESH_MARGIN * params.vertices / max(visible, 0.2))
+    faces, fine = _subdivide_to(model.faces, np.column_stack([posed, rest, colour, hair]), 2 * target_vertices)
     fine_posed, fine_rest, fine_colour, fine_hair = fine[:, :3], fine[:, 3:6], fine[:, 6:9], fine[:, 9]
-    normals = trimesh.Trimesh(fine_posed, faces, process=False).vertex_normals
+    normals = vertex_normals(fine_posed, faces)
 
     detail_rng = np.random.default_rng(style.detail_seed)
     detail = params.detail_mm / MM_PER_METRE * fourier_noise(fine_rest, (0.012, 0.006, 0.003), detail_rng)
@@ -140,13 +150,10 @@ def simulate_scan(
     strand_shade = np.clip(1.0 + 0.25 * fine_hair * fourier_noise(fine_rest, (0.004, 0.0015), detail_rng), 0.5, 1.5)
     fine_colour = fine_colour * strand_shade[:, None]
 
-    rotation, translation = random_pose(params, rng)
-    to_raw = lambda points: MM_PER_METRE * points @ rotation.T + translation  # noqa: E731 - tiny local transform
-
-    vertices, scan_faces = _remesh(surface, faces, params.vertices)
-    colours = fine_colour[cKDTree(surface).query(vertices)[1]]
+    vertices, scan_faces = _remesh(surface, faces, target_vertices)
+    colours = fine_colour[cKDTree(surface).query(vertices, workers=-1)[1]]
     vertices = to_raw(vertices)
-    scan_normals = trimesh.Trimesh(vertices, scan_faces, process=False).vertex_normals
+    scan_normals = vertex_normals(vertices, scan_faces)
     vertices = vertices + scan_normals * rng.normal(0.0, params.noise_mm, (len(vertices), 1))
     vertices, scan_faces, colours = _cut_unseen(vertices, scan_faces, colours, scan_normals, params, rng)
 
@@ -179,6 +186,24 @@ def _remesh(vertices: np.ndarray, faces: np.ndarray, target_vertices: int) -> tu
     return points.astype(np.float64), new_faces.astype(np.int64)
 
 
+def _scanner_cameras(vertices: np.ndarray, params: ScannerParams) -> np.ndarray:
+    """(C, 3) camera centres on an arc in front of the head (raw frame, mm), alternately
+    above and below eye level, 0.7 m from the head centre."""
+    centre = vertices.mean(axis=0)
+    yaws = np.deg2rad(np.linspace(-100.0, 100.0, params.cameras)) if params.cameras > 1 else np.zeros(1)
+    elevations = np.deg2rad(np.where(np.arange(len(yaws)) % 2 == 0, 30.0, -10.0))
+    directions = np.column_stack([np.sin(yaws) * np.cos(elevations), np.sin(elevations), np.cos(yaws) * np.cos(elevations)])
+    return centre + 700.0 * directions
+
+
+def _visible_fraction(vertices: np.ndarray, faces: np.ndarray, params: ScannerParams) -> float:
+    """Share of the surface area the cameras see, estimated on the coarse model mesh (mm)."""
+    normals = vertex_normals(vertices, faces)
+    seen = visible_vertices(MeshRaycaster(vertices, faces), vertices, normals, _scanner_cameras(vertices, params), 82.0, 0.5)
+    area = np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1)
+    return float(area[seen[faces].all(axis=1)].sum() / area.sum())
+
+
 def _cut_unseen(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -188,11 +213,7 @@ def _cut_unseen(
     rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Remove surface no scanner camera sees, random dropout holes, and small islands (mm)."""
-    centre = vertices.mean(axis=0)
-    yaws = np.deg2rad(np.linspace(-100.0, 100.0, params.cameras)) if params.cameras > 1 else np.zeros(1)
-    elevations = np.deg2rad(np.where(np.arange(len(yaws)) % 2 == 0, 30.0, -10.0))
-    directions = np.column_stack([np.sin(yaws) * np.cos(elevations), np.sin(elevations), np.cos(yaws) * np.cos(elevations)])
-    cameras = centre + 700.0 * directions
+    cameras = _scanner_cameras(vertices, params)
     seen = visible_vertices(MeshRaycaster(vertices, faces), vertices, normals, cameras, 82.0, tolerance=0.5)
 
     if params.holes and params.hole_radius_mm > 0:
@@ -203,7 +224,7 @@ def _cut_unseen(
             seen &= ~np.isfinite(near)
 
     kept = faces[seen[faces].all(axis=1)]
-    kept = _drop_small_islands(kept, len(vertices), min_fraction=0.01)
+    kept = _drop_small_islands(kept, len(vertices), min_fraction=0.001)
     used = np.unique(kept)
     remap = np.full(len(vertices), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
