@@ -93,6 +93,7 @@ stages:
     params:
       - base
       - rigid_align
+      - data.scan_units
     outs:
       - data/rigid_align:
           persist: true

@@ -9,7 +9,7 @@ base:
 
 data:
   source: synthetic          # synthetic | ict | folder
-  subjects: 4
+  subjects: 8
   expressions: [neutral_open, smile, brow_raise]
   ict_path: ../shared/data/ict-facekit/ict_facekit_light.npz
   root: scans

@@ -36,7 +36,7 @@ def run(vertices: int, scans: int, source: str, workdir: Path) -> dict:
         "render": RenderStep(layout, RenderParams()),
         "landmarks": LandmarkStep(layout, LandmarksParams().detector, LandmarksParams().min_confidence),
         "backproject": BackprojectStep(layout, BackprojectParams(), "mm"),
-        "rigid_align": RigidAlignStep(layout, RigidAlignParams()),
+        "rigid_align": RigidAlignStep(layout, RigidAlignParams(), "mm"),
     }
     seconds: dict[str, list[float]] = {name: [] for name in steps}
     sizes = []

@@ -7,13 +7,13 @@ import numpy as np
 
 from nphm_core.errors import ScanError
 from nphm_core.geometry.raycast import MeshRaycaster
+from nphm_core.morphable import NPHM_UNITS_PER_METRE
 from nphm_core.params import BackprojectParams
 from nphm_core.render import Camera
 
 MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
-OUTER_EYE_DISTANCE_MM = 91.5
-"""Mean outer-eye-corner distance of an adult head (FLAME's mean face)."""
+MM_PER_CANONICAL_UNIT = 1000.0 / NPHM_UNITS_PER_METRE
 
 OK, MISSED, SILHOUETTE, GRAZING, NOT_DETECTED = "ok", "missed", "silhouette", "grazing", "not_detected"
 
@@ -70,7 +70,8 @@ def backproject(
     missed = ~hits.hit
     cosine = np.abs((hits.normal * rays).sum(axis=1)) / np.linalg.norm(rays, axis=1)
     grazing = hits.hit & (cosine < np.cos(np.deg2rad(params.max_incidence_deg)))
-    edge = hits.hit & _near_depth_jump(depth, pixels[index], hits.t, params.edge_window_px, params.max_depth_jump_mm / mm_per_unit)
+    hit_depth = np.where(hits.hit, hits.t, 0.0)
+    edge = hits.hit & _near_depth_jump(depth, pixels[index], hit_depth, params.edge_window_px, params.max_depth_jump_mm / mm_per_unit)
 
     status[index[missed]] = MISSED
     status[index[grazing]] = GRAZING
@@ -96,21 +97,22 @@ def _near_depth_jump(depth: np.ndarray, pixels: np.ndarray, hit_depth: np.ndarra
     return empty | (hit_depth - nearest > max_jump)
 
 
-def check_units(points: np.ndarray, valid: np.ndarray, declared: str, source: str) -> float:
-    """Outer-eye distance (iBUG 36-45) in mm; ScanError when the declared units are implausible.
+def check_units(scale_to_canonical: float, declared: str, source: str) -> None:
+    """ScanError when a landmark fit's scale says the scan is not in the declared units.
 
-    A scan stored in metres but declared as mm has eyes ~0.09 "mm" apart; that is caught
-    here rather than producing a transform 1000x off.
+    A scan in metres declared as mm has its landmarks 1000x too close together, so the
+    similarity onto the canonical face needs a scale 1000x too large.
+
+    Args:
+        scale_to_canonical: s of the fitted raw -> canonical similarity.
+        declared: ``data.scan_units``.
+        source: the file named in the message.
     """
-    if not (valid[36] and valid[45]):
-        return float("nan")
-    distance_units = float(np.linalg.norm(points[36] - points[45]))
-    implied_mm_per_unit = OUTER_EYE_DISTANCE_MM / max(distance_units, 1e-12)
+    implied_mm_per_unit = scale_to_canonical * MM_PER_CANONICAL_UNIT
     guess = min(MM_PER_UNIT, key=lambda unit: abs(np.log(MM_PER_UNIT[unit] / implied_mm_per_unit)))
     ratio = implied_mm_per_unit / MM_PER_UNIT[declared]
     if not 1 / 2.5 < ratio < 2.5:
         raise ScanError(
-            f"{source}: outer eye corners are {distance_units:.4g} units apart, so the scan looks like it is in "
-            f"{guess}, not {declared} as data.scan_units says"
+            f"{source}: the landmarks span {1 / ratio:.3g}x the size of a face in {declared}, so the scan looks like "
+            f"it is in {guess}, not {declared} as data.scan_units says"
         )
-    return distance_units * MM_PER_UNIT[declared]

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from nphm_core.atomic import atomic_path, write_json
-from nphm_core.backproject import MM_PER_UNIT, LiftedLandmarks, backproject, check_units
+from nphm_core.backproject import MM_PER_CANONICAL_UNIT, MM_PER_UNIT, LiftedLandmarks, backproject, check_units
 from nphm_core.errors import ScanError
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.similarity import Similarity, robust_umeyama
@@ -25,8 +25,6 @@ from nphm_core.params import BackprojectParams, LandmarkGroupWeights, RenderPara
 from nphm_core.previews import depth_to_rgb, draw_points, save_png, side_by_side
 from nphm_core.render import Camera, frontal_camera, render_scan
 from nphm_core.scan_io import Scan, load_scan, save_scan
-
-MM_PER_CANONICAL_UNIT = 1000.0 / NPHM_UNITS_PER_METRE
 
 
 def read_rgb(path) -> np.ndarray:
@@ -90,7 +88,6 @@ class BackprojectStep:
         depth = np.load(self.layout.render_depth(scan_id))
         pixels = np.asarray(json.loads(self.layout.landmarks_2d(scan_id).read_text())["ibug68_px"], dtype=np.float64)
         lifted = backproject(MeshRaycaster(scan.vertices, scan.faces), camera, depth, pixels, self.params, MM_PER_UNIT[self.scan_units])
-        eye_distance_mm = check_units(lifted.points, lifted.valid, self.scan_units, str(self.layout.scan_mesh(scan_id)))
         write_json(
             self.layout.landmarks_3d(scan_id),
             {"units": self.scan_units, "points": np.where(np.isnan(lifted.points), None, lifted.points).tolist(), "status": lifted.status},
@@ -98,7 +95,7 @@ class BackprojectStep:
         self._preview(scan_id, camera, lifted)
         counts = lifted.counts()
         used = lifted.valid[LANDMARKS_USED]
-        return {"used_valid": int(used.sum()), "dropped": {k: v for k, v in counts.items() if k != "ok"}, "outer_eye_mm": eye_distance_mm}
+        return {"used_valid": int(used.sum()), "dropped": {k: v for k, v in counts.items() if k != "ok"}}
 
     def _preview(self, scan_id: ScanId, camera: Camera, lifted: LiftedLandmarks) -> None:
         rgb = read_rgb(self.layout.render_rgb(scan_id))
@@ -131,6 +128,7 @@ def landmark_weights(groups: LandmarkGroupWeights) -> np.ndarray:
 class RigidAlignStep:
     layout: Layout
     params: RigidAlignParams
+    scan_units: str
 
     def __call__(self, scan_id: ScanId) -> dict:
         model_path = self.layout.template_model()
@@ -147,6 +145,7 @@ class RigidAlignStep:
         except ValueError as error:
             raise ScanError(f"{self.layout.landmarks_3d(scan_id)}: {error}") from None
         transform = fit.transform
+        check_units(transform.scale, self.scan_units, str(self.layout.scan_mesh(scan_id)))
         scan = load_scan(self.layout.scan_mesh(scan_id))
         aligned = Scan(vertices=transform.apply(scan.vertices), faces=scan.faces, vertex_colors=scan.vertex_colors)
         save_scan(self.layout.aligned_scan(scan_id), aligned)

@@ -60,7 +60,7 @@ class DataParams(Section):
     """The ``acquire`` stage: where scans come from."""
 
     source: Literal["synthetic", "ict", "folder"] = Field("synthetic", description="Scan source.")
-    subjects: int = Field(4, ge=1, le=10000, description="Subjects to simulate (synthetic, ict).")
+    subjects: int = Field(8, ge=1, le=10000, description="Subjects to simulate (synthetic, ict).")
     expressions: list[str] = Field(
         default_factory=lambda: ["neutral_open", "smile", "brow_raise"],
         min_length=1,

@@ -12,12 +12,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-from scipy.ndimage import map_coordinates
 
 from nphm_core.atomic import write_json
 from nphm_core.geometry.raycast import MeshRaycaster, RayHits
 from nphm_core.params import RenderParams
-from nphm_core.scan_io import Scan
+from nphm_core.scan_io import Scan, sample_texture_bilinear
 
 BACKGROUND = np.array([96, 96, 96], dtype=np.uint8)
 UNCOLOURED_ALBEDO = np.array([200.0, 200.0, 200.0])
@@ -130,7 +129,7 @@ def render_scan(scan: Scan, camera: Camera, shading: float, raycaster: MeshRayca
     if scan.vertex_colors is not None:
         albedo = np.einsum("nk,nkc->nc", bary, scan.vertex_colors[corners].astype(np.float64))
     elif scan.uv is not None and scan.texture is not None:
-        albedo = _sample_texture(scan.texture, np.einsum("nk,nkc->nc", bary, scan.uv[corners]))
+        albedo = sample_texture_bilinear(scan.texture, np.einsum("nk,nkc->nc", bary, scan.uv[corners])).astype(np.float64)
     else:
         albedo = np.broadcast_to(UNCOLOURED_ALBEDO, (int(hit.sum()), 3))
 
@@ -142,14 +141,3 @@ def render_scan(scan: Scan, camera: Camera, shading: float, raycaster: MeshRayca
     rgb[hit] = np.clip(np.rint(albedo * light[:, None]), 0, 255).astype(np.uint8)
     depth = np.where(hit, hits.t, 0.0).astype(np.float32)
     return Render(rgb.reshape(camera.height, camera.width, 3), depth.reshape(camera.height, camera.width))
-
-
-def _sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear texture look-up; uv in [0, 1] with v up (OBJ convention)."""
-    height, width = texture.shape[:2]
-    rows = (1.0 - uv[:, 1]) * (height - 1)
-    cols = uv[:, 0] * (width - 1)
-    return np.stack(
-        [map_coordinates(texture[..., channel].astype(np.float64), [rows, cols], order=1, mode="nearest") for channel in range(3)],
-        axis=1,
-    )

@@ -84,7 +84,7 @@ def test_the_good_scan_goes_all_the_way(folder_run):
         ("missing/smile", "acquire", ["no scan.ply or scan.obj", "missing/smile"]),
         ("nothing/-", "acquire", ["no expression folders", "nothing"]),
         ("noface/neutral_open", "landmarks", ["no face found", "rgb.png"]),
-        ("metres/neutral_open", "backproject", ["looks like it is in m, not mm"]),
+        ("metres/neutral_open", "rigid_align", ["looks like it is in m, not mm", "scan.ply"]),
     ],
 )
 def test_each_bad_scan_has_a_one_line_reason(folder_run, item, stage, words):
@@ -98,4 +98,4 @@ def test_failures_are_skipped_downstream_with_the_reason(folder_run):
     final = {r.item: r for r in read_report(folder_run, "rigid_align").records}
     assert final["corrupt/neutral_open"].status == "skipped"
     assert final["corrupt/neutral_open"].reason.startswith("acquire: ")
-    assert final["metres/neutral_open"].reason.startswith("backproject: ")
+    assert final["metres/neutral_open"].status == "failed"

@@ -1,13 +1,14 @@
 import numpy as np
 import pytest
 import trimesh
+from PIL import Image
 
 from nphm_core.backproject import GRAZING, MISSED, OK, SILHOUETTE, backproject, check_units
 from nphm_core.errors import ScanError
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.params import BackprojectParams, RenderParams
 from nphm_core.render import Camera, frontal_camera, render_scan
-from nphm_core.scan_io import Scan
+from nphm_core.scan_io import Scan, load_scan, save_scan
 
 
 def _scan(mesh: trimesh.Trimesh, colours=None) -> Scan:
@@ -92,11 +93,31 @@ def test_silhouette_misses_and_grazing_are_dropped(fine_sphere):
 
 
 def test_units_check_catches_metres_declared_as_mm():
-    points = np.zeros((68, 3))
-    points[45] = [0.092, 0, 0]
-    valid = np.ones(68, bool)
-    with pytest.raises(ScanError, match="looks like it is in m, not mm"):
-        check_units(points, valid, "mm", "scan.ply")
-    assert check_units(points, valid, "m", "scan.ply") == pytest.approx(92.0)
-    points[45] = [92.0, 0, 0]
-    assert check_units(points, valid, "mm", "scan.ply") == pytest.approx(92.0)
+    with pytest.raises(ScanError, match="scan.ply: .* looks like it is in m, not mm"):
+        check_units(4.0, "mm", "scan.ply")
+    with pytest.raises(ScanError, match="looks like it is in mm, not cm"):
+        check_units(0.0041, "cm", "scan.ply")
+    check_units(0.0038, "mm", "scan.ply")
+    check_units(4.3, "m", "scan.ply")
+
+
+def test_a_textured_scan_renders_with_its_texture(tmp_path, fine_sphere):
+    """OBJ + MTL + PNG, through the folder source's load/save and the render."""
+    texture = np.zeros((64, 64, 3), np.uint8)
+    texture[:, :32] = [250, 20, 20]
+    texture[:, 32:] = [20, 20, 250]
+    uv = np.column_stack([(fine_sphere.vertices[:, 0] > 0) * 0.5 + 0.25, np.full(len(fine_sphere.vertices), 0.5)])
+    textured = trimesh.Trimesh(
+        fine_sphere.vertices, fine_sphere.faces, process=False,
+        visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(texture)),
+    )
+    textured.export(tmp_path / "scan.obj")
+    scan = load_scan(tmp_path / "scan.obj")
+    assert scan.texture is not None and scan.uv is not None
+    camera = frontal_camera(scan.vertices, RenderParams(width=100, height=100))
+    direct = render_scan(scan, camera, shading=0.0).rgb
+    save_scan(tmp_path / "baked.ply", scan)
+    baked = render_scan(load_scan(tmp_path / "baked.ply"), camera, shading=0.0).rgb
+    for image in (direct, baked):
+        assert image[50, 25, 0] > 200 and image[50, 25, 2] < 60
+        assert image[50, 75, 2] > 200 and image[50, 75, 0] < 60
