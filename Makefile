@@ -30,8 +30,12 @@ repro: setup
 repro-ict: setup
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --name ict -S data.source=ict
 
+ICT_NPZ := ../shared/data/ict-facekit/ict_facekit_light.npz
+
 bench: setup
 	$(BIN)/python -m bench.frontend --out bench/results/frontend.json
+	if [ -f $(ICT_NPZ) ]; then $(BIN)/python -m bench.frontend --source ict --out bench/results/frontend_ict.json; \
+	else echo "ICT-FaceKit not found at $(ICT_NPZ): ICT benchmark skipped"; fi
 
 clean-data:
 	rm -rf data metrics previews

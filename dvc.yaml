@@ -88,6 +88,7 @@ stages:
       - stages/_common.py
       - nphm_core
       - data/acquire
+      - data/render
       - data/backproject
       - data/ground_truth
     params:

@@ -22,6 +22,8 @@ from nphm_core.atomic import write_json
 from nphm_core.frontend import BackprojectStep, LandmarkStep, RenderStep, RigidAlignStep
 from nphm_core.layout import Layout, ScanId
 from nphm_core.params import BackprojectParams, DataParams, LandmarksParams, RenderParams, RigidAlignParams, ScannerParams
+from nphm_core.geometry.raycast import MeshRaycaster
+from nphm_core.render import cast_image, frontal_camera, render_scan
 from nphm_core.scan_io import load_scan
 from nphm_core.sources.acquire import SimulatedAcquisition, build_template_model
 
@@ -47,6 +49,7 @@ def run(vertices: int, scans: int, source: str, workdir: Path) -> dict:
             step(scan_id)
             seconds[name].append(time.perf_counter() - start)
         sizes.append(len(load_scan(layout.scan_mesh(scan_id)).vertices))
+    render_split = _render_split(layout, scan_id)
     return {
         "benchmark": "frontend per scan",
         "source": source,
@@ -54,10 +57,25 @@ def run(vertices: int, scans: int, source: str, workdir: Path) -> dict:
         "scans": scans,
         "seconds_per_scan": {name: float(np.median(values)) for name, values in seconds.items()},
         "seconds_all": seconds,
+        "render_split_seconds": render_split,
         "front_half_seconds_per_scan": float(sum(np.median(seconds[n]) for n in ("render", "landmarks", "backproject", "rigid_align"))),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
-        "note": "median over scans; the first scan includes loading MediaPipe; scan load/save I/O included",
+        "note": "median over scans; stage times include reading and writing artifacts; landmarks on the first scan include loading MediaPipe",
     }
+
+
+def _render_split(layout: Layout, scan_id: ScanId) -> dict:
+    """Where a render's time goes: reading the PLY, building the ray-casting scene, one frame."""
+    start = time.perf_counter()
+    scan = load_scan(layout.scan_mesh(scan_id))
+    loaded = time.perf_counter()
+    camera = frontal_camera(scan.vertices, RenderParams())
+    raycaster = MeshRaycaster(scan.vertices, scan.faces)
+    cast_image(raycaster, camera)
+    built = time.perf_counter()
+    render_scan(scan, camera, RenderParams().shading, raycaster)
+    framed = time.perf_counter()
+    return {"load_ply": loaded - start, "scene_build_and_first_cast": built - loaded, "frame_after_build": framed - built}
 
 
 def main() -> None:

@@ -160,14 +160,17 @@ class RigidAlignStep:
                 "residual_mm": fit.residuals * MM_PER_CANONICAL_UNIT,
             },
         )
-        self._preview(scan_id, aligned, transform.apply(points[used]), target[used])
+        self._preview(scan_id, transform, points[used], target[used])
         return {"inliers": int(fit.inliers.sum()), "residual_mm_median": float(np.median(residual_mm)), "scale": transform.scale}
 
-    def _preview(self, scan_id: ScanId, aligned: Scan, moved: np.ndarray, target: np.ndarray) -> None:
-        camera = frontal_camera(aligned.vertices, RenderParams(width=480, height=480))
-        image = render_scan(aligned, camera, shading=0.6).rgb
-        image = draw_points(image, camera.project(target)[0], (0, 255, 0))
-        image = draw_points(image, camera.project(moved)[0], (255, 0, 0), radius=2)
+    def _preview(self, scan_id: ScanId, transform: Similarity, lifted: np.ndarray, target: np.ndarray) -> None:
+        """The frontal render with the canonical mean-face landmarks mapped back onto the
+        scan (green) beside the scan's own landmarks (red): they coincide when aligned."""
+        camera = Camera.load(self.layout.camera(scan_id))
+        rgb = read_rgb(self.layout.render_rgb(scan_id))
+        template_on_scan = (target - transform.translation) @ transform.rotation / transform.scale
+        image = draw_points(rgb, camera.project(template_on_scan)[0], (0, 255, 0))
+        image = draw_points(image, camera.project(lifted)[0], (255, 0, 0), radius=2)
         save_png(self.layout.preview("rigid_align", scan_id), image)
 
 

@@ -145,9 +145,17 @@ def _read_mesh(path: Path) -> tuple[trimesh.Trimesh, _AssetLog]:
     # for a missing one
     options = {"skip_materials": True} if path.suffix.lower() == ".ply" else {}
     try:
-        scene = trimesh.load_scene(str(path), process=False, resolver=assets, **options)
-        surfaces = [geometry for geometry in scene.geometry.values() if isinstance(geometry, trimesh.Trimesh)]
-        mesh = scene.to_mesh() if surfaces else None
+        if path.suffix.lower() == ".ply":
+            # PLY holds one mesh: its reader alone is ~20x faster than a scene at 1.5M vertices.
+            with open(path, "rb") as handle:
+                loaded = trimesh.exchange.ply.load_ply(handle, **options)
+            geometry = trimesh.Trimesh(**loaded, process=False) if len(loaded.get("faces", ())) else trimesh.PointCloud(loaded["vertices"])
+            scene = trimesh.Scene(geometry)
+            mesh = geometry if isinstance(geometry, trimesh.Trimesh) else None
+        else:
+            scene = trimesh.load_scene(str(path), process=False, resolver=assets, **options)
+            surfaces = [geometry for geometry in scene.geometry.values() if isinstance(geometry, trimesh.Trimesh)]
+            mesh = scene.to_mesh() if surfaces else None
     except IndexError as error:
         raise ScanError(f"{path}: faces index vertices that do not exist ({_one_line(error)})") from error
     except Exception as error:  # trimesh's readers raise many types on malformed input
@@ -171,10 +179,13 @@ def _check_geometry(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None
         raise ScanError(
             f"{path}: faces index vertices {faces.min()}..{faces.max()} but there are {len(vertices)} vertices"
         )
-    corners = vertices[faces]
-    doubled_areas = np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-    if not (doubled_areas > 0).any():
+    if not _any_face_has_area(vertices, faces[:10000]) and not _any_face_has_area(vertices, faces):
         raise ScanError(f"{path}: all {len(faces)} faces have zero area, no surface")
+
+
+def _any_face_has_area(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    corners = vertices[faces]
+    return bool((np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1) > 0).any())
 
 
 def _with_colour(path: Path, scan: Scan, visual: trimesh.visual.base.Visuals, assets: _AssetLog) -> Scan:

@@ -31,7 +31,11 @@ class RayHits:
 
 
 class MeshRaycaster:
-    """Build once per mesh (~1 s at 1.5M faces), then cast millions of rays per second."""
+    """Build once per mesh, then cast millions of rays per second.
+
+    Building the Embree scene (lazily, at the first cast) costs ~1.5-2 s at 3M faces on two
+    cores; a 640 x 640 frame then takes ~0.1 s.
+    """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         self._scene = o3d.t.geometry.RaycastingScene()
