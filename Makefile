@@ -7,7 +7,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test repro repro-ict bench clean-data
+.PHONY: setup test repro bench clean-data
 
 setup: $(STAMP)
 
@@ -26,9 +26,6 @@ test: setup
 
 repro: setup
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
-
-repro-ict: setup
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --name ict -S data.source=ict
 
 ICT_NPZ := ../shared/data/ict-facekit/ict_facekit_light.npz
 
