@@ -60,3 +60,19 @@ def test_no_face_in_a_blank_image(detector):
 def test_unknown_detector_is_a_clear_error():
     with pytest.raises(ScanError, match="unknown landmark detector 'facepp'"):
         detect_landmarks(np.zeros((8, 8, 3), np.uint8), "facepp", 0.5)
+
+
+def test_mediapipe_finds_the_synthetic_head_in_an_uncoloured_shaded_render():
+    """The procedural head reads as a head by its shape alone, not only by its paint."""
+    from nphm_core.sources.synthetic_head import build_synthetic_head_model
+
+    model = build_synthetic_head_model(seed=0)
+    rng = np.random.default_rng(2)
+    expression, pose = expression_parameters(model, "neutral_open")
+    scan, _ = simulate_scan(
+        model, model.vertex_colors, rng.normal(size=model.num_shape), expression, pose, SubjectStyle.random(rng),
+        ScannerParams(vertices=30000), rng,
+    )
+    scan.vertex_colors = None
+    image = render_scan(scan, frontal_camera(scan.vertices, RenderParams()), shading=1.0)
+    assert detect_landmarks(image.rgb, "mediapipe", 0.5).ibug68.shape == (68, 2)
