@@ -7,7 +7,8 @@ scaled by :data:`NPHM_UNITS_PER_METRE`.
 The pickle keys are FLAME's own (``v_template``, ``f``, ``shapedirs``, ``posedirs``,
 ``J_regressor``, ``weights``, ``kintree_table``, ``J``) plus a ``landmark_embedding``
 dict in the layout of FLAME's ``landmark_embedding.npy`` and a few extra keys that FLAME
-loaders ignore (component counts and names, albedo, vertex regions).
+loaders ignore (component counts and names, albedo, vertex regions). :func:`load_model`
+also reads FLAME's own 2020 and 2023 pickles (see :mod:`nphm_core.flame_pickle`).
 """
 from __future__ import annotations
 
@@ -20,6 +21,13 @@ import scipy.sparse
 from scipy.spatial.transform import Rotation
 
 from nphm_core.atomic import atomic_path
+from nphm_core.flame_pickle import (
+    FLAME_EXPRESSION_COMPONENTS,
+    check_flame_arrays,
+    embedded_landmarks,
+    read_flame_pickle,
+    read_landmark_embedding,
+)
 
 NPHM_UNITS_PER_METRE = 4.0
 """NPHM canonical frame = FLAME frame x 4 (1 unit = 0.25 m)."""
@@ -124,6 +132,8 @@ class MorphableModel:
 
     def landmarks(self, vertices: np.ndarray) -> np.ndarray:
         """(68, 3) iBUG-68 landmarks of a mesh with this model's topology."""
+        if len(self.landmark_faces) == 0:
+            raise ValueError("this model has no landmark embedding (FLAME's pickles need landmark_embedding.npy)")
         return barycentric_points(vertices, self.faces, self.landmark_faces, self.landmark_bary)
 
     def save(self, path: Path | str) -> None:
@@ -160,25 +170,50 @@ class MorphableModel:
                 pickle.dump(payload, handle, protocol=4)
 
 
-def load_model(path: Path | str) -> MorphableModel:
-    """Read a pickle written by :meth:`MorphableModel.save`."""
-    with open(path, "rb") as handle:
-        data = pickle.load(handle)
+def load_model(path: Path | str, landmark_embedding: Path | str | None = None) -> MorphableModel:
+    """Read a FLAME-format pickle: FLAME 2020 (chumpy arrays, without chumpy), FLAME 2023, or
+    one written by :meth:`MorphableModel.save`.
+
+    Args:
+        path: the pickle.
+        landmark_embedding: FLAME's ``landmark_embedding.npy`` for FLAME's own pickles,
+            which carry none; this project's pickles embed theirs.
+
+    Raises:
+        ValueError: unreadable file, a missing key or a wrongly shaped array (named).
+    """
+    data = read_flame_pickle(path)
+    check_flame_arrays(path, data)
+    shapedirs = np.asarray(data["shapedirs"], dtype=np.float64)
+    if "num_shape_components" in data:
+        num_shape = int(data["num_shape_components"])
+    else:  # FLAME's files: identity components first, the last 100 are expressions
+        num_shape = shapedirs.shape[2] - FLAME_EXPRESSION_COMPONENTS
+        if num_shape < 0:
+            raise ValueError(
+                f"{path}: key 'shapedirs' has {shapedirs.shape[2]} shapedirs components and no "
+                f"'num_shape_components'; FLAME's files end in {FLAME_EXPRESSION_COMPONENTS} expression components"
+            )
+    if landmark_embedding is not None:
+        landmark_faces, landmark_bary = read_landmark_embedding(landmark_embedding)
+    else:
+        embedded = embedded_landmarks(path, data)
+        landmark_faces, landmark_bary = embedded if embedded is not None else (np.zeros(0, np.int64), np.zeros((0, 3)))
     parents = np.asarray(data["kintree_table"][0], dtype=np.int64)
     parents[0] = -1
-    embedding = data["landmark_embedding"]
+    num_expression = shapedirs.shape[2] - num_shape
     return MorphableModel(
         v_template=np.asarray(data["v_template"], dtype=np.float64),
         faces=np.asarray(data["f"], dtype=np.int64),
-        shapedirs=np.asarray(data["shapedirs"], dtype=np.float64),
-        num_shape=int(data["num_shape_components"]),
+        shapedirs=shapedirs,
+        num_shape=num_shape,
         posedirs=np.asarray(data["posedirs"], dtype=np.float64),
         j_regressor=scipy.sparse.csr_matrix(data["J_regressor"]),
         weights=np.asarray(data["weights"], dtype=np.float64),
         kintree_parents=parents,
-        landmark_faces=np.asarray(embedding["full_lmk_faces_idx"], dtype=np.int64).reshape(-1),
-        landmark_bary=np.asarray(embedding["full_lmk_bary_coords"], dtype=np.float64).reshape(-1, 3),
-        expression_names=list(data["expression_names"]),
+        landmark_faces=landmark_faces,
+        landmark_bary=landmark_bary,
+        expression_names=list(data.get("expression_names", [f"expression_{i:03d}" for i in range(num_expression)])),
         vertex_colors=data.get("vertex_colors"),
         vertex_regions=data.get("vertex_regions"),
     )
