@@ -103,3 +103,25 @@ stages:
     metrics:
       - metrics/rigid_align.json:
           cache: false
+
+  flame_fit:
+    cmd: python -m stages.flame_fit
+    deps:
+      - stages/flame_fit.py
+      - stages/_common.py
+      - nphm_core
+      - data/acquire
+      - data/backproject
+      - data/rigid_align
+      - data/ground_truth
+    params:
+      - base
+      - flame_fit
+    outs:
+      - data/flame_fit:
+          persist: true
+      - previews/flame_fit:
+          persist: true
+    metrics:
+      - metrics/flame_fit.json:
+          cache: false

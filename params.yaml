@@ -54,3 +54,19 @@ rigid_align:
     nose: 1.0
     eyes: 1.0
     mouth: 0.3
+
+flame_fit:
+  shape_components: 40
+  scan_points: 20000
+  rigid_iterations: 60
+  iterations: 250
+  learning_rate: 0.02
+  correspondence_every: 10
+  landmark_weight: 0.1
+  data_weight: 1.0
+  cutoff_mm: 5.0
+  robust_mm: 1.0
+  shape_regularisation: 0.001
+  expression_regularisation: 0.001
+  jaw_regularisation: 0.01
+  max_landmark_error_mm: 20.0

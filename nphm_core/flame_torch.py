@@ -26,13 +26,18 @@ def batch_rodrigues(axis_angle: torch.Tensor, eps: float = 1e-8) -> torch.Tensor
 
 
 class FlameLayer(torch.nn.Module):
-    """A morphable model as a torch module, optionally truncated to fewer components.
+    """A morphable model as a torch module, optionally truncated and restricted.
 
     Args:
         model: the FLAME-format model.
         num_shape: identity components to use (default all); fitting uses fewer than
             generated the data, so the fit is an approximation.
         num_expression: expression components to use (default all).
+        vertex_ids: evaluate only these vertices (plus the corners of the landmark
+            faces), e.g. the face region during fitting; joints still come from the whole
+            mesh (their regression is precomputed on the blendshapes), so the kept
+            vertices move exactly as in the full model. ``self.vertex_ids`` lists the kept
+            vertices in output order.
         dtype: float32 for fitting, float64 for checks.
     """
 
@@ -41,6 +46,7 @@ class FlameLayer(torch.nn.Module):
         model: MorphableModel,
         num_shape: int | None = None,
         num_expression: int | None = None,
+        vertex_ids: np.ndarray | None = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
         super().__init__()
@@ -51,16 +57,28 @@ class FlameLayer(torch.nn.Module):
                 f"model has {model.num_shape} identity / {model.num_expression} expression components; "
                 f"asked for {self.num_shape} / {self.num_expression}"
             )
-        as_tensor = lambda array: torch.as_tensor(array, dtype=dtype)  # noqa: E731 - local shorthand
-        shape_dirs = model.shapedirs[:, :, : self.num_shape]
-        expression_dirs = model.shapedirs[:, :, model.num_shape : model.num_shape + self.num_expression]
-        self.register_buffer("v_template", as_tensor(model.v_template))
-        self.register_buffer("blend_dirs", as_tensor(np.concatenate([shape_dirs, expression_dirs], axis=2)))
-        self.register_buffer("posedirs", as_tensor(model.posedirs.reshape(-1, model.posedirs.shape[2]).T))
-        self.register_buffer("j_regressor", as_tensor(model.j_regressor.toarray()))
-        self.register_buffer("weights", as_tensor(model.weights))
-        self.register_buffer("faces", torch.as_tensor(model.faces, dtype=torch.long))
-        self.register_buffer("landmark_faces", torch.as_tensor(model.landmark_faces, dtype=torch.long))
+        as_tensor = lambda array: torch.as_tensor(np.ascontiguousarray(array), dtype=dtype)  # noqa: E731 - local shorthand
+        blend_dirs = np.concatenate(
+            [model.shapedirs[:, :, : self.num_shape], model.shapedirs[:, :, model.num_shape : model.num_shape + self.num_expression]],
+            axis=2,
+        )
+        regressor = model.j_regressor.toarray()
+        has_landmarks = len(model.landmark_faces) > 0
+        landmark_corners = model.faces[model.landmark_faces] if has_landmarks else np.zeros((0, 3), np.int64)
+        if vertex_ids is None:
+            kept = np.arange(model.num_vertices)
+        else:
+            kept = np.union1d(np.asarray(vertex_ids, dtype=np.int64), landmark_corners.ravel())
+        position = np.full(model.num_vertices, -1, dtype=np.int64)
+        position[kept] = np.arange(len(kept))
+        self.vertex_ids = kept
+        self.register_buffer("v_template", as_tensor(model.v_template[kept]))
+        self.register_buffer("blend_dirs", as_tensor(blend_dirs[kept]))
+        self.register_buffer("posedirs", as_tensor(model.posedirs[kept].reshape(-1, model.posedirs.shape[2]).T))
+        self.register_buffer("weights", as_tensor(model.weights[kept]))
+        self.register_buffer("joint_template", as_tensor(regressor @ model.v_template))
+        self.register_buffer("joint_dirs", as_tensor(np.einsum("jv,vck->jck", regressor, blend_dirs)))
+        self.register_buffer("landmark_corners", torch.as_tensor(position[landmark_corners], dtype=torch.long))
         self.register_buffer("landmark_bary", as_tensor(model.landmark_bary))
         self.parents = [int(parent) for parent in model.kintree_parents]
 
@@ -84,12 +102,12 @@ class FlameLayer(torch.nn.Module):
             translation: (B, 3) added at the end, or None.
 
         Returns:
-            (B, V, 3) vertices.
+            (B, V, 3) vertices (V = ``len(self.vertex_ids)``).
         """
         batch = pose.shape[0]
         coefficients = torch.cat([shape, expression], dim=1)
         v_shaped = self.v_template + torch.einsum("vck,bk->bvc", self.blend_dirs, coefficients)
-        joints = torch.einsum("jv,bvc->bjc", self.j_regressor, v_shaped)
+        joints = self.joint_template + torch.einsum("jck,bk->bjc", self.joint_dirs, coefficients)
         rotations = batch_rodrigues(pose.reshape(batch, self.num_joints, 3))
         eye = torch.eye(3, dtype=pose.dtype, device=pose.device)
         pose_feature = (rotations[:, 1:] - eye).reshape(batch, -1)
@@ -119,9 +137,9 @@ class FlameLayer(torch.nn.Module):
         return world - correction
 
     def landmarks(self, vertices: torch.Tensor) -> torch.Tensor:
-        """(B, 68, 3) landmarks of (B, V, 3) vertices from the barycentric embedding."""
-        if self.landmark_faces.numel() == 0:
+        """(B, 68, 3) landmarks of this layer's (B, V, 3) output, from the barycentric embedding."""
+        if self.landmark_corners.numel() == 0:
             raise ValueError("this model has no landmark embedding")
-        corners = vertices[:, self.faces[self.landmark_faces]]  # (B, 68, 3 corners, 3)
+        corners = vertices[:, self.landmark_corners]  # (B, 68, 3 corners, 3)
         return torch.einsum("blkc,lk->blc", corners, self.landmark_bary)
 

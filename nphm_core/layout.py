@@ -14,7 +14,7 @@ import dataclasses
 import re
 from pathlib import Path
 
-STAGES = ("acquire", "render", "landmarks", "backproject", "rigid_align")
+STAGES = ("acquire", "render", "landmarks", "backproject", "rigid_align", "flame_fit")
 """Per-scan stages in pipeline order; ``stages.inspect`` walks them (later stages add themselves)."""
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -43,6 +43,20 @@ class ScanId:
         return cls(*parts)
 
 
+@dataclasses.dataclass(frozen=True, order=True)
+class SubjectId:
+    """One subject (per-subject stages map over these)."""
+
+    subject: str
+
+    def __post_init__(self) -> None:
+        if not _NAME.match(self.subject):
+            raise ValueError(f"invalid subject id {self.subject!r}")
+
+    def __str__(self) -> str:
+        return self.subject
+
+
 @dataclasses.dataclass(frozen=True)
 class Layout:
     """Artifact paths under a project root."""
@@ -59,6 +73,13 @@ class Layout:
     def record(self, stage: str, scan: ScanId) -> Path:
         """Per-item status record, written as soon as the item finishes."""
         return self.scan_dir(stage, scan) / "record.json"
+
+    def subject_dir(self, stage: str, subject: SubjectId) -> Path:
+        return self.stage_dir(stage) / subject.subject
+
+    def subject_record(self, stage: str, subject: SubjectId) -> Path:
+        """Per-subject status record of a per-subject stage."""
+        return self.subject_dir(stage, subject) / "record.json"
 
     def report(self, stage: str) -> Path:
         return self.stage_dir(stage) / "report.json"
@@ -116,6 +137,17 @@ class Layout:
     def aligned_scan(self, scan: ScanId) -> Path:
         """The scan in the NPHM canonical frame."""
         return self.scan_dir("rigid_align", scan) / "scan_canonical.ply"
+
+    # flame_fit ----------------------------------------------------------------------------
+    def flame_mesh(self, scan: ScanId) -> Path:
+        """The fitted model mesh (the model's topology), canonical frame."""
+        return self.scan_dir("flame_fit", scan) / "flame.ply"
+
+    def flame_scan_params(self, scan: ScanId) -> Path:
+        return self.scan_dir("flame_fit", scan) / "fit.json"
+
+    def flame_identity(self, subject: SubjectId) -> Path:
+        return self.subject_dir("flame_fit", subject) / "identity.json"
 
     # listing ------------------------------------------------------------------------------
     def scans_with_records(self, stage: str) -> list[ScanId]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from nphm_core.frontend import MM_PER_CANONICAL_UNIT, read_lifted, read_transform
-from nphm_core.layout import Layout, ScanId
+from nphm_core.layout import Layout, ScanId, SubjectId
 from nphm_core.morphable import LANDMARKS_USED
 from nphm_core.runner import StageReport
 
@@ -97,4 +97,43 @@ def rigid_align_metrics(layout: Layout, report: StageReport) -> dict:
         "translation_error_mm_median": _stat(translation, 50),
         "scale_error_pct_median": _stat(scale, 50),
         "seconds_per_scan": report.seconds_per_item(),
+    }
+
+
+def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
+    """Face-region accuracy of the fitted meshes, mm, over every fitted scan.
+
+    scan_to_model: scan points (not under true hair) whose closest model point lies on the
+    model's face region, to the fitted surface. correspondence: each fitted face vertex to
+    its true position on the scan. landmark: the fitted model's 48 used landmarks to the
+    true ones. Distances in the raw frame (mm), through the inverse of rigid_align's
+    transform, where the truth lives.
+    """
+    from nphm_core.flame_fit import template_model
+    from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+    from nphm_core.morphable import Region
+    from nphm_core.scan_io import load_scan
+
+    scan_to_model, correspondence, landmark = [], [], []
+    model = template_model(layout) if report.ok_items else None
+    for subject in report.ok_items:
+        for scan_id in (ScanId(subject, p.name) for p in sorted(layout.subject_dir("flame_fit", SubjectId(subject)).iterdir()) if p.is_dir()):
+            truth = read_truth(layout, scan_id)
+            if truth is None:
+                continue
+            transform = read_transform(layout, scan_id)
+            to_raw = lambda points: (points - transform.translation) @ transform.rotation / transform.scale  # noqa: E731
+            fitted = to_raw(load_scan(layout.flame_mesh(scan_id)).vertices)
+            face = (model.vertex_regions == Region.FACE) & ~truth["hair_mask"]
+            correspondence += np.linalg.norm(fitted[face] - truth["vertex_positions"][face], axis=1).tolist()
+            landmark += np.linalg.norm(model.landmarks(fitted)[LANDMARKS_USED] - truth["landmarks"][LANDMARKS_USED], axis=1).tolist()
+            scan_points = load_scan(layout.scan_mesh(scan_id)).vertices
+            _, distance, triangle = closest_points(MeshRaycaster(fitted, model.faces), scan_points)
+            on_face = face[model.faces[triangle]].all(axis=1)
+            scan_to_model += distance[on_face].tolist()
+    return {
+        "scan_to_model_mm_median": _stat(scan_to_model, 50),
+        "landmark_error_mm_median": _stat(landmark, 50),
+        "correspondence_error_mm_median": _stat(correspondence, 50),
+        "seconds_per_subject": report.seconds_per_item(),
     }

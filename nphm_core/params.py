@@ -118,6 +118,27 @@ class RigidAlignParams(Section):
     weights: LandmarkGroupWeights = Field(default_factory=LandmarkGroupWeights, description="Per-group landmark weights.")
 
 
+class FlameFitParams(Section):
+    """The ``flame_fit`` stage: a FLAME-format model fitted jointly to a subject's scans."""
+
+    shape_components: int = Field(
+        40, ge=1, le=300, description="Identity components used (fewer than generated the data: a real approximation)."
+    )
+    scan_points: int = Field(20000, ge=500, le=2_000_000, description="Scan points sampled per scan for the data term.")
+    rigid_iterations: int = Field(60, ge=0, le=5000, description="Warm-up steps on scale, rotation, translation (landmarks only).")
+    iterations: int = Field(250, ge=1, le=20000, description="Steps of the full fit.")
+    learning_rate: float = Field(0.02, gt=0.0, le=1.0, description="Adam step size.")
+    correspondence_every: int = Field(10, ge=1, le=1000, description="Recompute nearest scan points every this many steps.")
+    landmark_weight: float = Field(0.1, ge=0.0, description="Weight of the landmark L1 term (mm).")
+    data_weight: float = Field(1.0, ge=0.0, description="Weight of the point-to-plane term (mm).")
+    cutoff_mm: float = Field(5.0, gt=0.0, description="Model-scan pairs farther apart than this are ignored (hair, holes).")
+    robust_mm: float = Field(1.0, gt=0.0, description="Scale of the Geman-McClure penalty on point-to-plane distances.")
+    shape_regularisation: float = Field(1e-3, ge=0.0, description="Weight of ||identity||^2.")
+    expression_regularisation: float = Field(1e-3, ge=0.0, description="Weight of ||expression||^2 per scan.")
+    jaw_regularisation: float = Field(1e-2, ge=0.0, description="Weight of ||jaw pose||^2 per scan (radians).")
+    max_landmark_error_mm: float = Field(20.0, gt=0.0, description="A fit whose mean landmark error ends above this failed.")
+
+
 def load_params_file(path: Path | str) -> dict:
     """Read ``params.yaml`` into a plain dict, with a one-line error on YAML problems."""
     path = Path(path)

@@ -16,7 +16,7 @@ import logging
 import time
 import traceback
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from tqdm import tqdm
 
@@ -152,7 +152,7 @@ def run_stage(
     executor: ExecutorParams,
     *,
     upstream: str | None = None,
-    items: Sequence[ScanId] = (),
+    items: Sequence[ScanId] | Mapping[ScanId, str] = (),
     skipped: Iterable[ItemRecord] = (),
     record_path: Callable[[ScanId], Path] | None = None,
 ) -> StageReport:
@@ -166,12 +166,16 @@ def run_stage(
         executor: ``workers`` for a local pool, or a Dask ``scheduler`` address.
         upstream: take the items an upstream stage finished (and skip those it failed);
             an item's fingerprint then also covers its upstream result.
-        items: the items to produce when there is no upstream stage.
+        items: the items to produce when there is no upstream stage; a mapping gives each
+            item a fingerprint of its inputs, combined with ``stage_fingerprint``.
         skipped: records of items that failed before reaching this stage.
         record_path: where an item's record lives (default: the per-scan record).
     """
     record_path = record_path or (lambda item: layout.record(stage, item))
-    wanted = {item: stage_fingerprint for item in items}
+    if isinstance(items, Mapping):
+        wanted = {item: fingerprint(stage_fingerprint, item_fp) for item, item_fp in items.items()}
+    else:
+        wanted = {item: stage_fingerprint for item in items}
     skipped = list(skipped)
     if upstream is not None:
         ready, upstream_skipped = upstream_items(layout, upstream)

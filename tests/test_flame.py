@@ -106,6 +106,22 @@ def test_layer_gradients_match_finite_differences(rng):
     assert torch.autograd.gradcheck(lambda s, e, p: layer.landmarks(layer(s, e, p)), inputs, eps=1e-6, atol=1e-5)
 
 
+def test_restricted_layer_moves_its_vertices_exactly_like_the_full_one(rng):
+    model = tiny_model(rng)
+    model.landmark_faces = rng.integers(0, 5, 68)  # landmarks on the first few faces only
+    full = FlameLayer(model, dtype=torch.float64)
+    part = FlameLayer(model, vertex_ids=np.array([3, 17, 30]), dtype=torch.float64)
+    assert set([3, 17, 30]) <= set(part.vertex_ids.tolist()) and len(part.vertex_ids) < NUM_VERTICES
+    args = (
+        torch.as_tensor(rng.normal(size=(2, NUM_SHAPE))),
+        torch.as_tensor(rng.uniform(size=(2, NUM_EXPRESSION))),
+        torch.as_tensor(rng.uniform(-0.7, 0.7, size=(2, 15))),
+    )
+    every, some = full(*args), part(*args)
+    np.testing.assert_allclose(some.numpy(), every[:, part.vertex_ids].numpy(), atol=1e-12)
+    np.testing.assert_allclose(part.landmarks(some).numpy(), full.landmarks(every).numpy(), atol=1e-12)
+
+
 def test_truncated_layer_uses_the_leading_components(rng):
     model = tiny_model(rng)
     layer = FlameLayer(model, num_shape=3, num_expression=2, dtype=torch.float64)

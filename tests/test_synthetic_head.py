@@ -8,6 +8,7 @@ import pytest
 import scipy.sparse
 from scipy.spatial import cKDTree
 
+from nphm_core.landmarks.ibug import MEDIAPIPE_TO_IBUG68 as _MEDIAPIPE_TO_IBUG68
 from nphm_core.morphable import LANDMARKS_USED, Region, load_model
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
@@ -18,16 +19,6 @@ requires_mediapipe = pytest.mark.skipif(
     reason="mediapipe (face mesh) and open3d (ray casting) are needed to render and detect the head",
 )
 
-# NPHM-FACTS.md: MediaPipe face mesh -> iBUG-68, pairs averaged.
-_MEDIAPIPE_TO_IBUG68 = (
-    (127,), (234,), (93,), (132, 58), (58, 172), (136,), (150,), (176,), (152,), (400,), (379,),
-    (365,), (397, 288), (361,), (323,), (454,), (356,),
-    (70,), (63,), (105,), (66,), (107,), (336,), (296,), (334,), (293,), (300,),
-    (168, 6), (197, 195), (5,), (4,), (75,), (97,), (2,), (326,), (305,),
-    (33,), (160,), (158,), (133,), (153,), (144,), (362,), (385,), (387,), (263,), (373,), (380,),
-    (61,), (39,), (37,), (0,), (267,), (269,), (291,), (321,), (314,), (17,), (84,), (91,),
-    (78,), (82,), (13,), (312,), (308,), (317,), (14,), (87,),
-)
 
 _REQUIRED_EXPRESSIONS = (
     "browDown_L", "browDown_R", "browInnerUp", "browOuterUp_L", "browOuterUp_R", "cheekPuff",

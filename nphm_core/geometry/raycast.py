@@ -57,6 +57,14 @@ class MeshRaycaster:
         return RayHits(t=t, face=face, bary=bary, normal=result["primitive_normals"].numpy())
 
 
+def closest_points(raycaster: "MeshRaycaster", points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest surface point of each of (N, 3) ``points``: (N, 3) positions, (N,) distances,
+    (N,) triangle ids."""
+    result = raycaster._scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32)))
+    closest = result["points"].numpy().astype(np.float64)
+    return closest, np.linalg.norm(closest - points, axis=1), result["primitive_ids"].numpy().astype(np.int64)
+
+
 def visible_vertices(
     raycaster: MeshRaycaster,
     vertices: np.ndarray,
