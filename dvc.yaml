@@ -125,3 +125,26 @@ stages:
     metrics:
       - metrics/flame_fit.json:
           cache: false
+
+  arap_refine:
+    cmd: python -m stages.arap_refine
+    deps:
+      - stages/arap_refine.py
+      - stages/_common.py
+      - nphm_core
+      - data/acquire
+      - data/backproject
+      - data/rigid_align
+      - data/flame_fit
+      - data/ground_truth
+    params:
+      - base
+      - arap_refine
+    outs:
+      - data/arap_refine:
+          persist: true
+      - previews/arap_refine:
+          persist: true
+    metrics:
+      - metrics/arap_refine.json:
+          cache: false

@@ -70,3 +70,14 @@ flame_fit:
   expression_regularisation: 0.001
   jaw_regularisation: 0.01
   max_landmark_error_mm: 20.0
+
+arap_refine:
+  subdivisions: 1
+  scan_points: 60000
+  rounds: 8
+  lbfgs_iterations: 15
+  data_weight: 1.0
+  landmark_weight: 0.01
+  arap_weight: 1.0
+  cutoff_mm: 3.0
+  robust_mm: 0.5

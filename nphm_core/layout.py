@@ -14,7 +14,7 @@ import dataclasses
 import re
 from pathlib import Path
 
-STAGES = ("acquire", "render", "landmarks", "backproject", "rigid_align", "flame_fit")
+STAGES = ("acquire", "render", "landmarks", "backproject", "rigid_align", "flame_fit", "arap_refine")
 """Per-scan stages in pipeline order; ``stages.inspect`` walks them (later stages add themselves)."""
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -148,6 +148,15 @@ class Layout:
 
     def flame_identity(self, subject: SubjectId) -> Path:
         return self.subject_dir("flame_fit", subject) / "identity.json"
+
+    # arap_refine --------------------------------------------------------------------------
+    def registration(self, scan: ScanId) -> Path:
+        """The refined registration (shared topology), canonical frame."""
+        return self.scan_dir("arap_refine", scan) / "registration.ply"
+
+    def registration_topology(self) -> Path:
+        """Faces, face mask and landmark embedding of the registration topology."""
+        return self.stage_dir("arap_refine") / "topology.npz"
 
     # listing ------------------------------------------------------------------------------
     def scans_with_records(self, stage: str) -> list[ScanId]:

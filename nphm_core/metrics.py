@@ -137,3 +137,40 @@ def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
         "correspondence_error_mm_median": _stat(correspondence, 50),
         "seconds_per_subject": report.seconds_per_item(),
     }
+
+
+def arap_refine_metrics(layout: Layout, report: StageReport, subdivisions: int) -> dict:
+    """Face-region accuracy of the refined registrations, mm (see :func:`flame_fit_metrics`).
+
+    scan_to_registration: scan points whose closest registration triangle lies in the face
+    region (away from true hair), to the registration surface; correspondence: the model's
+    own face vertices (the registration keeps them) to their true positions on the scan.
+    """
+    from nphm_core.arap_refine import registration_topology
+    from nphm_core.flame_fit import template_model
+    from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+    from nphm_core.morphable import Region
+    from nphm_core.scan_io import load_scan
+
+    distances, correspondence = [], []
+    if report.ok_items:
+        model = template_model(layout)
+        topology = registration_topology(model, subdivisions)
+    for scan_id in _ok_scans(report):
+        truth = read_truth(layout, scan_id)
+        if truth is None:
+            continue
+        transform = read_transform(layout, scan_id)
+        registration = (load_scan(layout.registration(scan_id)).vertices - transform.translation) @ transform.rotation / transform.scale
+        coarse_face = (model.vertex_regions == Region.FACE) & ~truth["hair_mask"]
+        correspondence += np.linalg.norm(registration[: model.num_vertices][coarse_face] - truth["vertex_positions"][coarse_face], axis=1).tolist()
+        usable = topology.face_mask.copy()
+        usable[: model.num_vertices] &= ~truth["hair_mask"]
+        _, distance, triangle = closest_points(MeshRaycaster(registration, topology.faces), load_scan(layout.scan_mesh(scan_id)).vertices)
+        distances += distance[usable[topology.faces[triangle]].all(axis=1)].tolist()
+    return {
+        "scan_to_registration_mm_median": _stat(distances, 50),
+        "scan_to_registration_mm_p95": _stat(distances, 95),
+        "correspondence_error_mm_median": _stat(correspondence, 50),
+        "seconds_per_scan": report.seconds_per_item(),
+    }

@@ -139,6 +139,24 @@ class FlameFitParams(Section):
     max_landmark_error_mm: float = Field(20.0, gt=0.0, description="A fit whose mean landmark error ends above this failed.")
 
 
+class ArapRefineParams(Section):
+    """The ``arap_refine`` stage: per-vertex offsets with ARAP rotations on an upsampled face."""
+
+    subdivisions: int = Field(
+        1, ge=0, le=3,
+        description="1-to-4 subdivisions of the face region (paper: 2 on FLAME's 5k vertices, ~33k; "
+        "the project's templates have 13-15k, so 1 gives ~30k).",
+    )
+    scan_points: int = Field(60000, ge=500, le=4_000_000, description="Scan points sampled for the data term.")
+    rounds: int = Field(8, ge=1, le=200, description="Rounds of (correspondences, rotations) then L-BFGS.")
+    lbfgs_iterations: int = Field(15, ge=1, le=500, description="L-BFGS iterations per round.")
+    data_weight: float = Field(1.0, ge=0.0, description="Weight of the point-to-plane term (mm).")
+    landmark_weight: float = Field(0.01, ge=0.0, description="Weight of the landmark L1 term (mm).")
+    arap_weight: float = Field(1.0, ge=0.0, description="Weight of the ARAP term (mean squared mm per edge).")
+    cutoff_mm: float = Field(3.0, gt=0.0, description="Registration-scan pairs farther apart are ignored.")
+    robust_mm: float = Field(0.5, gt=0.0, description="Scale of the Geman-McClure penalty.")
+
+
 def load_params_file(path: Path | str) -> dict:
     """Read ``params.yaml`` into a plain dict, with a one-line error on YAML problems."""
     path = Path(path)

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from nphm_core.atomic import write_json
 from nphm_core.errors import ScanError
-from nphm_core.layout import Layout, ScanId
+from nphm_core.layout import Layout, ScanId, SubjectId
 from nphm_core.params import ExecutorParams, Section
 
 logger = logging.getLogger(__name__)
@@ -55,6 +55,11 @@ class ItemRecord:
     @property
     def ok(self) -> bool:
         return self.status == OK
+
+    @property
+    def item_id(self) -> ScanId | SubjectId:
+        """The item as an id: ``subject/expression`` or ``subject``."""
+        return ScanId.parse(self.item) if "/" in self.item else SubjectId(self.item)
 
 
 @dataclasses.dataclass

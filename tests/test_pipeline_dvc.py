@@ -1,4 +1,4 @@
-"""End to end: acquire -> rigid_align on a tiny synthetic set, through `dvc repro`."""
+"""End to end: acquire -> arap_refine on a tiny synthetic set, through `dvc repro`."""
 from __future__ import annotations
 
 import json
@@ -15,7 +15,7 @@ from conftest import PROJECT_ROOT
 
 pytestmark = pytest.mark.slow
 
-FRONT_STAGES = ["acquire", "render", "landmarks", "backproject", "rigid_align"]
+STAGES = ["acquire", "render", "landmarks", "backproject", "rigid_align", "flame_fit", "arap_refine"]
 
 
 def _project_copy(tmp_path: Path, overrides: dict) -> Path:
@@ -46,18 +46,20 @@ TINY = {
     "data.subjects": 2,
     "data.expressions": ["neutral_open", "smile"],
     "data.scanner.vertices": 20000,
+    "flame_fit.iterations": 120,
+    "arap_refine.rounds": 3,
 }
 
 
-def test_dvc_repro_front_half_on_tiny_synthetic_set(tmp_path):
+def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     root = _project_copy(tmp_path, TINY)
     assert _run(root, "init", "--no-scm", "-q").returncode == 0
-    result = _run(root, "repro", "rigid_align")
+    result = _run(root, "repro", "arap_refine")
     assert result.returncode == 0, result.stderr[-3000:]
-    for stage in FRONT_STAGES:
+    for stage in STAGES:
         assert f"Running stage '{stage}'" in result.stdout + result.stderr
         metrics = json.loads((root / "metrics" / f"{stage}.json").read_text())
-        assert metrics["seconds_per_scan"] > 0
+        assert metrics.get("seconds_per_scan", metrics.get("seconds_per_subject")) > 0
     landmarks = json.loads((root / "metrics/landmarks.json").read_text())
     assert landmarks["scans"] == 4 and landmarks["detection_rate"] >= 0.75
     rigid = json.loads((root / "metrics/rigid_align.json").read_text())
@@ -65,9 +67,14 @@ def test_dvc_repro_front_half_on_tiny_synthetic_set(tmp_path):
     assert rigid["scale_error_pct_median"] < 8.0
     transform = json.loads((root / "data/rigid_align/000/smile/transform.json").read_text())
     assert transform["s"] == pytest.approx(0.004, rel=0.1)
+    flame = json.loads((root / "metrics/flame_fit.json").read_text())
+    arap = json.loads((root / "metrics/arap_refine.json").read_text())
+    assert flame["correspondence_error_mm_median"] < 3.0
+    assert arap["scan_to_registration_mm_median"] < flame["scan_to_model_mm_median"]
+    assert (root / "data/arap_refine/topology.npz").exists()
 
     # Nothing changed: DVC runs nothing.
-    again = _run(root, "repro", "rigid_align")
+    again = _run(root, "repro", "arap_refine")
     assert again.returncode == 0 and "Running stage" not in again.stdout
 
     # One stage's params changed: that stage and those after it rerun; upstream ones do not.
@@ -77,4 +84,4 @@ def test_dvc_repro_front_half_on_tiny_synthetic_set(tmp_path):
     partial = _run(root, "repro", "rigid_align")
     assert partial.returncode == 0, partial.stderr[-2000:]
     assert "Running stage 'rigid_align'" in partial.stdout
-    assert "Running stage 'render'" not in partial.stdout
+    assert "Running stage 'render'" not in partial.stdout and "Running stage 'flame_fit'" not in partial.stdout
