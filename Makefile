@@ -31,6 +31,7 @@ ICT_NPZ := ../shared/data/ict-facekit/ict_facekit_light.npz
 
 bench: setup
 	$(BIN)/python -m bench.frontend --out bench/results/frontend.json
+	$(BIN)/python -m bench.registration --out bench/results/registration.json
 	if [ -f $(ICT_NPZ) ]; then $(BIN)/python -m bench.frontend --source ict --out bench/results/frontend_ict.json; \
 	else echo "ICT-FaceKit not found at $(ICT_NPZ): ICT benchmark skipped"; fi
 

@@ -111,6 +111,8 @@ stages:
       - stages/_common.py
       - nphm_core
       - data/acquire
+      - data/render
+      - data/landmarks
       - data/backproject
       - data/rigid_align
       - data/ground_truth

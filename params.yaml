@@ -70,6 +70,9 @@ flame_fit:
   expression_regularisation: 0.001
   jaw_regularisation: 0.01
   max_landmark_error_mm: 20.0
+  hair_mask: colour
+  hair_colour_distance: 4.0
+  anneal: 3.0
 
 arap_refine:
   subdivisions: 1
@@ -81,3 +84,4 @@ arap_refine:
   arap_weight: 1.0
   cutoff_mm: 3.0
   robust_mm: 0.5
+  anneal: 3.0

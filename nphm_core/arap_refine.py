@@ -118,15 +118,16 @@ def refine(initial: np.ndarray, topology: RegistrationTopology, target: ScanTarg
     def positions() -> torch.Tensor:
         return rest.index_add(0, free, offsets)
 
-    def data_term(current: torch.Tensor, pairs: tuple) -> torch.Tensor:
+    def data_term(current: torch.Tensor, pairs: tuple, widen: float = 1.0) -> torch.Tensor:
         nearest, valid = pairs
         distance = ((current[face_index] - scan_points[nearest]) * scan_normals[nearest]).sum(-1)
-        robust = distance**2 / (distance**2 + params.robust_mm**2) * params.robust_mm
+        scale = params.robust_mm * widen
+        robust = distance**2 / (distance**2 + scale**2) * scale
         return (robust * valid).sum() / valid.sum().clamp(min=1)
 
-    def pairs_for(current: torch.Tensor) -> tuple:
+    def pairs_for(current: torch.Tensor, widen: float = 1.0) -> tuple:
         distance, nearest = tree.query(current[face_index].detach().numpy(), workers=-1)
-        return torch.as_tensor(nearest), torch.as_tensor(distance < params.cutoff_mm)
+        return torch.as_tensor(nearest), torch.as_tensor(distance < params.cutoff_mm * widen)
 
     def landmark_term(current: torch.Tensor) -> torch.Tensor:
         predicted = torch.einsum("lkc,lk->lc", current[corners], bary)
@@ -137,17 +138,20 @@ def refine(initial: np.ndarray, topology: RegistrationTopology, target: ScanTarg
     with torch.no_grad():
         before = data_term(rest, pairs_for(rest)).item()
     terms: dict[str, torch.Tensor] = {}
-    for _ in range(params.rounds):
+    for round_index in range(params.rounds):
+        # Coarse to fine: wide cut-off and robust scale first, so that regions the FLAME fit
+        # left several millimetres off are pulled in before the final, tight ones apply.
+        widen = params.anneal ** (1.0 - round_index / max(params.rounds - 1, 1))
         with torch.no_grad():
             current = positions()
             rotations = best_rotations(rest, current, edges)
-            pairs = pairs_for(current)
+            pairs = pairs_for(current, widen)
 
         def closure() -> torch.Tensor:
             optimiser.zero_grad()
             current = positions()
             terms.update(
-                data=params.data_weight * data_term(current, pairs),
+                data=params.data_weight * data_term(current, pairs, widen),
                 landmark=params.landmark_weight * landmark_term(current),
                 arap=params.arap_weight * arap_energy(rest, current, rotations, edges) / len(edges),
             )

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import logging
 
 import cv2
@@ -20,23 +21,26 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from nphm_core.atomic import write_json
+from nphm_core.atomic import atomic_path, write_json
 from nphm_core.errors import ScanError
 from nphm_core.flame_torch import FlameLayer, batch_rodrigues
-from nphm_core.frontend import read_lifted, read_transform
+from nphm_core.frontend import read_lifted, read_rgb, read_transform
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.hair import hair_mask_2d, vertices_under_mask
 from nphm_core.layout import Layout, ScanId, SubjectId
 from nphm_core.morphable import JOINT_NAMES, LANDMARKS_USED, NPHM_UNITS_PER_METRE, MorphableModel, Region, load_model
 from nphm_core.params import FlameFitParams, RenderParams
 from nphm_core.previews import save_png, side_by_side
-from nphm_core.render import frontal_camera, render_scan
+from nphm_core.render import Camera, frontal_camera, render_scan
 from nphm_core.scan_io import Scan, load_scan, save_scan
 
 logger = logging.getLogger(__name__)
 
 MM_PER_CANONICAL_UNIT = 1000.0 / NPHM_UNITS_PER_METRE
 JAW = JOINT_NAMES.index("jaw")
+EXPLODED = 1000.0
+"""A full-fit loss this many times its first value means the fit ran away."""
 
 
 @dataclasses.dataclass
@@ -133,18 +137,22 @@ def fit_subject(model: MorphableModel, scans: list[ScanTarget], face_vertex_ids:
     for iteration in range(params.iterations):
         optimiser.zero_grad()
         vertices = _place(layer, p)
+        # Coarse to fine: a wide robust scale and cut-off first, the configured ones at the end.
+        widen = params.anneal ** (1.0 - iteration / max(params.iterations - 1, 1))
         if iteration % params.correspondence_every == 0:
-            pairs = _correspondences(vertices[:, data_rows].detach().numpy(), targets, params.cutoff_mm)
+            pairs = _correspondences(vertices[:, data_rows].detach().numpy(), targets, params.cutoff_mm * widen)
         terms = {
             "landmark": params.landmark_weight * landmark_loss(vertices),
-            "point_to_plane": params.data_weight * _point_to_plane(vertices[:, data_rows], pairs, params.robust_mm),
+            "point_to_plane": params.data_weight * _point_to_plane(vertices[:, data_rows], pairs, params.robust_mm * widen),
             "shape_reg": params.shape_regularisation * (p.shape**2).sum(),
             "expression_reg": params.expression_regularisation * (p.expression**2).sum() / len(scans),
             "jaw_reg": params.jaw_regularisation * (p.jaw**2).sum() / len(scans),
         }
         loss = sum(terms.values())
-        if not torch.isfinite(loss):
-            raise ScanError(f"fit diverged at iteration {iteration}: loss is {loss.item()}")
+        if iteration == 0:
+            first_loss = loss.item()
+        if not torch.isfinite(loss) or loss.item() > EXPLODED * max(first_loss, 1e-6):
+            raise ScanError(f"fit diverged at iteration {iteration}: loss {loss.item():.4g} (started at {first_loss:.4g})")
         loss.backward()
         optimiser.step()
 
@@ -207,12 +215,39 @@ def template_model(layout: Layout) -> MorphableModel:
 
 def scan_target(layout: Layout, scan_id: ScanId, count: int, rng: np.random.Generator) -> ScanTarget:
     """A scan in the canonical frame (``rigid_align``'s output), ``count`` random points of
-    it, and its back-projected landmarks moved by the same transform."""
+    it away from hair (``flame_fit``'s mask, where there is one), and its back-projected
+    landmarks moved by the same transform."""
     scan = load_scan(layout.aligned_scan(scan_id))
     normals = vertex_normals(scan.vertices, scan.faces)
-    chosen = rng.choice(len(scan.vertices), size=min(count, len(scan.vertices)), replace=False)
+    keep = np.ones(len(scan.vertices), dtype=bool)
+    if layout.hair_mask(scan_id).exists():
+        keep &= ~np.load(layout.hair_mask(scan_id))
+    candidates = np.flatnonzero(keep)
+    chosen = rng.choice(candidates, size=min(count, len(candidates)), replace=False)
     lifted, _ = read_lifted(layout, scan_id)
     return ScanTarget(scan.vertices[chosen], normals[chosen], read_transform(layout, scan_id).apply(lifted))
+
+
+def write_hair_mask(layout: Layout, scan_id: ScanId, max_distance: float) -> float:
+    """Segment hair and non-skin on the frontal render, carry it onto the scan's vertices
+    and save it; returns the masked fraction of vertices. Needs MediaPipe's 478 points."""
+    points = np.asarray(json.loads(layout.landmarks_2d(scan_id).read_text())["raw_px"], dtype=np.float64)
+    if len(points) < 468:
+        raise ScanError(f"{layout.landmarks_2d(scan_id)}: the colour hair mask needs MediaPipe's face mesh (landmarks.detector: mediapipe)")
+    rgb = read_rgb(layout.render_rgb(scan_id))
+    depth = np.load(layout.render_depth(scan_id))
+    camera = Camera.load(layout.camera(scan_id))
+    mask = hair_mask_2d(rgb, depth, points, max_distance)
+    raw = load_scan(layout.scan_mesh(scan_id)).vertices
+    mm_per_unit = read_transform(layout, scan_id).scale * MM_PER_CANONICAL_UNIT
+    under = vertices_under_mask(raw, camera, depth, mask, tolerance=HAIR_DEPTH_TOLERANCE_MM / mm_per_unit)
+    with atomic_path(layout.hair_mask(scan_id)) as tmp:
+        np.save(tmp, under)
+    return float(under.mean())
+
+
+HAIR_DEPTH_TOLERANCE_MM = 2.0
+"""A vertex takes its pixel's hair label when it lies this close to the rendered depth."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,6 +264,12 @@ class FlameFitStep:
         torch.set_num_threads(self.torch_threads)
         model = template_model(self.layout)
         scan_ids = [ScanId(subject.subject, expression) for expression in self.expressions[subject.subject]]
+        hair = {}
+        for scan_id in scan_ids:
+            if self.params.hair_mask == "colour":
+                hair[str(scan_id)] = write_hair_mask(self.layout, scan_id, self.params.hair_colour_distance)
+            else:
+                self.layout.hair_mask(scan_id).unlink(missing_ok=True)
         rng = np.random.default_rng([self.seed, int.from_bytes(subject.subject.encode(), "little") % 2**31])
         targets = [scan_target(self.layout, scan_id, self.params.scan_points, rng) for scan_id in scan_ids]
         face = np.flatnonzero(model.vertex_regions == Region.FACE)
@@ -253,7 +294,8 @@ class FlameFitStep:
             self.layout.flame_identity(subject),
             {"shape": fit.shape, "scale": fit.scale, "scans": [str(s) for s in scan_ids], "losses": fit.losses},
         )
-        return {"scans": len(scan_ids), "scale": fit.scale, **fit.losses}
+        masked = float(np.mean(list(hair.values()))) if hair else 0.0
+        return {"scans": len(scan_ids), "scale": fit.scale, "hair_masked_fraction": masked, **fit.losses}
 
 
 def distance_preview(scan: Scan, fitted: np.ndarray, faces: np.ndarray, max_mm: float = 3.0) -> np.ndarray:

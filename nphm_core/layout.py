@@ -146,6 +146,10 @@ class Layout:
     def flame_scan_params(self, scan: ScanId) -> Path:
         return self.scan_dir("flame_fit", scan) / "fit.json"
 
+    def hair_mask(self, scan: ScanId) -> Path:
+        """(N,) bool per raw scan vertex: hair or non-skin, kept out of the data terms."""
+        return self.scan_dir("flame_fit", scan) / "hair_mask.npy"
+
     def flame_identity(self, subject: SubjectId) -> Path:
         return self.subject_dir("flame_fit", subject) / "identity.json"
 

@@ -137,6 +137,11 @@ class FlameFitParams(Section):
     expression_regularisation: float = Field(1e-3, ge=0.0, description="Weight of ||expression||^2 per scan.")
     jaw_regularisation: float = Field(1e-2, ge=0.0, description="Weight of ||jaw pose||^2 per scan (radians).")
     max_landmark_error_mm: float = Field(20.0, gt=0.0, description="A fit whose mean landmark error ends above this failed.")
+    anneal: float = Field(3.0, ge=1.0, le=20.0, description="Cut-off and robust scale start this many times wider, then shrink.")
+    hair_mask: Literal["colour", "none"] = Field(
+        "colour", description="Keep hair and non-skin out of the data terms: colour = segmented on the frontal render."
+    )
+    hair_colour_distance: float = Field(4.0, gt=0.0, description="Lab Mahalanobis distance from skin beyond which a pixel is not skin.")
 
 
 class ArapRefineParams(Section):
@@ -155,6 +160,7 @@ class ArapRefineParams(Section):
     arap_weight: float = Field(1.0, ge=0.0, description="Weight of the ARAP term (mean squared mm per edge).")
     cutoff_mm: float = Field(3.0, gt=0.0, description="Registration-scan pairs farther apart are ignored.")
     robust_mm: float = Field(0.5, gt=0.0, description="Scale of the Geman-McClure penalty.")
+    anneal: float = Field(3.0, ge=1.0, le=20.0, description="Cut-off and robust scale start this many times wider, then shrink.")
 
 
 def load_params_file(path: Path | str) -> dict:

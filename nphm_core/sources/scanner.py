@@ -35,6 +35,10 @@ logger = logging.getLogger(__name__)
 
 MM_PER_METRE = 1000.0
 
+HAIR_VISIBLE_MM = 0.25
+"""A model vertex counts as under hair (truth ``hair_mask``) where the hair lifts the
+surface by more than this: the soft hairline has thin hair well before hair_amount 0.5."""
+
 REMESH_MARGIN = 1.2
 """Decimation keeps relatively more vertices where the surface curves (hair, ears), which
 the cameras see less of: the kept vertex count measured ~0.84 of the area-based estimate."""
@@ -69,7 +73,7 @@ class ScanTruth:
     translation: np.ndarray  # (3,) canonical units
     landmarks: np.ndarray  # (68, 3) iBUG-68 on the scan, raw frame, mm
     vertex_positions: np.ndarray  # (V, 3) each model vertex's true position on the scan surface
-    hair_mask: np.ndarray  # (V,) bool, model vertices under hair
+    hair_mask: np.ndarray  # (V,) bool, model vertices under visible hair (> HAIR_VISIBLE_MM)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {field.name: np.asarray(getattr(self, field.name)) for field in dataclasses.fields(self)}
@@ -167,7 +171,7 @@ def simulate_scan(
         translation=-scale * rotation.T @ translation,
         landmarks=to_raw(model.landmarks(posed)),
         vertex_positions=to_raw(skin[: model.num_vertices]),
-        hair_mask=hair > 0.5,
+        hair_mask=hair * params.hair_thickness_mm > HAIR_VISIBLE_MM,
     )
     scan = Scan(vertices=vertices, faces=scan_faces, vertex_colors=np.clip(colours, 0, 255).astype(np.uint8))
     return scan, truth
