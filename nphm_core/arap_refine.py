@@ -21,10 +21,10 @@ from scipy.spatial import cKDTree
 
 from nphm_core.arap import arap_energy, best_rotations, directed_edges
 from nphm_core.atomic import write_npz
-from nphm_core.flame_fit import MM_PER_CANONICAL_UNIT, ScanTarget, distance_preview, scan_target, template_model
+from nphm_core.flame_fit import ScanTarget, distance_preview, scan_target, template_model
 from nphm_core.geometry.subdivide import midpoint_subdivide
 from nphm_core.layout import Layout, ScanId
-from nphm_core.morphable import LANDMARKS_USED, MorphableModel, Region
+from nphm_core.morphable import LANDMARKS_USED, MM_PER_CANONICAL_UNIT, MorphableModel, Region
 from nphm_core.params import ArapRefineParams
 from nphm_core.previews import save_png
 from nphm_core.scan_io import Scan, load_scan, save_scan

@@ -7,13 +7,12 @@ import numpy as np
 
 from nphm_core.errors import ScanError
 from nphm_core.geometry.raycast import MeshRaycaster
-from nphm_core.morphable import NPHM_UNITS_PER_METRE
+from nphm_core.morphable import MM_PER_CANONICAL_UNIT
 from nphm_core.params import BackprojectParams
 from nphm_core.render import Camera
 
 MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
-MM_PER_CANONICAL_UNIT = 1000.0 / NPHM_UNITS_PER_METRE
 
 OK, MISSED, SILHOUETTE, GRAZING, NOT_DETECTED = "ok", "missed", "silhouette", "grazing", "not_detected"
 

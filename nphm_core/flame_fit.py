@@ -12,7 +12,6 @@ FLAME metres, placed by ``x = 4 s (R v + t)``; losses are computed in millimetre
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import logging
 
@@ -29,7 +28,7 @@ from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.hair import hair_mask_2d, vertices_under_mask
 from nphm_core.layout import Layout, ScanId, SubjectId
-from nphm_core.morphable import JOINT_NAMES, LANDMARKS_USED, NPHM_UNITS_PER_METRE, MorphableModel, Region, load_model
+from nphm_core.morphable import JOINT_NAMES, LANDMARKS_USED, MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE, MorphableModel, Region, load_model_cached
 from nphm_core.params import FlameFitParams, RenderParams
 from nphm_core.previews import save_png, side_by_side
 from nphm_core.render import Camera, frontal_camera, render_scan
@@ -37,7 +36,6 @@ from nphm_core.scan_io import Scan, load_scan, save_scan
 
 logger = logging.getLogger(__name__)
 
-MM_PER_CANONICAL_UNIT = 1000.0 / NPHM_UNITS_PER_METRE
 JAW = JOINT_NAMES.index("jaw")
 EXPLODED = 1000.0
 """A full-fit loss this many times its first value means the fit ran away."""
@@ -203,14 +201,9 @@ def _point_to_plane(vertices: torch.Tensor, pairs: dict[str, torch.Tensor], robu
     return (robust * pairs["valid"]).sum() / pairs["valid"].sum().clamp(min=1)
 
 
-@functools.lru_cache(maxsize=2)
-def _cached_model(path: str, mtime: float) -> MorphableModel:
-    return load_model(path)
-
-
 def template_model(layout: Layout) -> MorphableModel:
-    path = layout.template_model()
-    return _cached_model(str(path), path.stat().st_mtime)
+    """The template model ``acquire`` wrote (read once per process)."""
+    return load_model_cached(layout.template_model())
 
 
 def scan_target(layout: Layout, scan_id: ScanId, count: int, rng: np.random.Generator) -> ScanTarget:

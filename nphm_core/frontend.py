@@ -7,20 +7,19 @@ picklable dataclasses so the runner can ship them to worker processes or Dask.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 
 import cv2
 import numpy as np
 
 from nphm_core.atomic import atomic_path, write_json
-from nphm_core.backproject import MM_PER_CANONICAL_UNIT, MM_PER_UNIT, LiftedLandmarks, backproject, check_units
+from nphm_core.backproject import MM_PER_UNIT, LiftedLandmarks, backproject, check_units
 from nphm_core.errors import ScanError
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.similarity import Similarity, robust_umeyama
 from nphm_core.landmarks.detectors import detect_landmarks
 from nphm_core.layout import Layout, ScanId
-from nphm_core.morphable import LANDMARKS_USED, NPHM_UNITS_PER_METRE, load_model
+from nphm_core.morphable import LANDMARKS_USED, MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE, load_model_cached
 from nphm_core.params import BackprojectParams, LandmarkGroupWeights, RenderParams, RigidAlignParams
 from nphm_core.previews import depth_to_rgb, draw_points, save_png, side_by_side
 from nphm_core.render import Camera, frontal_camera, render_scan
@@ -110,10 +109,9 @@ def read_lifted(layout: Layout, scan_id: ScanId) -> tuple[np.ndarray, np.ndarray
     return points, data["units"]
 
 
-@functools.lru_cache(maxsize=2)
-def canonical_landmarks(model_path: str, mtime: float) -> np.ndarray:
+def canonical_landmarks(layout: Layout) -> np.ndarray:
     """(68, 3) the template model's mean-face landmarks in the canonical NPHM frame."""
-    model = load_model(model_path)
+    model = load_model_cached(layout.template_model())
     return NPHM_UNITS_PER_METRE * model.landmarks(model.v_template)
 
 
@@ -131,8 +129,7 @@ class RigidAlignStep:
     scan_units: str
 
     def __call__(self, scan_id: ScanId) -> dict:
-        model_path = self.layout.template_model()
-        target = canonical_landmarks(str(model_path), model_path.stat().st_mtime)
+        target = canonical_landmarks(self.layout)
         points, _ = read_lifted(self.layout, scan_id)
         used = LANDMARKS_USED[np.isfinite(points[LANDMARKS_USED]).all(axis=1)]
         if len(used) < self.params.min_inliers:

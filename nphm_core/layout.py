@@ -161,11 +161,3 @@ class Layout:
     def registration_topology(self) -> Path:
         """Faces, face mask and landmark embedding of the registration topology."""
         return self.stage_dir("arap_refine") / "topology.npz"
-
-    # listing ------------------------------------------------------------------------------
-    def scans_with_records(self, stage: str) -> list[ScanId]:
-        """Every scan that has a record in ``stage`` (sorted)."""
-        found = []
-        for path in sorted(self.stage_dir(stage).glob("*/*/record.json")):
-            found.append(ScanId(path.parent.parent.name, path.parent.name))
-        return found

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from nphm_core.frontend import MM_PER_CANONICAL_UNIT, read_lifted, read_transform
+from nphm_core.frontend import read_lifted, read_transform
 from nphm_core.layout import Layout, ScanId, SubjectId
-from nphm_core.morphable import LANDMARKS_USED
+from nphm_core.morphable import LANDMARKS_USED, MM_PER_CANONICAL_UNIT
 from nphm_core.runner import StageReport
 
 TRUTH_UNITS_MM = 1.0

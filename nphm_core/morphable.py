@@ -13,6 +13,7 @@ also reads FLAME's own 2020 and 2023 pickles (see :mod:`nphm_core.flame_pickle`)
 from __future__ import annotations
 
 import dataclasses
+import functools
 import pickle
 from pathlib import Path
 
@@ -31,6 +32,9 @@ from nphm_core.flame_pickle import (
 
 NPHM_UNITS_PER_METRE = 4.0
 """NPHM canonical frame = FLAME frame x 4 (1 unit = 0.25 m)."""
+
+MM_PER_CANONICAL_UNIT = 1000.0 / NPHM_UNITS_PER_METRE
+"""Millimetres per NPHM unit (metrics are reported in mm)."""
 
 JOINT_NAMES = ("global", "neck", "jaw", "left_eye", "right_eye")
 """FLAME's five joints; a pose is 15 axis-angle values in this order."""
@@ -217,6 +221,20 @@ def load_model(path: Path | str, landmark_embedding: Path | str | None = None) -
         vertex_colors=data.get("vertex_colors"),
         vertex_regions=data.get("vertex_regions"),
     )
+
+
+@functools.lru_cache(maxsize=4)
+def _load_model_cached(path: str, mtime: float) -> MorphableModel:
+    return load_model(path)
+
+
+def load_model_cached(path: Path | str) -> MorphableModel:
+    """:func:`load_model`, read once per process for as long as the file is unchanged.
+
+    Per-scan workers call this for every scan; the pickle is read on the first call only.
+    """
+    path = Path(path)
+    return _load_model_cached(str(path), path.stat().st_mtime)
 
 
 def barycentric_points(vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray, bary: np.ndarray) -> np.ndarray:

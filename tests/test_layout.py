@@ -26,12 +26,3 @@ def test_layout_paths_follow_the_documented_scheme(tmp_path: Path):
     assert layout.preview("landmarks", scan) == tmp_path / "previews/landmarks/003_smile.png"
     assert layout.ground_truth(scan).is_relative_to(tmp_path / "data/ground_truth")
     assert not layout.ground_truth(scan).is_relative_to(layout.stage_dir("acquire"))
-
-
-def test_layout_lists_scans_from_records(tmp_path: Path):
-    layout = Layout(tmp_path)
-    scans = [ScanId("001", "smile"), ScanId("000", "neutral_open")]
-    for scan in scans:
-        layout.record("render", scan).parent.mkdir(parents=True)
-        layout.record("render", scan).write_text("{}")
-    assert layout.scans_with_records("render") == sorted(scans)

@@ -11,7 +11,6 @@ canonical frame. Simulated sources also write ground truth, apart from the scans
 from __future__ import annotations
 
 import dataclasses
-import functools
 import logging
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import numpy as np
 from nphm_core.atomic import write_npz
 from nphm_core.errors import ScanError
 from nphm_core.layout import Layout, ScanId
-from nphm_core.morphable import MorphableModel, load_model
+from nphm_core.morphable import MorphableModel, load_model_cached
 from nphm_core.params import DataParams
 from nphm_core.runner import FAILED, ItemRecord
 from nphm_core.scan_io import load_scan, save_scan
@@ -80,11 +79,6 @@ def folder_scan_ids(root: Path) -> tuple[list[ScanId], list[ItemRecord]]:
     return scans, empty
 
 
-@functools.lru_cache(maxsize=2)
-def _cached_model(path: str, mtime: float) -> MorphableModel:
-    return load_model(path)
-
-
 @dataclasses.dataclass(frozen=True)
 class SimulatedAcquisition:
     """Picklable per-scan work for the simulated sources."""
@@ -94,8 +88,7 @@ class SimulatedAcquisition:
     seed: int
 
     def __call__(self, scan_id: ScanId) -> dict:
-        path = self.layout.template_model()
-        model = _cached_model(str(path), path.stat().st_mtime)
+        model = load_model_cached(self.layout.template_model())
         subject = int(scan_id.subject)
         subject_rng = np.random.default_rng([self.seed, subject])
         shape = subject_rng.normal(0.0, self.data.scanner.identity_std, model.num_shape)
