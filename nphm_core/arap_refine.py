@@ -199,11 +199,12 @@ class ArapRefineStep:
         topology = registration_topology(model, self.params.subdivisions)
         initial = topology.upsample(load_scan(self.layout.flame_mesh(scan_id)).vertices, model)
         rng = np.random.default_rng([self.seed, zlib.crc32(str(scan_id).encode())])
-        target = scan_target(self.layout, scan_id, self.params.scan_points, rng)
+        scan = load_scan(self.layout.aligned_scan(scan_id))
+        target = scan_target(self.layout, scan_id, scan, self.params.scan_points, rng)
         result = refine(initial, topology, target, self.params)
         save_scan(self.layout.registration(scan_id), Scan(vertices=result.vertices, faces=topology.faces))
         save_png(
             self.layout.preview("arap_refine", scan_id),
-            distance_preview(load_scan(self.layout.aligned_scan(scan_id)), result.vertices, topology.faces, max_mm=1.5),
+            distance_preview(scan, result.vertices, topology.faces, max_mm=1.5),
         )
         return {"data_before_mm": result.data_before_mm, "data_after_mm": result.data_after_mm, **result.losses}

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import zlib
 
 import cv2
 import numpy as np
@@ -108,7 +109,6 @@ def fit_subject(model: MorphableModel, scans: list[ScanTarget], face_vertex_ids:
     Raises:
         ScanError: the fit diverged (non-finite loss, or landmark error beyond the limit).
     """
-    torch.manual_seed(0)
     layer = FlameLayer(model, num_shape=min(params.shape_components, model.num_shape), vertex_ids=face_vertex_ids)
     data_rows = torch.as_tensor(np.searchsorted(layer.vertex_ids, face_vertex_ids))
     p = _Parameters(len(scans), layer.num_shape, layer.num_expression)
@@ -206,11 +206,10 @@ def template_model(layout: Layout) -> MorphableModel:
     return load_model_cached(layout.template_model())
 
 
-def scan_target(layout: Layout, scan_id: ScanId, count: int, rng: np.random.Generator) -> ScanTarget:
-    """A scan in the canonical frame (``rigid_align``'s output), ``count`` random points of
-    it away from hair (``flame_fit``'s mask, where there is one), and its back-projected
-    landmarks moved by the same transform."""
-    scan = load_scan(layout.aligned_scan(scan_id))
+def scan_target(layout: Layout, scan_id: ScanId, scan: Scan, count: int, rng: np.random.Generator) -> ScanTarget:
+    """``count`` random points of ``scan`` (``rigid_align``'s canonical-frame output) away
+    from hair (``flame_fit``'s mask, where there is one), and its back-projected landmarks
+    moved by the same transform."""
     normals = vertex_normals(scan.vertices, scan.faces)
     keep = np.ones(len(scan.vertices), dtype=bool)
     if layout.hair_mask(scan_id).exists():
@@ -221,9 +220,10 @@ def scan_target(layout: Layout, scan_id: ScanId, count: int, rng: np.random.Gene
     return ScanTarget(scan.vertices[chosen], normals[chosen], read_transform(layout, scan_id).apply(lifted))
 
 
-def write_hair_mask(layout: Layout, scan_id: ScanId, max_distance: float) -> float:
+def write_hair_mask(layout: Layout, scan_id: ScanId, canonical_vertices: np.ndarray, max_distance: float) -> float:
     """Segment hair and non-skin on the frontal render, carry it onto the scan's vertices
-    and save it; returns the masked fraction of vertices. Needs MediaPipe's 478 points."""
+    (given in the canonical frame) and save it; returns the masked fraction of vertices.
+    Needs MediaPipe's 478 points."""
     points = np.asarray(json.loads(layout.landmarks_2d(scan_id).read_text())["raw_px"], dtype=np.float64)
     if len(points) < 468:
         raise ScanError(f"{layout.landmarks_2d(scan_id)}: the colour hair mask needs MediaPipe's face mesh (landmarks.detector: mediapipe)")
@@ -231,8 +231,9 @@ def write_hair_mask(layout: Layout, scan_id: ScanId, max_distance: float) -> flo
     depth = np.load(layout.render_depth(scan_id))
     camera = Camera.load(layout.camera(scan_id))
     mask = hair_mask_2d(rgb, depth, points, max_distance)
-    raw = load_scan(layout.scan_mesh(scan_id)).vertices
-    mm_per_unit = read_transform(layout, scan_id).scale * MM_PER_CANONICAL_UNIT
+    transform = read_transform(layout, scan_id)
+    raw = (canonical_vertices - transform.translation) @ transform.rotation / transform.scale
+    mm_per_unit = transform.scale * MM_PER_CANONICAL_UNIT
     under = vertices_under_mask(raw, camera, depth, mask, tolerance=HAIR_DEPTH_TOLERANCE_MM / mm_per_unit)
     with atomic_path(layout.hair_mask(scan_id)) as tmp:
         np.save(tmp, under)
@@ -257,14 +258,15 @@ class FlameFitStep:
         torch.set_num_threads(self.torch_threads)
         model = template_model(self.layout)
         scan_ids = [ScanId(subject.subject, expression) for expression in self.expressions[subject.subject]]
+        scans = [load_scan(self.layout.aligned_scan(scan_id)) for scan_id in scan_ids]
         hair = {}
-        for scan_id in scan_ids:
+        for scan_id, scan in zip(scan_ids, scans):
             if self.params.hair_mask == "colour":
-                hair[str(scan_id)] = write_hair_mask(self.layout, scan_id, self.params.hair_colour_distance)
+                hair[str(scan_id)] = write_hair_mask(self.layout, scan_id, scan.vertices, self.params.hair_colour_distance)
             else:
                 self.layout.hair_mask(scan_id).unlink(missing_ok=True)
-        rng = np.random.default_rng([self.seed, int.from_bytes(subject.subject.encode(), "little") % 2**31])
-        targets = [scan_target(self.layout, scan_id, self.params.scan_points, rng) for scan_id in scan_ids]
+        rng = np.random.default_rng([self.seed, zlib.crc32(subject.subject.encode())])
+        targets = [scan_target(self.layout, scan_id, scan, self.params.scan_points, rng) for scan_id, scan in zip(scan_ids, scans)]
         face = np.flatnonzero(model.vertex_regions == Region.FACE)
         try:
             fit = fit_subject(model, targets, face, self.params)
@@ -282,7 +284,7 @@ class FlameFitStep:
                     "translation_correction_mm": fit.translation[index],
                 },
             )
-            save_png(self.layout.preview("flame_fit", scan_id), distance_preview(load_scan(self.layout.aligned_scan(scan_id)), fit.vertices[index], model.faces))
+            save_png(self.layout.preview("flame_fit", scan_id), distance_preview(scans[index], fit.vertices[index], model.faces))
         write_json(
             self.layout.flame_identity(subject),
             {"shape": fit.shape, "scale": fit.scale, "scans": [str(s) for s in scan_ids], "losses": fit.losses},

@@ -42,14 +42,14 @@ class RenderStep:
         scan = load_scan(self.layout.scan_mesh(scan_id))
         camera = frontal_camera(scan.vertices, self.params)
         image = render_scan(scan, camera, self.params.shading)
+        coverage = float((image.depth > 0).mean())
+        if coverage < 0.01:
+            raise ScanError(f"{self.layout.scan_mesh(scan_id)}: the frontal render shows almost nothing ({coverage:.1%} of pixels)")
         save_png(self.layout.render_rgb(scan_id), image.rgb)
         with atomic_path(self.layout.render_depth(scan_id)) as tmp:
             np.save(tmp, image.depth)
         camera.save(self.layout.camera(scan_id))
         save_png(self.layout.preview("render", scan_id), side_by_side(image.rgb, depth_to_rgb(image.depth)))
-        coverage = float((image.depth > 0).mean())
-        if coverage < 0.01:
-            raise ScanError(f"{self.layout.scan_mesh(scan_id)}: the frontal render shows almost nothing ({coverage:.1%} of pixels)")
         return {"coverage": coverage, "scan_vertices": len(scan.vertices)}
 
 

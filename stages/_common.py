@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -49,6 +50,15 @@ def start(stage: str, doc: str, sections: dict[str, type[Section]], argv: list[s
         raise SystemExit(2) from None
     code = code_fingerprint(PROJECT_ROOT / "nphm_core", PROJECT_ROOT / "stages" / f"{stage}.py")
     return StageContext(Layout(args.root.resolve()), parsed.pop("base"), parsed, code)
+
+
+def torch_threads_per_worker(context: StageContext, items: int) -> int:
+    """Torch threads for each local worker, so that parallel workers share the cores
+    instead of oversubscribing them (a Dask cluster's workers get one each)."""
+    if context.base.executor.scheduler:
+        return 1
+    workers = min(context.base.executor.workers, max(1, items))
+    return max(1, (os.cpu_count() or 1) // workers)
 
 
 def finish(context: StageContext, report: StageReport, metrics: dict) -> None:

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 
 from nphm_core.arap_refine import ArapRefineStep, registration_topology, write_topology
 from nphm_core.flame_fit import template_model
@@ -10,7 +9,7 @@ from nphm_core.layout import ScanId
 from nphm_core.metrics import arap_refine_metrics
 from nphm_core.params import ArapRefineParams
 from nphm_core.runner import SKIPPED, ItemRecord, fingerprint, read_report, run_stage
-from stages._common import finish, start
+from stages._common import finish, start, torch_threads_per_worker
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -27,9 +26,8 @@ def main(argv: list[str] | None = None) -> None:
             skipped.append(ItemRecord(record.item, SKIPPED, reason=reason))
     if items:
         write_topology(layout, registration_topology(template_model(layout), params.subdivisions))
-    workers = 1 if context.base.executor.scheduler else min(context.base.executor.workers, max(1, len(items)))
     report = run_stage(
-        "arap_refine", layout, ArapRefineStep(layout, params, context.base.seed, max(1, (os.cpu_count() or 1) // workers)),
+        "arap_refine", layout, ArapRefineStep(layout, params, context.base.seed, torch_threads_per_worker(context, len(items))),
         fingerprint(params, context.base.seed, context.code), context.base.executor, items=items, skipped=skipped,
     )
     finish(context, report, arap_refine_metrics(layout, report, params.subdivisions))
