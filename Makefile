@@ -32,8 +32,10 @@ ICT_NPZ := ../shared/data/ict-facekit/ict_facekit_light.npz
 bench: setup
 	$(BIN)/python -m bench.frontend --out bench/results/frontend.json
 	$(BIN)/python -m bench.registration --out bench/results/registration.json
+	$(BIN)/python -m bench.identity_network --out bench/results/identity_network.json
+	$(BIN)/python -m bench.marching --out bench/results/marching.json
 	if [ -f $(ICT_NPZ) ]; then $(BIN)/python -m bench.frontend --source ict --out bench/results/frontend_ict.json; \
 	else echo "ICT-FaceKit not found at $(ICT_NPZ): ICT benchmark skipped"; fi
 
 clean-data:
-	rm -rf data metrics previews
+	rm -rf data metrics previews dvclive

@@ -150,3 +150,143 @@ stages:
     metrics:
       - metrics/arap_refine.json:
           cache: false
+
+  sample_sdf:
+    cmd: python -m stages.sample_sdf
+    deps:
+      - stages/sample_sdf.py
+      - stages/_common.py
+      - nphm_core
+      - data/rigid_align
+      - data/arap_refine
+    params:
+      - base
+      - split
+      - sample_sdf
+    outs:
+      - data/sample_sdf:
+          persist: true
+    metrics:
+      - metrics/sample_sdf.json:
+          cache: false
+
+  train_pca:
+    cmd: python -m stages.train_pca
+    deps:
+      - stages/train_pca.py
+      - stages/_common.py
+      - nphm_core
+      - data/acquire
+      - data/arap_refine
+      - data/sample_sdf
+    params:
+      - base
+      - train_pca
+      - nphm.identity
+    outs:
+      - data/train_pca
+    metrics:
+      - metrics/train_pca.json:
+          cache: false
+
+  # The identity and expression stages run under torchrun: set
+  # train_*.optimiser.processes for several processes (DDP over gloo on CPU, NCCL on GPU).
+  train_identity:
+    cmd: torchrun --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model nphm
+    deps: &identity_deps
+      - stages/train_identity.py
+      - stages/_common.py
+      - nphm_core
+      - data/acquire
+      - data/rigid_align
+      - data/arap_refine
+      - data/sample_sdf
+      - data/train_pca
+    params:
+      - base
+      - train_identity
+      - nphm.identity
+    outs:
+      - data/train_identity:
+          persist: true
+      - previews/train_identity:
+          persist: true
+      - dvclive/train_identity:
+          persist: true
+          cache: false
+    metrics:
+      - metrics/train_identity.json:
+          cache: false
+
+  train_identity_npm:
+    cmd: torchrun --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model npm
+    deps: *identity_deps
+    params:
+      - base
+      - train_identity
+      - npm.identity
+    outs:
+      - data/train_identity_npm:
+          persist: true
+      - previews/train_identity_npm:
+          persist: true
+      - dvclive/train_identity_npm:
+          persist: true
+          cache: false
+    metrics:
+      - metrics/train_identity_npm.json:
+          cache: false
+
+  train_expression:
+    cmd: torchrun --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model nphm
+    deps:
+      - stages/train_expression.py
+      - stages/_common.py
+      - nphm_core
+      - data/sample_sdf
+      - data/train_identity
+    params:
+      - base
+      - train_expression
+      - nphm.expression
+    outs:
+      - data/train_expression:
+          persist: true
+      - dvclive/train_expression:
+          persist: true
+          cache: false
+    metrics:
+      - metrics/train_expression.json:
+          cache: false
+
+  train_expression_npm:
+    cmd: torchrun --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model npm
+    deps:
+      - stages/train_expression.py
+      - stages/_common.py
+      - nphm_core
+      - data/sample_sdf
+      - data/train_identity_npm
+    params:
+      - base
+      - train_expression
+      - npm.expression
+    outs:
+      - data/train_expression_npm:
+          persist: true
+      - dvclive/train_expression_npm:
+          persist: true
+          cache: false
+    metrics:
+      - metrics/train_expression_npm.json:
+          cache: false
+
+plots:
+  - dvclive/train_identity/plots/metrics:
+      x: step
+  - dvclive/train_identity_npm/plots/metrics:
+      x: step
+  - dvclive/train_expression/plots/metrics:
+      x: step
+  - dvclive/train_expression_npm/plots/metrics:
+      x: step

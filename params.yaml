@@ -85,3 +85,115 @@ arap_refine:
   cutoff_mm: 3.0
   robust_mm: 0.5
   anneal: 3.0
+
+split:
+  held_out: 2                # the last N subjects: never seen by training (evaluation fits them)
+
+sample_sdf:
+  canonical_expression: neutral_open
+  face_points: 100000
+  non_face_points: 25000
+  face_distance_mm: 10.0
+  pairs_per_scan: 20000
+  normal_offsets: [0.01, 0.002]
+  held_back_share: 0.1
+
+# The neural models. Paper sizes: identity global_dim 64, local_dim 32, hidden 200,
+# layers 4, pos_hidden 256; expression expression_dim 200, identity_dim 32, hidden 512,
+# layers 6 (skip 3). The defaults here are small so that `make repro` trains on 2 cores.
+nphm:
+  identity:
+    anchors: 39
+    symmetric: true
+    face_density: 1.5
+    global_dim: 32
+    local_dim: 16
+    hidden: 64
+    layers: 4
+    skip_layer: 2
+    pos_hidden: 64
+    blend_scale: 0.01
+    global_distance_sq: 0.2
+    sparse_threshold: 0.00001
+  expression:
+    expression_dim: 32
+    identity_dim: 16
+    hidden: 128
+    layers: 4
+    skip_layer: 2
+
+npm:                         # NPM: one global identity MLP and one global deformation MLP
+  identity:
+    anchors: 1
+    symmetric: false
+    face_density: 1.5
+    global_dim: 64
+    local_dim: 16
+    hidden: 256
+    layers: 4
+    skip_layer: 2
+    pos_hidden: 64
+    blend_scale: 0.01
+    global_distance_sq: 0.2
+    sparse_threshold: 0.00001
+  expression:
+    expression_dim: 32
+    identity_dim: 16
+    hidden: 128
+    layers: 4
+    skip_layer: 2
+
+train_pca:
+  identity_components: 100
+  expression_components: 100
+  local_components: 10
+  coverage: 0.001
+
+train_identity:
+  optimiser:
+    steps: 600
+    learning_rate: 0.0005
+    weight_decay: 0.01
+    code_learning_rate: 0.001
+    halve_every: 300
+    grad_clip: 0.1
+    code_init_std: 0.1
+    code_max_norm: 1.0
+    checkpoint_every: 100
+    log_every: 10
+    processes: 1
+  batch_subjects: 4
+  face_points: 500
+  non_face_points: 150
+  space_points: 150
+  near_std: 0.01
+  off_surface_alpha: 10.0
+  weights:
+    surface: 2.0
+    normals: 0.3
+    eikonal: 0.1
+    off_surface: 0.01
+    anchors: 7.5
+    symmetry: 0.01
+    code: 0.01
+  mesh_resolution: 129
+  metric_points: 50000
+  previews: 4
+
+train_expression:
+  optimiser:
+    steps: 600
+    learning_rate: 0.0005
+    weight_decay: 0.01
+    code_learning_rate: 0.001
+    halve_every: 300
+    grad_clip: 0.1
+    code_init_std: 0.1
+    code_max_norm: 1.0
+    checkpoint_every: 100
+    log_every: 10
+    processes: 1
+  batch_scans: 8
+  pairs: 1000
+  correspondence_weight: 100.0
+  code_weight: 0.00005

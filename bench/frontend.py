@@ -20,9 +20,16 @@ import numpy as np
 
 from nphm_core.atomic import write_json
 from nphm_core.frontend import BackprojectStep, LandmarkStep, RenderStep, RigidAlignStep
-from nphm_core.layout import Layout, ScanId
-from nphm_core.params import BackprojectParams, DataParams, LandmarksParams, RenderParams, RigidAlignParams, ScannerParams
 from nphm_core.geometry.raycast import MeshRaycaster
+from nphm_core.layout import Layout, ScanId
+from nphm_core.params import (
+    BackprojectParams,
+    DataParams,
+    LandmarksParams,
+    RenderParams,
+    RigidAlignParams,
+    ScannerParams,
+)
 from nphm_core.render import cast_image, frontal_camera, render_scan
 from nphm_core.scan_io import load_scan
 from nphm_core.sources.acquire import SimulatedAcquisition, build_template_model

@@ -49,6 +49,13 @@ def write_npz(path: Path | str, **arrays: np.ndarray) -> None:
             np.savez_compressed(handle, **arrays)
 
 
+def write_npy(path: Path | str, array: np.ndarray) -> None:
+    """Write an uncompressed ``.npy`` (memory-mappable: readers take random rows)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as handle:
+            np.save(handle, array)
+
+
 def write_bytes(path: Path | str, payload: bytes) -> None:
     with atomic_path(path) as tmp:
         tmp.write_bytes(payload)

@@ -29,7 +29,15 @@ from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.hair import hair_mask_2d, vertices_under_mask
 from nphm_core.layout import Layout, ScanId, SubjectId
-from nphm_core.morphable import JOINT_NAMES, LANDMARKS_USED, MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE, MorphableModel, Region, load_model_cached
+from nphm_core.morphable import (
+    JOINT_NAMES,
+    LANDMARKS_USED,
+    MM_PER_CANONICAL_UNIT,
+    NPHM_UNITS_PER_METRE,
+    MorphableModel,
+    Region,
+    load_model_cached,
+)
 from nphm_core.params import FlameFitParams, RenderParams
 from nphm_core.previews import save_png, side_by_side
 from nphm_core.render import Camera, frontal_camera, render_scan

@@ -8,6 +8,7 @@
 
 Nothing else in the project builds artifact paths by hand.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -161,3 +162,55 @@ class Layout:
     def registration_topology(self) -> Path:
         """Faces, face mask and landmark embedding of the registration topology."""
         return self.stage_dir("arap_refine") / "topology.npz"
+
+    # sample_sdf ---------------------------------------------------------------------------
+    def surface_samples(self, subject: SubjectId, part: str) -> Path:
+        """(N, 6) float32 [point, normal] on the canonical scan, canonical frame, NPHM units,
+        rows shuffled; ``part`` is ``face`` or ``non_face``."""
+        return self.subject_dir("sample_sdf", subject) / f"surface_{part}.npy"
+
+    def expression_pairs(self, subject: SubjectId) -> Path:
+        """(E, P, 6) float32 [neutral point, posed point] per expression, rows shuffled."""
+        return self.subject_dir("sample_sdf", subject) / "pairs.npy"
+
+    def sample_manifest(self, subject: SubjectId) -> Path:
+        """Counts, expression order and anchor targets of a subject's samples."""
+        return self.subject_dir("sample_sdf", subject) / "samples.json"
+
+    # train_pca ----------------------------------------------------------------------------
+    def pca_model(self, name: str) -> Path:
+        """A linear baseline (``global_pca`` or ``local_pca``): identity and expression."""
+        return self.stage_dir("train_pca") / f"{name}.npz"
+
+    # training (one folder per stage and model) -------------------------------------------
+    def training_stage(self, phase: str, model: str) -> str:
+        """Stage name of training ``phase`` (identity / expression) of ``model``: the NPHM
+        model trains in ``train_<phase>``, others in ``train_<phase>_<model>``."""
+        return f"train_{phase}" if model == "nphm" else f"train_{phase}_{model}"
+
+    def training_dir(self, phase: str, model: str) -> Path:
+        return self.stage_dir(self.training_stage(phase, model))
+
+    def checkpoint(self, phase: str, model: str) -> Path:
+        """Network, codes, optimiser state and step; a killed run resumes from it."""
+        return self.training_dir(phase, model) / "checkpoint.pt"
+
+    def anchor_layout(self, model: str) -> Path:
+        return self.training_dir("identity", model) / "anchors.npz"
+
+    def model_description(self, phase: str, model: str) -> Path:
+        """JSON: the network config, the item (subject or scan) order of the code table in
+        the checkpoint, and the bounding box of the training data."""
+        return self.training_dir(phase, model) / "model.json"
+
+    def training_log_dir(self, phase: str, model: str) -> Path:
+        """DVCLive folder of a training stage (``dvc plots show`` draws its curves)."""
+        return self.root / "dvclive" / self.training_stage(phase, model)
+
+    def reconstruction(self, model: str, subject: SubjectId) -> Path:
+        """Marching-cubes mesh of a training identity, canonical frame."""
+        return self.training_dir("identity", model) / "reconstructions" / f"{subject.subject}.ply"
+
+    def training_preview(self, model: str, name: str) -> Path:
+        """PNG of an identity model: ``reconstructions`` (training subjects) or ``samples``."""
+        return self.preview_dir(self.training_stage("identity", model)) / f"{name}.png"

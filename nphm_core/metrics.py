@@ -174,3 +174,13 @@ def arap_refine_metrics(layout: Layout, report: StageReport, subdivisions: int) 
         "correspondence_error_mm_median": _stat(correspondence, 50),
         "seconds_per_scan": report.seconds_per_item(),
     }
+
+
+def sample_sdf_metrics(report: StageReport) -> dict:
+    ok = [record for record in report.records if record.ok]
+    return {
+        "subjects": len(report.records),
+        "sampled": len(ok),
+        "face_share": sum(record.values["face_share"] for record in ok) / len(ok) if ok else None,
+        "seconds_per_subject": report.seconds_per_item(),
+    }

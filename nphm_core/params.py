@@ -5,6 +5,7 @@ unknown key, a wrong type or an out-of-range value raises :class:`ParamsError` w
 line naming the key (``render.width: Input should be greater than 0``). Field
 descriptions double as the stages' ``--help`` text.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -42,13 +43,17 @@ class ScannerParams(Section):
     """The simulated scanner that turns model heads into raw scans (synthetic and ict sources)."""
 
     vertices: int = Field(60000, ge=2000, le=4_000_000, description="Target vertex count of each scan (paper: ~1.5M).")
-    detail_mm: float = Field(0.1, ge=0.0, le=3.0, description="Amplitude of fine surface detail the model cannot express, mm.")
+    detail_mm: float = Field(
+        0.1, ge=0.0, le=3.0, description="Amplitude of fine surface detail the model cannot express, mm."
+    )
     noise_mm: float = Field(0.05, ge=0.0, le=2.0, description="Std of sensor noise along the normal, mm.")
     hair: bool = Field(True, description="Add a hair region (volume and colour) over the scalp.")
     hair_thickness_mm: float = Field(8.0, ge=0.0, le=40.0, description="Mean hair thickness over the scalp, mm.")
     holes: int = Field(6, ge=0, le=100, description="Random dropout holes per scan (besides unseen regions).")
     hole_radius_mm: float = Field(4.0, ge=0.0, le=30.0, description="Radius of each dropout hole, mm.")
-    cameras: int = Field(7, ge=1, le=32, description="Scanner cameras on an arc in front; surface none of them sees is cut.")
+    cameras: int = Field(
+        7, ge=1, le=32, description="Scanner cameras on an arc in front; surface none of them sees is cut."
+    )
     yaw_deg: float = Field(20.0, ge=0.0, le=90.0, description="Random head yaw in [-yaw_deg, yaw_deg].")
     pitch_deg: float = Field(10.0, ge=0.0, le=45.0, description="Random head pitch in [-pitch_deg, pitch_deg].")
     roll_deg: float = Field(3.0, ge=0.0, le=45.0, description="Random head roll in [-roll_deg, roll_deg].")
@@ -71,7 +76,9 @@ class DataParams(Section):
         description="ICT-FaceKit: the compact npz or a kit folder (FaceXModel layout); relative to the project root.",
     )
     root: str = Field("scans", description="Folder source: <root>/<subject>/<expression>/scan.ply|obj.")
-    scan_units: Literal["mm", "cm", "m"] = Field("mm", description="Units of the raw scans (synthetic and ict write mm).")
+    scan_units: Literal["mm", "cm", "m"] = Field(
+        "mm", description="Units of the raw scans (synthetic and ict write mm)."
+    )
     scanner: ScannerParams = Field(default_factory=ScannerParams, description="Simulated scanner.")
 
 
@@ -79,7 +86,9 @@ class RenderParams(Section):
     width: int = Field(640, ge=64, le=8192, description="Image width, px.")
     height: int = Field(640, ge=64, le=8192, description="Image height, px.")
     fov_deg: float = Field(25.0, gt=1.0, lt=120.0, description="Vertical field of view of the frontal camera.")
-    margin: float = Field(1.15, ge=1.0, le=4.0, description="The head's bounding sphere fills the view up to this margin.")
+    margin: float = Field(
+        1.15, ge=1.0, le=4.0, description="The head's bounding sphere fills the view up to this margin."
+    )
     shading: float = Field(
         0.5, ge=0.0, le=1.0, description="Lambert shading mixed into vertex/texture colours (0: flat colour, 1: full)."
     )
@@ -115,7 +124,9 @@ class RigidAlignParams(Section):
         8.0, gt=0.0, description="Residual (canonical frame, mm) beyond which a landmark is an outlier."
     )
     min_inliers: int = Field(8, ge=3, le=68, description="Fail the scan when fewer landmarks survive.")
-    weights: LandmarkGroupWeights = Field(default_factory=LandmarkGroupWeights, description="Per-group landmark weights.")
+    weights: LandmarkGroupWeights = Field(
+        default_factory=LandmarkGroupWeights, description="Per-group landmark weights."
+    )
 
 
 class FlameFitParams(Section):
@@ -125,30 +136,44 @@ class FlameFitParams(Section):
         40, ge=1, le=300, description="Identity components used (fewer than generated the data: a real approximation)."
     )
     scan_points: int = Field(20000, ge=500, le=2_000_000, description="Scan points sampled per scan for the data term.")
-    rigid_iterations: int = Field(60, ge=0, le=5000, description="Warm-up steps on scale, rotation, translation (landmarks only).")
+    rigid_iterations: int = Field(
+        60, ge=0, le=5000, description="Warm-up steps on scale, rotation, translation (landmarks only)."
+    )
     iterations: int = Field(250, ge=1, le=20000, description="Steps of the full fit.")
     learning_rate: float = Field(0.02, gt=0.0, le=1.0, description="Adam step size.")
-    correspondence_every: int = Field(10, ge=1, le=1000, description="Recompute nearest scan points every this many steps.")
+    correspondence_every: int = Field(
+        10, ge=1, le=1000, description="Recompute nearest scan points every this many steps."
+    )
     landmark_weight: float = Field(0.1, ge=0.0, description="Weight of the landmark L1 term (mm).")
     data_weight: float = Field(1.0, ge=0.0, description="Weight of the point-to-plane term (mm).")
-    cutoff_mm: float = Field(5.0, gt=0.0, description="Model-scan pairs farther apart than this are ignored (hair, holes).")
+    cutoff_mm: float = Field(
+        5.0, gt=0.0, description="Model-scan pairs farther apart than this are ignored (hair, holes)."
+    )
     robust_mm: float = Field(1.0, gt=0.0, description="Scale of the Geman-McClure penalty on point-to-plane distances.")
     shape_regularisation: float = Field(1e-3, ge=0.0, description="Weight of ||identity||^2.")
     expression_regularisation: float = Field(1e-3, ge=0.0, description="Weight of ||expression||^2 per scan.")
     jaw_regularisation: float = Field(1e-2, ge=0.0, description="Weight of ||jaw pose||^2 per scan (radians).")
-    max_landmark_error_mm: float = Field(20.0, gt=0.0, description="A fit whose mean landmark error ends above this failed.")
-    anneal: float = Field(3.0, ge=1.0, le=20.0, description="Cut-off and robust scale start this many times wider, then shrink.")
+    max_landmark_error_mm: float = Field(
+        20.0, gt=0.0, description="A fit whose mean landmark error ends above this failed."
+    )
+    anneal: float = Field(
+        3.0, ge=1.0, le=20.0, description="Cut-off and robust scale start this many times wider, then shrink."
+    )
     hair_mask: Literal["colour", "none"] = Field(
         "colour", description="Keep hair and non-skin out of the data terms: colour = segmented on the frontal render."
     )
-    hair_colour_distance: float = Field(4.0, gt=0.0, description="Lab Mahalanobis distance from skin beyond which a pixel is not skin.")
+    hair_colour_distance: float = Field(
+        4.0, gt=0.0, description="Lab Mahalanobis distance from skin beyond which a pixel is not skin."
+    )
 
 
 class ArapRefineParams(Section):
     """The ``arap_refine`` stage: per-vertex offsets with ARAP rotations on an upsampled face."""
 
     subdivisions: int = Field(
-        1, ge=0, le=3,
+        1,
+        ge=0,
+        le=3,
         description="1-to-4 subdivisions of the face region (paper: 2 on FLAME's 5k vertices, ~33k; "
         "the project's templates have 13-15k, so 1 gives ~30k).",
     )
@@ -160,7 +185,200 @@ class ArapRefineParams(Section):
     arap_weight: float = Field(1.0, ge=0.0, description="Weight of the ARAP term (mean squared mm per edge).")
     cutoff_mm: float = Field(3.0, gt=0.0, description="Registration-scan pairs farther apart are ignored.")
     robust_mm: float = Field(0.5, gt=0.0, description="Scale of the Geman-McClure penalty.")
-    anneal: float = Field(3.0, ge=1.0, le=20.0, description="Cut-off and robust scale start this many times wider, then shrink.")
+    anneal: float = Field(
+        3.0, ge=1.0, le=20.0, description="Cut-off and robust scale start this many times wider, then shrink."
+    )
+
+
+class SplitParams(Section):
+    """Which subjects training never sees (the evaluation issue fits models to them)."""
+
+    held_out: int = Field(
+        2, ge=0, le=10000, description="The last N subjects (sorted ids) are held out from every training stage."
+    )
+
+
+class SampleSdfParams(Section):
+    """Identity and expression supervision sampled per training subject."""
+
+    canonical_expression: str = Field(
+        "neutral_open", description="Expression whose scan defines the identity (paper: open-mouth neutral)."
+    )
+    face_points: int = Field(
+        100000,
+        ge=100,
+        le=100_000_000,
+        description="Surface points with normals on the face region of the canonical scan.",
+    )
+    non_face_points: int = Field(
+        25000, ge=100, le=100_000_000, description="Surface points with normals elsewhere on the canonical scan."
+    )
+    face_distance_mm: float = Field(
+        10.0,
+        gt=0.0,
+        le=200.0,
+        description="A scan point within this distance of the registration's face region counts as face, mm.",
+    )
+    pairs_per_scan: int = Field(
+        20000,
+        ge=100,
+        le=100_000_000,
+        description="(neutral, posed) point pairs per expression scan, half sampled on each registration.",
+    )
+    normal_offsets: list[float] = Field(
+        default_factory=lambda: [0.01, 0.002],
+        min_length=1,
+        description="Stds of the offsets along the normal of the pair points, NPHM units (half the pairs each).",
+    )
+    held_back_share: float = Field(
+        0.1, ge=0.0, lt=0.9, description="Share of each scan's pairs kept out of training for the expression metric."
+    )
+
+
+class IdentityModelParams(Section):
+    """Architecture of an identity SDF network (paper sec. 4.1; NPM is anchors: 1)."""
+
+    anchors: int = Field(
+        39, ge=1, le=400, description="K local anchors (1: NPM, the global member alone; otherwise >= 3)."
+    )
+    symmetric: bool = Field(
+        True, description="Mirror pairs share one member MLP (the second sees mirrored coordinates)."
+    )
+    face_density: float = Field(
+        1.5, ge=1.0, le=10.0, description="How much denser anchors are on the face than elsewhere."
+    )
+    global_dim: int = Field(64, ge=1, le=4096, description="Size of the global code z_glob.")
+    local_dim: int = Field(32, ge=1, le=4096, description="Size of each member's local code.")
+    hidden: int = Field(200, ge=4, le=4096, description="Width of each member MLP.")
+    layers: int = Field(4, ge=2, le=16, description="Hidden layers of each member MLP.")
+    skip_layer: int = Field(2, ge=1, le=15, description="Hidden layer that re-reads the input.")
+    pos_hidden: int = Field(256, ge=4, le=4096, description="Width of MLP_pos (anchor positions from z_glob).")
+    blend_scale: float = Field(
+        0.01, gt=0.0, le=10.0, description="Blend weight exp(-d^2 / blend_scale), d in NPHM units."
+    )
+    global_distance_sq: float = Field(
+        0.2, gt=0.0, le=100.0, description="The global member's constant weight is exp(-this / blend_scale)."
+    )
+    sparse_threshold: float = Field(
+        1e-4, ge=0.0, lt=0.5, description="Members whose blend weight at a point is below this are not evaluated there."
+    )
+
+    @pydantic.model_validator(mode="after")
+    def _check(self) -> "IdentityModelParams":
+        if self.anchors == 2:
+            raise ValueError("anchors must be 1 (NPM) or at least 3")
+        if self.skip_layer >= self.layers:
+            raise ValueError("skip_layer must be below layers")
+        return self
+
+
+class ExpressionModelParams(Section):
+    """Architecture of the forward deformation network (paper sec. 4.2)."""
+
+    expression_dim: int = Field(200, ge=1, le=4096, description="Size of each scan's expression code z_ex.")
+    identity_dim: int = Field(32, ge=1, le=4096, description="Size of the compressed identity W (z_id, anchors).")
+    hidden: int = Field(512, ge=4, le=8192, description="Width of the deformation MLP.")
+    layers: int = Field(6, ge=2, le=16, description="Hidden layers of the deformation MLP.")
+    skip_layer: int = Field(3, ge=1, le=15, description="Hidden layer that re-reads the input.")
+
+    @pydantic.model_validator(mode="after")
+    def _check(self) -> "ExpressionModelParams":
+        if self.skip_layer >= self.layers:
+            raise ValueError("skip_layer must be below layers")
+        return self
+
+
+class ModelParams(Section):
+    """One neural head model: its identity and expression networks."""
+
+    identity: IdentityModelParams = Field(default_factory=IdentityModelParams, description="Identity SDF network.")
+    expression: ExpressionModelParams = Field(
+        default_factory=ExpressionModelParams, description="Expression deformation network."
+    )
+
+
+class IdentityLossWeights(Section):
+    surface: float = Field(2.0, ge=0.0, description="|SDF| on surface points.")
+    normals: float = Field(0.3, ge=0.0, description="1 - cos(SDF gradient, scan normal) on surface points.")
+    eikonal: float = Field(0.1, ge=0.0, description="(|gradient| - 1)^2 on surface, near and space points.")
+    off_surface: float = Field(0.01, ge=0.0, description="exp(-off_surface_alpha |SDF|) on space points.")
+    anchors: float = Field(7.5, ge=0.0, description="Squared error of predicted anchors against the registration's.")
+    symmetry: float = Field(0.01, ge=0.0, description="Squared difference of the local codes of mirror partners.")
+    code: float = Field(0.01, ge=0.0, description="Squared norm of each subject's code.")
+
+
+class OptimiserParams(Section):
+    steps: int = Field(
+        2000, ge=1, le=10_000_000, description="Optimisation steps (one batch of subjects or scans each)."
+    )
+    learning_rate: float = Field(5e-4, gt=0.0, le=1.0, description="AdamW learning rate of the network weights.")
+    weight_decay: float = Field(0.01, ge=0.0, le=1.0, description="AdamW weight decay of the network weights.")
+    code_learning_rate: float = Field(1e-3, gt=0.0, le=1.0, description="SparseAdam learning rate of the latent codes.")
+    halve_every: int = Field(1000, ge=1, description="Both learning rates halve every this many steps.")
+    grad_clip: float = Field(0.1, gt=0.0, description="Max gradient norm of the network weights.")
+    code_init_std: float = Field(0.1, gt=0.0, description="Codes start ~ N(0, code_init_std / sqrt(code size)).")
+    code_max_norm: float = Field(1.0, gt=0.0, description="Codes are projected to this norm after each step.")
+    checkpoint_every: int = Field(
+        200, ge=1, description="Steps between checkpoints (a killed run resumes from the last)."
+    )
+    log_every: int = Field(10, ge=1, description="Steps between logged loss values (DVCLive).")
+    processes: int = Field(
+        1,
+        ge=1,
+        le=512,
+        description="torchrun processes (DDP: gloo on CPU, NCCL on GPU); the global batch is split among them.",
+    )
+
+
+class TrainIdentityParams(Section):
+    """Auto-decoder training of an identity network and per-subject codes."""
+
+    optimiser: OptimiserParams = Field(
+        default_factory=OptimiserParams, description="Schedule, optimisers and checkpoints."
+    )
+    batch_subjects: int = Field(
+        4, ge=1, le=4096, description="Subjects per step (global batch; divisible by processes)."
+    )
+    face_points: int = Field(750, ge=1, description="Face surface points per subject per step.")
+    non_face_points: int = Field(250, ge=1, description="Non-face surface points per subject per step.")
+    space_points: int = Field(
+        250, ge=1, description="Uniform points in the bounding box per subject per step (eikonal, off-surface)."
+    )
+    near_std: float = Field(
+        0.01, gt=0.0, description="Near-surface points = surface points + N(0, near_std), NPHM units."
+    )
+    off_surface_alpha: float = Field(10.0, gt=0.0, description="Sharpness of the off-surface term exp(-alpha |SDF|).")
+    weights: IdentityLossWeights = Field(
+        default_factory=IdentityLossWeights, description="Loss weights (reference values)."
+    )
+    mesh_resolution: int = Field(
+        129, ge=9, le=1025, description="Marching-cubes lattice points per axis for reconstructions and metrics."
+    )
+    metric_points: int = Field(50000, ge=1000, description="Points sampled on each surface for the Chamfer metric.")
+    previews: int = Field(4, ge=0, le=64, description="Training reconstructions and random samples rendered to PNG.")
+
+
+class TrainExpressionParams(Section):
+    """Training of an expression network and per-scan codes, identity frozen."""
+
+    optimiser: OptimiserParams = Field(
+        default_factory=OptimiserParams, description="Schedule, optimisers and checkpoints."
+    )
+    batch_scans: int = Field(8, ge=1, le=4096, description="Scans per step (global batch; divisible by processes).")
+    pairs: int = Field(1000, ge=1, description="Correspondence pairs per scan per step.")
+    correspondence_weight: float = Field(100.0, ge=0.0, description="Weight of the squared correspondence error.")
+    code_weight: float = Field(5e-5, ge=0.0, description="Weight of the squared norm of each expression code.")
+
+
+class TrainPcaParams(Section):
+    """Global and local PCA baselines fitted to the training registrations."""
+
+    identity_components: int = Field(100, ge=1, description="Identity components (capped at training subjects - 1).")
+    expression_components: int = Field(100, ge=1, description="Expression components (capped at expression scans - 1).")
+    local_components: int = Field(10, ge=1, description="Components per region of the local PCA.")
+    coverage: float = Field(
+        1e-3, gt=0.0, lt=1.0, description="A region covers the vertices where its blend weight is at least this."
+    )
 
 
 def load_params_file(path: Path | str) -> dict:

@@ -1,4 +1,5 @@
 """Small image helpers for the PNG previews every stage writes."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,6 +8,9 @@ import cv2
 import numpy as np
 
 from nphm_core.atomic import atomic_path
+from nphm_core.params import RenderParams
+from nphm_core.render import frontal_camera, render_scan
+from nphm_core.scan_io import Scan
 
 
 def save_png(path: Path, rgb: np.ndarray) -> None:
@@ -41,3 +45,21 @@ def draw_points(rgb: np.ndarray, pixels: np.ndarray, colour: tuple[int, int, int
     for x, y in pixels[np.isfinite(pixels).all(axis=1)]:
         cv2.circle(out, (int(round(x)), int(round(y))), radius, colour, -1, lineType=cv2.LINE_AA)
     return out
+
+
+def render_mesh(vertices: np.ndarray, faces: np.ndarray, size: int = 256) -> np.ndarray:
+    """(size, size, 3) uint8 grey Lambert render of a mesh from the front (+z, canonical frame)."""
+    if len(faces) == 0:
+        return np.zeros((size, size, 3), dtype=np.uint8)
+    camera = frontal_camera(vertices, RenderParams(width=size, height=size))
+    return render_scan(Scan(vertices=vertices, faces=faces), camera, shading=1.0).rgb
+
+
+def grid(images: list[np.ndarray], columns: int) -> np.ndarray:
+    """Tile equally sized (H, W, 3) images row by row, padding the last row with black."""
+    blank = np.zeros_like(images[0])
+    rows = [
+        side_by_side(*(images[i : i + columns] + [blank] * (columns - len(images[i : i + columns]))))
+        for i in range(0, len(images), columns)
+    ]
+    return np.concatenate(rows, axis=0)

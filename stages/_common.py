@@ -1,4 +1,5 @@
 """What every stage CLI shares: arguments, logging, params sections, layout, exit status."""
+
 from __future__ import annotations
 
 import argparse
@@ -11,7 +12,7 @@ from pathlib import Path
 from nphm_core.atomic import write_json
 from nphm_core.errors import ParamsError
 from nphm_core.layout import Layout
-from nphm_core.params import BaseParams, Section, describe_section, load_params_file, parse_section
+from nphm_core.params import BaseParams, ModelParams, Section, describe_section, load_params_file, parse_section
 from nphm_core.runner import StageReport, code_fingerprint
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -23,33 +24,49 @@ class StageContext:
     base: BaseParams
     sections: dict[str, Section]
     code: str
+    model: str = ""
 
 
-def start(stage: str, doc: str, sections: dict[str, type[Section]], argv: list[str] | None = None) -> StageContext:
+MODELS = ("nphm", "npm")
+"""Neural head models; each has a params section of its name (:class:`ModelParams`)."""
+
+
+def start(
+    stage: str, doc: str, sections: dict[str, type[Section]], argv: list[str] | None = None, with_model: bool = False
+) -> StageContext:
     """Parse the CLI, set up logging, validate ``base`` and the stage's sections.
 
+    ``with_model`` adds ``--model``; the chosen model's section is validated as ``model``.
     Exits with status 2 and one line on stderr when params do not validate.
     """
-    every = {"base": BaseParams, **sections}
+    every = {"base": BaseParams, **sections, **({"model": ModelParams} if with_model else {})}
     parser = argparse.ArgumentParser(
         prog=f"python -m stages.{stage}",
         description=doc,
-        epilog="params.yaml keys read by this stage:\n" + "\n".join(describe_section(n, m) for n, m in every.items()),
+        epilog="params.yaml keys read by this stage:\n"
+        + "\n".join(describe_section("nphm | npm" if n == "model" else n, m) for n, m in every.items()),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--params", type=Path, default=Path("params.yaml"), help="params file (default: params.yaml)")
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root holding data/ metrics/ previews/")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging (tracebacks of failed items)")
+    if with_model:
+        parser.add_argument(
+            "--model", choices=MODELS, default="nphm", help="which neural model's section to train (default: nphm)"
+        )
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
     try:
         raw = load_params_file(args.params)
-        parsed = {name: parse_section(raw, name, model) for name, model in every.items()}
+        names = {name: args.model if name == "model" else name for name in every}
+        parsed = {name: parse_section(raw, names[name], model) for name, model in every.items()}
     except ParamsError as error:
         print(f"{stage}: {error}", file=sys.stderr)
         raise SystemExit(2) from None
     code = code_fingerprint(PROJECT_ROOT / "nphm_core", PROJECT_ROOT / "stages" / f"{stage}.py")
-    return StageContext(Layout(args.root.resolve()), parsed.pop("base"), parsed, code)
+    return StageContext(Layout(args.root.resolve()), parsed.pop("base"), parsed, code, args.model if with_model else "")
 
 
 def torch_threads_per_worker(context: StageContext, items: int) -> int:

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import shutil
 
+from nphm_core.metrics import basic_metrics
 from nphm_core.params import DataParams
 from nphm_core.runner import ItemRecord, fingerprint, run_stage
-from nphm_core.metrics import basic_metrics
 from nphm_core.sources.acquire import (
     FolderAcquisition,
     SimulatedAcquisition,

@@ -1,8 +1,8 @@
 import numpy as np
 import torch
 import trimesh
-
 from conftest import random_rotation
+
 from nphm_core.arap import arap_energy, best_rotations, directed_edges
 from nphm_core.arap_refine import refine, registration_topology
 from nphm_core.flame_fit import ScanTarget

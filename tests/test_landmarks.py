@@ -3,14 +3,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import ICT_DIR, requires_ict
+
 from nphm_core.errors import ScanError
 from nphm_core.landmarks.detectors import detect_landmarks
 from nphm_core.landmarks.ibug import MEDIAPIPE_TO_IBUG68, mediapipe_to_ibug68
+from nphm_core.morphable import LANDMARKS_USED
 from nphm_core.params import RenderParams, ScannerParams
 from nphm_core.render import frontal_camera, render_scan
-from nphm_core.morphable import LANDMARKS_USED
 from nphm_core.sources.albedo import paint_albedo
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan

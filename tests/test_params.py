@@ -1,5 +1,6 @@
 import pytest
 import yaml
+from conftest import PROJECT_ROOT
 
 from nphm_core.errors import ParamsError
 from nphm_core.params import (
@@ -11,7 +12,6 @@ from nphm_core.params import (
     load_params_file,
     parse_section,
 )
-from conftest import PROJECT_ROOT
 
 
 def test_project_params_validate():

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from conftest import PROJECT_ROOT
 
 pytestmark = pytest.mark.slow
@@ -48,7 +47,25 @@ TINY = {
     "data.scanner.vertices": 20000,
     "flame_fit.iterations": 120,
     "arap_refine.rounds": 3,
+    "split.held_out": 0,
+    "sample_sdf.face_points": 5000,
+    "sample_sdf.non_face_points": 2000,
+    "sample_sdf.pairs_per_scan": 2000,
+    "nphm.identity.anchors": 12,
+    "nphm.identity.hidden": 16,
+    "npm.identity.hidden": 32,
+    "nphm.expression.hidden": 32,
+    "npm.expression.hidden": 32,
+    "train_identity.optimiser.steps": 6,
+    "train_identity.optimiser.checkpoint_every": 3,
+    "train_identity.batch_subjects": 2,
+    "train_identity.mesh_resolution": 33,
+    "train_identity.metric_points": 2000,
+    "train_identity.previews": 1,
+    "train_expression.optimiser.steps": 6,
+    "train_expression.batch_scans": 4,
 }
+TRAINING = ["sample_sdf", "train_pca", "train_identity", "train_identity_npm", "train_expression", "train_expression_npm"]
 
 
 def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
@@ -85,3 +102,20 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     assert partial.returncode == 0, partial.stderr[-2000:]
     assert "Running stage 'rigid_align'" in partial.stdout
     assert "Running stage 'render'" not in partial.stdout and "Running stage 'flame_fit'" not in partial.stdout
+
+    # The model stages: supervision, baselines, both neural models, through torchrun.
+    trained = _run(root, "repro", "train_expression", "train_expression_npm")
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    for stage in TRAINING:
+        assert f"Running stage '{stage}'" in trained.stdout
+    identity = json.loads((root / "metrics/train_identity.json").read_text())
+    assert identity["steps"] == 6 and set(identity["final_loss"]) >= {"surface", "eikonal", "anchors", "total"}
+    assert identity["nphm"]["head"]["chamfer_l1_mm"] > 0 and identity["global_pca"]["head"]["chamfer_l1_mm"] > 0
+    npm = json.loads((root / "metrics/train_identity_npm.json").read_text())
+    assert npm["final_loss"]["anchors"] == 0.0 and npm["final_loss"]["symmetry"] == 0.0
+    expression = json.loads((root / "metrics/train_expression.json").read_text())
+    assert expression["scans"] == 4 and expression["held_back_error_mm_mean"] > 0
+    assert (root / "dvclive/train_identity/plots/metrics/loss/total.tsv").exists()
+    assert (root / "previews/train_identity/samples.png").exists()
+    plots = _run(root, "plots", "show", "--json")
+    assert plots.returncode == 0 and "train_identity" in plots.stdout

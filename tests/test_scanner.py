@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import ICT_DIR, requires_ict
 from scipy.spatial import cKDTree
 
-from conftest import ICT_DIR, requires_ict
 from nphm_core.morphable import NPHM_UNITS_PER_METRE, Region
 from nphm_core.params import ScannerParams
 from nphm_core.sources.albedo import paint_albedo

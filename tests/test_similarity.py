@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
-
 from conftest import random_rotation
+
 from nphm_core.geometry.similarity import Similarity, robust_umeyama, umeyama
 
 

@@ -38,8 +38,8 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
-import trimesh
 import scipy.sparse
+import trimesh
 
 from nphm_core.morphable import JOINT_NAMES, MorphableModel, Region
 

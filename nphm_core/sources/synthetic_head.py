@@ -565,6 +565,10 @@ def _decimate(vertices, faces, face_count):
 
     # A quick uniform pass first: the weighted pass is the slow one.
     coarse_vertices, coarse_faces = fast_simplification.simplify(vertices, faces, target_count=4 * face_count)
+    # pymeshlab bundles an old libsqlite3; loading the interpreter's sqlite3 first keeps
+    # later users of sqlite3 in this process (DVC, DVCLive) working.
+    import sqlite3  # noqa: F401
+
     try:
         import pymeshlab
     except ImportError:

@@ -1,0 +1,81 @@
+"""Stage ``train_identity``: auto-decoder training of an identity SDF model on the
+training subjects' samples (``--model nphm`` or ``--model npm``).
+
+Run directly or under ``torchrun --nproc-per-node N -m stages.train_identity``; the
+global batch is split among the processes. A killed run resumes from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+from nphm_core.atomic import write_json
+from nphm_core.params import TrainIdentityParams
+from nphm_core.runner import fingerprint, read_report
+from nphm_core.train_identity import train_identity_model, training_reconstruction_metrics, write_previews
+from nphm_core.training import TrainingError, close_distributed, init_distributed
+from stages._common import start
+
+logger = logging.getLogger("train_identity")
+
+
+def main(argv: list[str] | None = None) -> None:
+    context = start("train_identity", __doc__, {"train_identity": TrainIdentityParams}, argv, with_model=True)
+    layout, params, model = context.layout, context.sections["train_identity"], context.model
+    records = [record for record in read_report(layout, "sample_sdf").records if record.ok]
+    if not records:
+        print("train_identity: no sampled training subject; see data/sample_sdf/report.json", file=sys.stderr)
+        raise SystemExit(1)
+    distributed = init_distributed(context.base.device)
+    run = fingerprint(
+        params, context.sections["model"].identity, context.base.seed, context.code, [r.fingerprint for r in records]
+    )
+    try:
+        network, codes, data, result = train_identity_model(
+            layout,
+            model,
+            context.sections["model"].identity,
+            params,
+            context.base.seed,
+            distributed,
+            [r.item_id for r in records],
+            run,
+        )
+        if distributed.is_main:
+            points_per_step = params.batch_subjects * (
+                2 * (params.face_points + params.non_face_points) + params.space_points
+            )
+            metrics = {
+                "model": model,
+                "subjects": len(records),
+                "steps": result.steps,
+                "processes": distributed.world_size,
+                "device": str(distributed.device),
+                "final_loss": result.final_terms,
+                "points_per_second": points_per_step * (result.steps - result.resumed_from) / result.seconds
+                if result.seconds
+                else None,
+            }
+            metrics.update(
+                training_reconstruction_metrics(
+                    layout, model, network, codes.weight.detach(), data, params, context.base.seed
+                )
+            )
+            write_previews(layout, model, network, codes.weight.detach(), data, params, context.base.seed)
+            write_json(layout.metrics(layout.training_stage("identity", model)), metrics)
+            logger.info(
+                "%s: chamfer head %.3f mm (global PCA %.3f mm)",
+                model,
+                metrics[model]["head"]["chamfer_l1_mm"],
+                metrics["global_pca"]["head"]["chamfer_l1_mm"],
+            )
+    except TrainingError as error:
+        print(f"train_identity: {error}", file=sys.stderr)
+        raise SystemExit(1) from None
+    finally:
+        close_distributed()
+
+
+if __name__ == "__main__":
+    main()

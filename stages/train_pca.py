@@ -1,0 +1,23 @@
+"""Stage ``train_pca``: the Global PCA and Local PCA baselines of the training registrations."""
+
+from __future__ import annotations
+
+from nphm_core.atomic import write_json
+from nphm_core.params import ModelParams, TrainPcaParams
+from nphm_core.runner import read_report
+from nphm_core.train_pca import fit_baselines
+from stages._common import start
+
+
+def main(argv: list[str] | None = None) -> None:
+    context = start("train_pca", __doc__, {"train_pca": TrainPcaParams, "nphm": ModelParams}, argv)
+    layout = context.layout
+    subjects = [record.item_id for record in read_report(layout, "sample_sdf").records if record.ok]
+    if not subjects:
+        raise SystemExit("train_pca: no sampled training subject; see data/sample_sdf/report.json")
+    summary = fit_baselines(layout, subjects, context.sections["train_pca"], context.sections["nphm"].identity)
+    write_json(layout.metrics("train_pca"), summary)
+
+
+if __name__ == "__main__":
+    main()
