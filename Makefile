@@ -7,7 +7,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test repro bench clean-data
+.PHONY: setup test repro repro-ict ablations bench clean-data
 
 setup: $(STAMP)
 
@@ -28,6 +28,29 @@ repro: setup
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
 
 ICT_NPZ := ../shared/data/ict-facekit/ict_facekit_light.npz
+
+# The realistic protocol: ICT-FaceKit heads, 40 training and 10 held-out subjects, 8
+# expressions each, networks sized to train on 2 CPU cores in a few hours. It runs as a
+# DVC experiment in a temporary copy (`dvc exp show` lists it; `dvc exp apply ict-protocol` brings it into the workspace).
+ICT_PROTOCOL := -S data.source=ict -S data.subjects=50 -S split.held_out=10 \
+	-S 'data.expressions=[neutral_open,smile,brow_raise,mouth_open,kiss,sad,jaw_left,cheek_puff]' \
+	-S nphm.identity.hidden=128 -S nphm.identity.global_dim=64 -S nphm.identity.local_dim=32 \
+	-S npm.identity.hidden=384 -S nphm.expression.hidden=256 -S npm.expression.hidden=256 \
+	-S train_identity.optimiser.steps=20000 -S train_identity.optimiser.halve_every=5000 \
+	-S train_identity.batch_subjects=8 -S train_expression.optimiser.steps=10000 \
+	-S train_expression.optimiser.halve_every=2500 -S train_expression.batch_scans=16 \
+	-S evaluate.fit.identity_steps=1000 -S evaluate.fit.expression_steps=500
+
+repro-ict: setup
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n ict-protocol $(ICT_PROTOCOL)
+
+# The paper's Table 4 ablations as DVC experiments on the current params (K = 39 with
+# symmetry is the workspace run itself); `dvc exp show --only-changed` compares them.
+ablations: setup
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n npm-k1 -S nphm.identity.anchors=1 -S nphm.identity.symmetric=false
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k12 -S nphm.identity.anchors=12
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k26 -S nphm.identity.anchors=26
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k39-no-symmetry -S nphm.identity.symmetric=false
 
 bench: setup
 	$(BIN)/python -m bench.frontend --out bench/results/frontend.json

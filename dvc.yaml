@@ -281,6 +281,36 @@ stages:
       - metrics/train_expression_npm.json:
           cache: false
 
+  evaluate:
+    cmd: python -m stages.evaluate
+    deps:
+      - stages/evaluate.py
+      - stages/_common.py
+      - nphm_core
+      - data/acquire
+      - data/backproject
+      - data/rigid_align
+      - data/arap_refine
+      - data/train_pca
+      - data/train_identity
+      - data/train_identity_npm
+      - data/train_expression
+      - data/train_expression_npm
+    params:
+      - base
+      - split
+      - sample_sdf.canonical_expression
+      - flame_fit
+      - evaluate
+    outs:
+      - data/evaluate:
+          persist: true
+      - reports:
+          cache: false
+    metrics:
+      - metrics/evaluate.json:
+          cache: false
+
 plots:
   - dvclive/train_identity/plots/metrics:
       x: step

@@ -197,3 +197,27 @@ train_expression:
   pairs: 1000
   correspondence_weight: 100.0
   code_weight: 0.00005
+
+evaluate:
+  methods: [nphm, npm, global_pca, local_pca, flame]
+  depth_size: 512
+  fov_deg: 25.0
+  max_incidence_deg: 80.0
+  points: 5000
+  noise_mm: 0.0
+  min_points: 1000
+  metric_points: 250000
+  mesh_resolution: 129
+  fit:
+    identity_steps: 200
+    expression_steps: 100
+    learning_rate: 0.01
+    global_regularisation: 0.01
+    local_regularisation: 0.01
+    symmetry_regularisation: 0.01
+    expression_regularisation: 0.0001
+    root_iterations: 2
+    linear_iterations: 15
+    linear_landmark_weight: 1.0
+    linear_regularisation: 1.0
+    cutoff_mm: 10.0

@@ -323,6 +323,9 @@ class IdentityNetwork(torch.nn.Module):
         self._check_codes(codes)
         if points.ndim != 3 or points.shape[2] != 3 or points.shape[0] != codes.shape[0]:
             raise ValueError(f"points: expected ({codes.shape[0]}, N, 3), got {tuple(points.shape)}")
+        # The sparse path drops members with NaN weights, which would turn NaN into 0.
+        if not (torch.isfinite(points).all() and torch.isfinite(codes).all()):
+            raise ValueError("points or codes hold non-finite values")
 
     def _log_weights(self, points: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
         """(B, N, K + 1) log blend weights, global member last."""

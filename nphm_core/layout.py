@@ -214,3 +214,21 @@ class Layout:
     def training_preview(self, model: str, name: str) -> Path:
         """PNG of an identity model: ``reconstructions`` (training subjects) or ``samples``."""
         return self.preview_dir(self.training_stage("identity", model)) / f"{name}.png"
+
+    # evaluate -----------------------------------------------------------------------------
+    def evaluation_input(self, scan: ScanId) -> Path:
+        """The fitting input: (N, 3) depth points, normals and (68, 3) landmarks, canonical frame."""
+        return self.scan_dir("evaluate", scan) / "input.npz"
+
+    def evaluation_mesh(self, scan: ScanId, method: str) -> Path:
+        """A method's reconstruction of a held-out scan, canonical frame."""
+        return self.scan_dir("evaluate", scan) / f"{method}.ply"
+
+    def report_dir(self) -> Path:
+        return self.root / "reports"
+
+    def evaluation_report(self) -> Path:
+        return self.report_dir() / "evaluation.md"
+
+    def evaluation_figure(self) -> Path:
+        return self.report_dir() / "evaluation.png"

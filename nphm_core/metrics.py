@@ -3,6 +3,7 @@
 Every stage writes ``metrics/<stage>.json`` with a fixed set of keys. Accuracy keys are
 ``null`` when there is no ground truth (a user's own scans).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -65,7 +66,9 @@ def backproject_metrics(layout: Layout, report: StageReport) -> dict:
     }
 
 
-def rigid_errors(estimated_s: float, estimated_r: np.ndarray, estimated_t: np.ndarray, truth: dict, centre: np.ndarray) -> tuple[float, float, float]:
+def rigid_errors(
+    estimated_s: float, estimated_r: np.ndarray, estimated_t: np.ndarray, truth: dict, centre: np.ndarray
+) -> tuple[float, float, float]:
     """Rotation (deg), translation (mm) and scale (%) error of a raw -> canonical similarity.
 
     Translation error is where the two transforms put the head centre (the true landmark
@@ -117,7 +120,11 @@ def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
     scan_to_model, correspondence, landmark = [], [], []
     model = template_model(layout) if report.ok_items else None
     for subject in report.ok_items:
-        for scan_id in (ScanId(subject, p.name) for p in sorted(layout.subject_dir("flame_fit", SubjectId(subject)).iterdir()) if p.is_dir()):
+        for scan_id in (
+            ScanId(subject, p.name)
+            for p in sorted(layout.subject_dir("flame_fit", SubjectId(subject)).iterdir())
+            if p.is_dir()
+        ):
             truth = read_truth(layout, scan_id)
             if truth is None:
                 continue
@@ -126,7 +133,9 @@ def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
             fitted = to_raw(load_scan(layout.flame_mesh(scan_id)).vertices)
             face = (model.vertex_regions == Region.FACE) & ~truth["hair_mask"]
             correspondence += np.linalg.norm(fitted[face] - truth["vertex_positions"][face], axis=1).tolist()
-            landmark += np.linalg.norm(model.landmarks(fitted)[LANDMARKS_USED] - truth["landmarks"][LANDMARKS_USED], axis=1).tolist()
+            landmark += np.linalg.norm(
+                model.landmarks(fitted)[LANDMARKS_USED] - truth["landmarks"][LANDMARKS_USED], axis=1
+            ).tolist()
             scan_points = load_scan(layout.scan_mesh(scan_id)).vertices
             _, distance, triangle = closest_points(MeshRaycaster(fitted, model.faces), scan_points)
             on_face = face[model.faces[triangle]].all(axis=1)
@@ -161,12 +170,20 @@ def arap_refine_metrics(layout: Layout, report: StageReport, subdivisions: int) 
         if truth is None:
             continue
         transform = read_transform(layout, scan_id)
-        registration = (load_scan(layout.registration(scan_id)).vertices - transform.translation) @ transform.rotation / transform.scale
+        registration = (
+            (load_scan(layout.registration(scan_id)).vertices - transform.translation)
+            @ transform.rotation
+            / transform.scale
+        )
         coarse_face = (model.vertex_regions == Region.FACE) & ~truth["hair_mask"]
-        correspondence += np.linalg.norm(registration[: model.num_vertices][coarse_face] - truth["vertex_positions"][coarse_face], axis=1).tolist()
+        correspondence += np.linalg.norm(
+            registration[: model.num_vertices][coarse_face] - truth["vertex_positions"][coarse_face], axis=1
+        ).tolist()
         usable = topology.face_mask.copy()
         usable[: model.num_vertices] &= ~truth["hair_mask"]
-        _, distance, triangle = closest_points(MeshRaycaster(registration, topology.faces), load_scan(layout.scan_mesh(scan_id)).vertices)
+        _, distance, triangle = closest_points(
+            MeshRaycaster(registration, topology.faces), load_scan(layout.scan_mesh(scan_id)).vertices
+        )
         distances += distance[usable[topology.faces[triangle]].all(axis=1)].tolist()
     return {
         "scan_to_registration_mm_median": _stat(distances, 50),
@@ -184,3 +201,41 @@ def sample_sdf_metrics(report: StageReport) -> dict:
         "face_share": sum(record.values["face_share"] for record in ok) / len(ok) if ok else None,
         "seconds_per_subject": report.seconds_per_item(),
     }
+
+
+EVALUATION_KEYS = ("chamfer_l1_mm", "normal_consistency", "fscore_1.5mm", "fscore_1mm", "fscore_5mm", "seconds_per_fit")
+
+
+def evaluation_rows(report: StageReport, canonical_expression: str) -> dict[str, dict[str, list[dict]]]:
+    """{"identity" | "expression": {method: [per-scan result dicts]}} from the evaluate
+    report; failed fits are kept (they carry ``error``)."""
+    rows: dict[str, dict[str, list[dict]]] = {"identity": {}, "expression": {}}
+    for record in report.records:
+        if not record.ok:
+            continue
+        for scan, by_method in record.values["scans"].items():
+            task = "identity" if ScanId.parse(scan).expression == canonical_expression else "expression"
+            for method, result in by_method.items():
+                rows[task].setdefault(method, []).append({"scan": scan, **result})
+    return rows
+
+
+def evaluate_metrics(report: StageReport, canonical_expression: str, methods: list[str]) -> dict:
+    """``metrics/evaluate.json``: per task and method, the mean over held-out scans of the
+    face-region figures, and under ``head`` the same for the whole head; a method with no
+    successful fit in a task has None values."""
+    rows = evaluation_rows(report, canonical_expression)
+
+    def mean(task: str, method: str, region: str) -> dict:
+        fitted = [row for row in rows[task].get(method, []) if "error" not in row]
+        values = {}
+        for key in EVALUATION_KEYS:
+            numbers = [row["seconds_per_fit"] if key == "seconds_per_fit" else row[region][key] for row in fitted]
+            values[key] = float(np.mean(numbers)) if numbers else None
+        return values
+
+    out = {task: {method: mean(task, method, "face") for method in methods} for task in ("identity", "expression")}
+    out["head"] = {
+        task: {method: mean(task, method, "head") for method in methods} for task in ("identity", "expression")
+    }
+    return out

@@ -381,6 +381,64 @@ class TrainPcaParams(Section):
     )
 
 
+class EvaluateFitParams(Section):
+    """Fitting of every method to the depth points of one held-out scan."""
+
+    identity_steps: int = Field(200, ge=1, description="Adam steps of the neural identity fit (paper ~1000).")
+    expression_steps: int = Field(100, ge=1, description="Adam steps of the neural expression fit.")
+    learning_rate: float = Field(
+        0.01, gt=0.0, description="Adam learning rate of the neural fits (halved at 50, 75, 90% of the steps)."
+    )
+    global_regularisation: float = Field(0.01, ge=0.0, description="Weight of ||z_glob||^2 in the identity fit.")
+    local_regularisation: float = Field(0.01, ge=0.0, description="Weight of ||z_local||^2 in the identity fit.")
+    symmetry_regularisation: float = Field(
+        0.01, ge=0.0, description="Weight of the mirror-partner code difference in the identity fit."
+    )
+    expression_regularisation: float = Field(1e-4, ge=0.0, description="Weight of ||z_ex||^2 in the expression fit.")
+    root_iterations: int = Field(
+        2, ge=1, description="Newton iterations of the canonical-correspondence search per step (warm-started)."
+    )
+    linear_iterations: int = Field(15, ge=1, description="Correspondence rounds of the PCA fits.")
+    linear_landmark_weight: float = Field(
+        1.0, ge=0.0, description="Landmark weight of the PCA fits (relative to the mean point term)."
+    )
+    linear_regularisation: float = Field(1.0, ge=0.0, description="Ridge weight on the PCA coefficients (~N(0, 1)).")
+    cutoff_mm: float = Field(10.0, gt=0.0, description="PCA fits ignore point pairs farther apart than this, mm.")
+
+
+class EvaluateParams(Section):
+    """Fitting every model to a single frontal depth map of each held-out scan (paper sec. 5)."""
+
+    methods: list[Literal["nphm", "npm", "global_pca", "local_pca", "flame"]] = Field(
+        default_factory=lambda: ["nphm", "npm", "global_pca", "local_pca", "flame"],
+        min_length=1,
+        description="Methods to fit and compare.",
+    )
+    depth_size: int = Field(512, ge=64, le=4096, description="Width and height of the frontal depth map, px.")
+    fov_deg: float = Field(25.0, gt=1.0, lt=120.0, description="Field of view of the depth camera.")
+    max_incidence_deg: float = Field(
+        80.0, gt=0.0, le=90.0, description="Depth pixels seen at a grazing angle beyond this are dropped."
+    )
+    points: int = Field(5000, ge=10, description="Points sampled from the valid depth pixels (paper: 5000).")
+    noise_mm: float = Field(0.0, ge=0.0, le=20.0, description="Std of Gaussian noise added to the input points, mm.")
+    min_points: int = Field(
+        1000, ge=1, description="A scan with fewer valid depth points than this is reported as failed."
+    )
+    metric_points: int = Field(
+        250000, ge=1000, description="Points sampled on each surface for the metrics (paper ~250k)."
+    )
+    mesh_resolution: int = Field(
+        129, ge=9, le=1025, description="Marching-cubes lattice points per axis of the neural reconstructions."
+    )
+    fit: EvaluateFitParams = Field(default_factory=EvaluateFitParams, description="Fitting settings.")
+
+    @pydantic.model_validator(mode="after")
+    def _check(self) -> "EvaluateParams":
+        if self.min_points > self.points:
+            raise ValueError("min_points must not exceed points")
+        return self
+
+
 def load_params_file(path: Path | str) -> dict:
     """Read ``params.yaml`` into a plain dict, with a one-line error on YAML problems."""
     path = Path(path)

@@ -9,7 +9,7 @@ import numpy as np
 
 from nphm_core.atomic import atomic_path
 from nphm_core.params import RenderParams
-from nphm_core.render import frontal_camera, render_scan
+from nphm_core.render import Camera, frontal_camera, render_scan
 from nphm_core.scan_io import Scan
 
 
@@ -47,11 +47,12 @@ def draw_points(rgb: np.ndarray, pixels: np.ndarray, colour: tuple[int, int, int
     return out
 
 
-def render_mesh(vertices: np.ndarray, faces: np.ndarray, size: int = 256) -> np.ndarray:
-    """(size, size, 3) uint8 grey Lambert render of a mesh from the front (+z, canonical frame)."""
+def render_mesh(vertices: np.ndarray, faces: np.ndarray, size: int = 256, camera: Camera | None = None) -> np.ndarray:
+    """(size, size, 3) uint8 grey Lambert render of a mesh from the front (+z, canonical
+    frame), framed on the mesh itself unless a ``camera`` (of that size) is given."""
     if len(faces) == 0:
         return np.zeros((size, size, 3), dtype=np.uint8)
-    camera = frontal_camera(vertices, RenderParams(width=size, height=size))
+    camera = camera or frontal_camera(vertices, RenderParams(width=size, height=size))
     return render_scan(Scan(vertices=vertices, faces=faces), camera, shading=1.0).rgb
 
 
@@ -63,3 +64,21 @@ def grid(images: list[np.ndarray], columns: int) -> np.ndarray:
         for i in range(0, len(images), columns)
     ]
     return np.concatenate(rows, axis=0)
+
+
+def splat_points(points: np.ndarray, camera: Camera, colour: tuple[int, int, int] = (230, 120, 40)) -> np.ndarray:
+    """(H, W, 3) uint8 image of (N, 3) points seen by ``camera``, one 2x2 dot each, nearer
+    points brighter."""
+    image = np.full((camera.height, camera.width, 3), 30, dtype=np.uint8)
+    pixels, depth = camera.project(points)
+    inside = np.isfinite(pixels).all(axis=1)
+    pixels, depth = np.round(pixels[inside]).astype(int), depth[inside]
+    if not len(depth):
+        return image
+    shade = 1.0 - 0.6 * (depth - depth.min()) / max(float(np.ptp(depth)), 1e-9)
+    order = np.argsort(-depth)  # far first, near overwrite
+    for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        x = np.clip(pixels[order, 0] + dx, 0, camera.width - 1)
+        y = np.clip(pixels[order, 1] + dy, 0, camera.height - 1)
+        image[y, x] = (np.asarray(colour)[None] * shade[order, None]).astype(np.uint8)
+    return image

@@ -1,4 +1,5 @@
 """End to end: acquire -> arap_refine on a tiny synthetic set, through `dvc repro`."""
+
 from __future__ import annotations
 
 import json
@@ -37,17 +38,24 @@ def _project_copy(tmp_path: Path, overrides: dict) -> Path:
 
 def _run(root: Path, *args: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
-    return subprocess.run([str(Path(sys.executable).parent / "dvc"), *args], cwd=root, env=env, capture_output=True, text=True, timeout=900)
+    return subprocess.run(
+        [str(Path(sys.executable).parent / "dvc"), *args],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
 
 
 TINY = {
     "base.executor.workers": 2,
-    "data.subjects": 2,
+    "data.subjects": 3,
     "data.expressions": ["neutral_open", "smile"],
     "data.scanner.vertices": 20000,
     "flame_fit.iterations": 120,
     "arap_refine.rounds": 3,
-    "split.held_out": 0,
+    "split.held_out": 1,
     "sample_sdf.face_points": 5000,
     "sample_sdf.non_face_points": 2000,
     "sample_sdf.pairs_per_scan": 2000,
@@ -64,8 +72,21 @@ TINY = {
     "train_identity.previews": 1,
     "train_expression.optimiser.steps": 6,
     "train_expression.batch_scans": 4,
+    "evaluate.points": 2000,
+    "evaluate.min_points": 500,
+    "evaluate.metric_points": 5000,
+    "evaluate.mesh_resolution": 33,
+    "evaluate.fit.identity_steps": 5,
+    "evaluate.fit.expression_steps": 3,
 }
-TRAINING = ["sample_sdf", "train_pca", "train_identity", "train_identity_npm", "train_expression", "train_expression_npm"]
+TRAINING = [
+    "sample_sdf",
+    "train_pca",
+    "train_identity",
+    "train_identity_npm",
+    "train_expression",
+    "train_expression_npm",
+]
 
 
 def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
@@ -78,7 +99,7 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
         metrics = json.loads((root / "metrics" / f"{stage}.json").read_text())
         assert metrics.get("seconds_per_scan", metrics.get("seconds_per_subject")) > 0
     landmarks = json.loads((root / "metrics/landmarks.json").read_text())
-    assert landmarks["scans"] == 4 and landmarks["detection_rate"] >= 0.75
+    assert landmarks["scans"] == 6 and landmarks["detection_rate"] >= 0.75
     rigid = json.loads((root / "metrics/rigid_align.json").read_text())
     assert rigid["rotation_error_deg_median"] < 5.0
     assert rigid["scale_error_pct_median"] < 8.0
@@ -119,3 +140,20 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     assert (root / "previews/train_identity/samples.png").exists()
     plots = _run(root, "plots", "show", "--json")
     assert plots.returncode == 0 and "train_identity" in plots.stdout
+
+    # Evaluation on the held-out subject: every method fitted, the metrics' exact shape.
+    evaluated = _run(root, "repro", "evaluate")
+    assert evaluated.returncode == 0, evaluated.stderr[-3000:]
+    evaluation = json.loads((root / "metrics/evaluate.json").read_text())
+    methods = {"nphm", "npm", "global_pca", "local_pca", "flame"}
+    keys = {"chamfer_l1_mm", "normal_consistency", "fscore_1.5mm", "fscore_1mm", "fscore_5mm", "seconds_per_fit"}
+    assert set(evaluation) == {"identity", "expression", "head"} and set(evaluation["head"]) == {
+        "identity",
+        "expression",
+    }
+    for table in (evaluation["identity"], evaluation["expression"], *evaluation["head"].values()):
+        assert set(table) == methods and all(set(row) == keys for row in table.values())
+        assert all(row["chamfer_l1_mm"] is not None and row["chamfer_l1_mm"] > 0 for row in table.values()), table
+    report = (root / "reports/evaluation.md").read_text()
+    assert "paper Table 2" in report and "NPHM better than NPM" in report
+    assert (root / "reports/evaluation.png").exists()

@@ -1,0 +1,271 @@
+"""Fitting every model to a single frontal depth map of each held-out scan, and the metrics
+against the scan (stage ``evaluate``; paper sec. 5).
+
+Per held-out subject: a frontal depth map of each aligned scan is cast in the canonical
+frame and ``points`` of its valid pixels are the only input, with the scan's 68
+back-projected landmarks for the mesh baselines. NPHM and NPM fit an identity code to the
+canonical (neutral) scan against |SDF|, then an expression code per other scan with the
+identity kept; Global PCA, Local PCA and the FLAME-format model are fitted per scan,
+identity and expression jointly, to the same points and landmarks. Each reconstruction is
+compared with the whole scan over ``metric_points`` samples per surface, in the head
+(above the torso cut) and face regions of the subject's registration. A method that
+fails on a scan (missing checkpoint, diverged fit, too few depth points) is recorded for
+that scan and method; the others go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nphm_core.atomic import write_npz
+from nphm_core.errors import ScanError
+from nphm_core.fit_linear import LinearFitParams, PointObservation, fit_linear_model
+from nphm_core.fit_neural import NeuralFitParams, fit_expression, fit_identity
+from nphm_core.flame_fit import ScanTarget, fit_subject, template_model
+from nphm_core.frontend import read_lifted, read_transform
+from nphm_core.geometry.raycast import MeshRaycaster
+from nphm_core.layout import Layout, ScanId, SubjectId
+from nphm_core.morphable import MM_PER_CANONICAL_UNIT, Region
+from nphm_core.params import EvaluateParams, FlameFitParams, RenderParams
+from nphm_core.pca_models import HeadPCA
+from nphm_core.render import cast_image, frontal_camera
+from nphm_core.scan_io import Scan, load_scan, save_scan
+from nphm_core.surface_metrics import sample_surface
+from nphm_core.train_expression import load_expression_model
+from nphm_core.train_identity import load_identity_model, outer_faces, reconstruct, surface_comparison
+from nphm_core.training import TrainingError
+
+logger = logging.getLogger(__name__)
+
+NEURAL = ("nphm", "npm")
+LINEAR = ("global_pca", "local_pca")
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthInput:
+    """What a method sees of one scan: (N, 3) points, (N, 3) normals facing the camera and
+    (68, 3) landmarks (NaN where not found), canonical frame, NPHM units."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    landmarks: np.ndarray
+
+
+def depth_input(
+    layout: Layout, scan_id: ScanId, scan: Scan, params: EvaluateParams, rng: np.random.Generator
+) -> DepthInput:
+    """Cast a frontal depth map of the aligned scan and sample ``params.points`` of its pixels.
+
+    Raises:
+        ScanError: fewer than ``params.min_points`` valid depth pixels.
+    """
+    camera = frontal_camera(
+        scan.vertices, RenderParams(width=params.depth_size, height=params.depth_size, fov_deg=params.fov_deg)
+    )
+    hits, rays = cast_image(MeshRaycaster(scan.vertices, scan.faces), camera)
+    directions = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+    facing = -np.einsum("ij,ij->i", np.nan_to_num(hits.normal), directions)
+    # Back faces (scan holes seen from inside) count as seen too: orient normals to the camera.
+    valid = hits.hit & (np.abs(facing) > np.cos(np.deg2rad(params.max_incidence_deg)))
+    count = int(valid.sum())
+    if count < params.min_points:
+        raise ScanError(
+            f"{layout.aligned_scan(scan_id)}: only {count} valid depth points (evaluate.min_points is {params.min_points})"
+        )
+    chosen = rng.choice(np.flatnonzero(valid), size=min(params.points, count), replace=False)
+    points = camera.centre + hits.t[chosen, None].astype(np.float64) * rays[chosen]
+    normals = hits.normal[chosen].astype(np.float64) * np.sign(facing[chosen])[:, None]
+    points = points + rng.normal(scale=params.noise_mm / MM_PER_CANONICAL_UNIT, size=points.shape)
+    lifted, _ = read_lifted(layout, scan_id)
+    return DepthInput(points, normals, read_transform(layout, scan_id).apply(lifted))
+
+
+@functools.lru_cache(maxsize=4)
+def _neural_models(root: Path, model: str):
+    layout = Layout(root)
+    return load_identity_model(layout, model), load_expression_model(layout, model)
+
+
+@functools.lru_cache(maxsize=4)
+def _pca_model(path: Path) -> HeadPCA:
+    return HeadPCA.load(path)
+
+
+@dataclasses.dataclass
+class Reconstruction:
+    vertices: np.ndarray
+    faces: np.ndarray
+    sampled_faces: np.ndarray | None
+    seconds: float
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateStep:
+    """Picklable per-subject work of the ``evaluate`` stage; ``expressions`` maps each
+    held-out subject to its registered expressions (the canonical one first)."""
+
+    layout: Layout
+    params: EvaluateParams
+    flame_params: FlameFitParams
+    canonical_expression: str
+    seed: int
+    expressions: dict[str, tuple[str, ...]]
+    torch_threads: int = 1
+
+    def _neural_fit_params(self) -> NeuralFitParams:
+        fit = self.params.fit
+        return NeuralFitParams(
+            identity_steps=fit.identity_steps,
+            expression_steps=fit.expression_steps,
+            learning_rate=fit.learning_rate,
+            global_regularisation=fit.global_regularisation,
+            local_regularisation=fit.local_regularisation,
+            symmetry_regularisation=fit.symmetry_regularisation,
+            expression_regularisation=fit.expression_regularisation,
+            root_iterations=fit.root_iterations,
+        )
+
+    def _neural(self, model: str, scans: dict[ScanId, DepthInput]) -> dict[ScanId, Reconstruction]:
+        """Identity from the canonical scan, then an expression code per scan."""
+        identity, expression = _neural_models(self.layout.root, model)
+        fit_params = self._neural_fit_params()
+        canonical = next(scan_id for scan_id in scans if scan_id.expression == self.canonical_expression)
+        started = time.perf_counter()
+        points = torch.as_tensor(scans[canonical].points, dtype=torch.float32)
+        code = fit_identity(identity.network, points, identity.codes.mean(dim=0), fit_params).code
+        mesh = reconstruct(identity.network, code, identity.bounds, self.params.mesh_resolution)
+        if len(mesh.faces) == 0:
+            raise ScanError("the fitted identity has no surface in the bounding box")
+        results = {canonical: Reconstruction(mesh.vertices, mesh.faces, None, time.perf_counter() - started)}
+        features = identity.network.identity_features(code[None]).detach()
+        canonical_vertices = torch.as_tensor(mesh.vertices[None], dtype=torch.float32)
+        for scan_id, observed in scans.items():
+            if scan_id == canonical:
+                continue
+            started = time.perf_counter()
+            points = torch.as_tensor(observed.points, dtype=torch.float32)
+            expression_code = fit_expression(
+                identity.network, code, expression.network, points, expression.codes.mean(dim=0), fit_params
+            ).code
+            with torch.no_grad():
+                posed = (
+                    expression.network.deform(canonical_vertices, expression_code[None], features)[0].double().numpy()
+                )
+            results[scan_id] = Reconstruction(posed, mesh.faces, None, time.perf_counter() - started)
+        return results
+
+    def _linear(self, name: str, scan_id: ScanId, observed: DepthInput, topology: dict) -> Reconstruction:
+        model = _pca_model(self.layout.pca_model(name))
+        fit = self.params.fit
+        params = LinearFitParams(
+            iterations=fit.linear_iterations,
+            landmark_weight=fit.linear_landmark_weight,
+            identity_regularisation=fit.linear_regularisation,
+            expression_regularisation=fit.linear_regularisation,
+            cutoff_mm=fit.cutoff_mm,
+        )
+        started = time.perf_counter()
+        result = fit_linear_model(
+            model,
+            PointObservation(observed.points, observed.normals, observed.landmarks),
+            topology["data_vertices"],
+            topology["landmark_corners"],
+            topology["landmark_bary"],
+            params,
+        )
+        return Reconstruction(result.vertices, topology["faces"], topology["outer"], time.perf_counter() - started)
+
+    def _flame(self, observed: DepthInput) -> Reconstruction:
+        model = template_model(self.layout)
+        started = time.perf_counter()
+        face = np.flatnonzero(model.vertex_regions == Region.FACE)
+        fit = fit_subject(
+            model, [ScanTarget(observed.points, observed.normals, observed.landmarks)], face, self.flame_params
+        )
+        outer = ~np.isin(model.vertex_regions, [Region.MOUTH])[model.faces].any(axis=1)
+        return Reconstruction(fit.vertices[0], model.faces, outer, time.perf_counter() - started)
+
+    def __call__(self, subject: SubjectId) -> dict:
+        torch.set_num_threads(self.torch_threads)
+        layout, params = self.layout, self.params
+        scan_ids = [ScanId(subject.subject, expression) for expression in self.expressions[subject.subject]]
+        rng = np.random.default_rng([self.seed, int.from_bytes(subject.subject.encode(), "little") % 2**32])
+        topology = dict(np.load(layout.registration_topology()))
+        topology["outer"] = outer_faces(layout, topology["faces"])
+        topology["data_vertices"] = np.unique(topology["faces"][topology["outer"]])
+        results: dict[str, dict] = {str(scan_id): {} for scan_id in scan_ids}
+        inputs, truths = {}, {}
+        for scan_id in scan_ids:
+            scan = load_scan(layout.aligned_scan(scan_id))
+            try:
+                inputs[scan_id] = depth_input(layout, scan_id, scan, params, rng)
+            except ScanError as error:
+                results[str(scan_id)] = {method: {"error": str(error)} for method in params.methods}
+                continue
+            write_npz(
+                layout.evaluation_input(scan_id),
+                points=inputs[scan_id].points,
+                normals=inputs[scan_id].normals,
+                landmarks=inputs[scan_id].landmarks,
+            )
+            truths[scan_id] = (
+                sample_surface(scan.vertices, scan.faces, params.metric_points, rng),
+                load_scan(layout.registration(scan_id)).vertices,
+            )
+
+        def score(scan_id: ScanId, method: str, reconstruction: Reconstruction) -> None:
+            save_scan(
+                layout.evaluation_mesh(scan_id, method),
+                Scan(vertices=reconstruction.vertices, faces=reconstruction.faces),
+            )
+            truth, registration = truths[scan_id]
+            metrics = surface_comparison(
+                reconstruction.vertices,
+                reconstruction.faces,
+                truth,
+                registration,
+                topology["face_mask"],
+                params.metric_points,
+                rng,
+                reconstruction.sampled_faces,
+            )
+            results[str(scan_id)][method] = {**metrics, "seconds_per_fit": reconstruction.seconds}
+
+        for method in params.methods:
+            try:
+                if method in NEURAL:
+                    if not any(s.expression == self.canonical_expression for s in inputs):
+                        raise ScanError(f"no usable {self.canonical_expression} scan to fit the identity to")
+                    fitted = self._neural(method, inputs)
+                else:
+                    fitted = {}
+                    for scan_id, observed in inputs.items():
+                        try:
+                            fitted[scan_id] = (
+                                self._linear(method, scan_id, observed, topology)
+                                if method in LINEAR
+                                else self._flame(observed)
+                            )
+                        except (ScanError, ValueError) as error:
+                            results[str(scan_id)][method] = {"error": _one_line(error)}
+                for scan_id, reconstruction in fitted.items():
+                    score(scan_id, method, reconstruction)
+            except (ScanError, TrainingError, ValueError, OSError) as error:
+                for scan_id in inputs:
+                    results[str(scan_id)].setdefault(method, {"error": f"{method}: {_one_line(error)}"})
+        for scan_id, by_method in results.items():
+            for method, value in by_method.items():
+                if "error" in value:
+                    logger.warning("%s %s: %s", scan_id, method, value["error"])
+        return {"scans": results}
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split())

@@ -1,0 +1,88 @@
+"""Stage ``evaluate``: fit every model to a single frontal depth map of each held-out scan,
+measure against the scans, write ``metrics/evaluate.json`` and ``reports/evaluation.md``."""
+
+from __future__ import annotations
+
+import hashlib
+from collections import defaultdict
+
+from nphm_core.evaluate import EvaluateStep
+from nphm_core.layout import Layout, SubjectId
+from nphm_core.metrics import evaluate_metrics
+from nphm_core.params import EvaluateParams, FlameFitParams, SampleSdfParams, SplitParams
+from nphm_core.report import write_report
+from nphm_core.runner import SKIPPED, ItemRecord, fingerprint, read_report, run_stage
+from nphm_core.split import split_subjects
+from stages._common import finish, start, torch_threads_per_worker
+
+
+def model_artifacts_fingerprint(layout: Layout, methods: list[str]) -> str:
+    """Hash of the trained artifacts the methods read, so retrained models refit."""
+    paths = {
+        "nphm": [layout.checkpoint("identity", "nphm"), layout.checkpoint("expression", "nphm")],
+        "npm": [layout.checkpoint("identity", "npm"), layout.checkpoint("expression", "npm")],
+        "global_pca": [layout.pca_model("global_pca")],
+        "local_pca": [layout.pca_model("local_pca")],
+        "flame": [layout.template_model()],
+    }
+    digest = hashlib.sha256()
+    for method in methods:
+        for path in paths[method]:
+            digest.update(path.read_bytes() if path.exists() else b"missing")
+    return digest.hexdigest()[:16]
+
+
+def main(argv: list[str] | None = None) -> None:
+    sections = {
+        "evaluate": EvaluateParams,
+        "split": SplitParams,
+        "sample_sdf": SampleSdfParams,
+        "flame_fit": FlameFitParams,
+    }
+    context = start("evaluate", __doc__, sections, argv)
+    layout, params = context.layout, context.sections["evaluate"]
+    canonical = context.sections["sample_sdf"].canonical_expression
+    registrations = read_report(layout, "arap_refine").records
+    _, held_out = split_subjects(
+        (SubjectId(r.item_id.subject) for r in registrations), context.sections["split"].held_out
+    )
+    expressions, upstream = defaultdict(list), defaultdict(list)
+    for record in registrations:
+        if record.ok:
+            expressions[record.item_id.subject].append(record.item_id.expression)
+            upstream[record.item_id.subject].append(record.fingerprint)
+    items = {s: fingerprint(sorted(upstream[s.subject])) for s in held_out if s.subject in expressions}
+    skipped = [
+        ItemRecord(s.subject, SKIPPED, reason="arap_refine: no registered scan")
+        for s in held_out
+        if s.subject not in expressions
+    ]
+    ordered = {s: tuple(sorted(e, key=lambda name: (name != canonical, name))) for s, e in expressions.items()}
+    step = EvaluateStep(
+        layout,
+        params,
+        context.sections["flame_fit"],
+        canonical,
+        context.base.seed,
+        ordered,
+        torch_threads_per_worker(context, len(items)),
+    )
+    stage_fingerprint = fingerprint(
+        params,
+        context.sections["flame_fit"],
+        canonical,
+        context.base.seed,
+        context.code,
+        model_artifacts_fingerprint(layout, params.methods),
+    )
+    report = run_stage(
+        "evaluate", layout, step, stage_fingerprint, context.base.executor,
+        items=items, skipped=skipped, record_path=lambda subject: layout.subject_record("evaluate", subject),
+    )  # fmt: skip
+    metrics = evaluate_metrics(report, canonical, params.methods)
+    write_report(layout, metrics, report, params.methods, canonical, [s.subject for s in held_out])
+    finish(context, report, metrics)
+
+
+if __name__ == "__main__":
+    main()
