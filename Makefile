@@ -51,12 +51,14 @@ ablations: setup
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k12 -S nphm.identity.anchors=12
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k26 -S nphm.identity.anchors=26
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k39-no-symmetry -S nphm.identity.symmetric=false
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python -m stages.ablation_report
 
 bench: setup
 	$(BIN)/python -m bench.frontend --out bench/results/frontend.json
 	$(BIN)/python -m bench.registration --out bench/results/registration.json
 	$(BIN)/python -m bench.identity_network --out bench/results/identity_network.json
 	$(BIN)/python -m bench.marching --out bench/results/marching.json
+	$(BIN)/python -m bench.fitting --out bench/results/fitting.json
 	if [ -f $(ICT_NPZ) ]; then $(BIN)/python -m bench.frontend --source ict --out bench/results/frontend_ict.json; \
 	else echo "ICT-FaceKit not found at $(ICT_NPZ): ICT benchmark skipped"; fi
 

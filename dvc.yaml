@@ -305,7 +305,9 @@ stages:
     outs:
       - data/evaluate:
           persist: true
-      - reports:
+      - reports/evaluation.md:
+          cache: false
+      - reports/evaluation.png:
           cache: false
     metrics:
       - metrics/evaluate.json:

@@ -162,6 +162,8 @@ def write_report(
         "The paper's numbers come from 87 training identities at full network size; compare "
         "the ordering, not the values (the paper prints Chamfer in units of 1e-2 of its frame).",
         "",
+        "Identity ablations over K and symmetry (paper Table 4): `make ablations` writes `ablations.md`.",
+        "",
         "## Fitting time per scan (s)",
         "",
         "| method | identity | expression | fits (identity / expression) |",

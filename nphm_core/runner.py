@@ -6,6 +6,7 @@ moment it finishes, so a killed run keeps everything already done, and a rerun w
 same fingerprint reuses those results instead of recomputing them. A work function that
 raises fails only its own item; the reason is one line in the stage report.
 """
+
 from __future__ import annotations
 
 import concurrent.futures
@@ -130,6 +131,43 @@ def upstream_items(layout: Layout, upstream: str) -> tuple[dict[ScanId, str], li
             reason = record.reason if record.status == SKIPPED else f"{upstream}: {record.reason}"
             skipped.append(ItemRecord(record.item, SKIPPED, reason=reason))
     return ready, skipped
+
+
+@dataclasses.dataclass
+class SubjectScans:
+    """What a per-scan stage finished, grouped by subject (for per-subject stages after it).
+
+    subjects: every subject the stage saw (ok or not); expressions: each subject's
+    finished expressions; fingerprint: one hash of each subject's finished results.
+    """
+
+    stage: str
+    subjects: list[SubjectId]
+    expressions: dict[str, list[str]]
+    fingerprint: dict[str, str]
+
+    def items(self, subjects: list[SubjectId]) -> tuple[dict[SubjectId, str], list[ItemRecord]]:
+        """Run items (subject -> upstream fingerprint) among ``subjects``, and skip records
+        for those with no finished scan."""
+        ready = {s: self.fingerprint[s.subject] for s in subjects if s.subject in self.expressions}
+        skipped = [
+            ItemRecord(s.subject, SKIPPED, reason=f"{self.stage}: no finished scan")
+            for s in subjects
+            if s.subject not in self.expressions
+        ]
+        return ready, skipped
+
+
+def scans_by_subject(layout: Layout, stage: str) -> SubjectScans:
+    records = read_report(layout, stage).records
+    subjects = sorted({SubjectId(record.item_id.subject) for record in records})
+    expressions: dict[str, list[str]] = {}
+    upstream: dict[str, list[str]] = {}
+    for record in records:
+        if record.ok:
+            expressions.setdefault(record.item_id.subject, []).append(record.item_id.expression)
+            upstream.setdefault(record.item_id.subject, []).append(record.fingerprint)
+    return SubjectScans(stage, subjects, expressions, {s: fingerprint(sorted(f)) for s, f in upstream.items()})
 
 
 def _run_one(work: Callable[[Any], dict | None], item: Any, item_fingerprint: str) -> ItemRecord:

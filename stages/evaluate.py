@@ -4,14 +4,13 @@ measure against the scans, write ``metrics/evaluate.json`` and ``reports/evaluat
 from __future__ import annotations
 
 import hashlib
-from collections import defaultdict
 
 from nphm_core.evaluate import EvaluateStep
-from nphm_core.layout import Layout, SubjectId
+from nphm_core.layout import Layout
 from nphm_core.metrics import evaluate_metrics
 from nphm_core.params import EvaluateParams, FlameFitParams, SampleSdfParams, SplitParams
 from nphm_core.report import write_report
-from nphm_core.runner import SKIPPED, ItemRecord, fingerprint, read_report, run_stage
+from nphm_core.runner import fingerprint, run_stage, scans_by_subject
 from nphm_core.split import split_subjects
 from stages._common import finish, start, torch_threads_per_worker
 
@@ -42,21 +41,10 @@ def main(argv: list[str] | None = None) -> None:
     context = start("evaluate", __doc__, sections, argv)
     layout, params = context.layout, context.sections["evaluate"]
     canonical = context.sections["sample_sdf"].canonical_expression
-    registrations = read_report(layout, "arap_refine").records
-    _, held_out = split_subjects(
-        (SubjectId(r.item_id.subject) for r in registrations), context.sections["split"].held_out
-    )
-    expressions, upstream = defaultdict(list), defaultdict(list)
-    for record in registrations:
-        if record.ok:
-            expressions[record.item_id.subject].append(record.item_id.expression)
-            upstream[record.item_id.subject].append(record.fingerprint)
-    items = {s: fingerprint(sorted(upstream[s.subject])) for s in held_out if s.subject in expressions}
-    skipped = [
-        ItemRecord(s.subject, SKIPPED, reason="arap_refine: no registered scan")
-        for s in held_out
-        if s.subject not in expressions
-    ]
+    registered = scans_by_subject(layout, "arap_refine")
+    _, held_out = split_subjects(registered.subjects, context.sections["split"].held_out)
+    items, skipped = registered.items(held_out)
+    expressions = registered.expressions
     ordered = {s: tuple(sorted(e, key=lambda name: (name != canonical, name))) for s, e in expressions.items()}
     step = EvaluateStep(
         layout,

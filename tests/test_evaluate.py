@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from nphm_core.ablations import ablation_report, ablation_runs
 from nphm_core.atomic import write_json
 from nphm_core.errors import ScanError
 from nphm_core.evaluate import depth_input
@@ -109,3 +110,32 @@ def test_metrics_have_the_issue_shape_and_failed_fits_leave_the_rest_filled():
     json.dumps(metrics)
     verdict = "\n".join(ordering_verdict(metrics))
     assert "NPHM better than NPM: not measured" in verdict
+
+
+def test_ablation_table_reads_dvc_experiments():
+    def run(name, anchors, symmetric, chamfer):
+        evaluation = {"identity": {"nphm": {"chamfer_l1_mm": chamfer, "normal_consistency": 0.9, "fscore_1.5mm": 0.8}}}
+        evaluation["head"] = {"identity": {"nphm": {"chamfer_l1_mm": 2 * chamfer}}}
+        params = {"params.yaml": {"data": {"nphm": {"identity": {"anchors": anchors, "symmetric": symmetric}}}}}
+        return {
+            "rev": name[:7],
+            "name": name,
+            "data": {"params": params, "metrics": {"metrics/evaluate.json": {"data": evaluation}}},
+        }
+
+    # The layout of `dvc exp show --json` (dvc 3): baselines, each with experiment revisions.
+    shown = [
+        {
+            **run("workspace", 39, True, 0.8),
+            "experiments": [{"revs": [run("k12", 12, True, 1.0)]}, {"revs": [run("npm-k1", 1, False, 1.4)]}],
+        }
+    ]
+    runs = ablation_runs(shown)
+    assert [(r.name, r.anchors, r.symmetric) for r in runs] == [
+        ("npm-k1", 1, False),
+        ("k12", 12, True),
+        ("workspace", 39, True),
+    ]
+    table = ablation_report(runs)
+    assert "| k12 | 12 | yes | 1.000 | 0.900 | 0.800 | 2.000 | 0.289 |" in table
+    assert "| workspace | 39 | yes | 0.800" in table and "0.206 |" in table
