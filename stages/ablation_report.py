@@ -14,19 +14,26 @@ from nphm_core.ablations import write_ablation_report
 from nphm_core.layout import Layout
 
 
+def named_runs(shown: list) -> list:
+    """Hide the results of unnamed commits (the same workspace run seen at each commit);
+    their experiments and the workspace stay."""
+    return [entry if entry.get("name") or entry.get("rev") == "workspace" else {**entry, "data": {}} for entry in shown]
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m stages.ablation_report", description=__doc__)
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root (a DVC repo)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     dvc = Path(sys.executable).with_name("dvc")
+    # -A: experiments stay attached to the commit they ran on.
     shown = subprocess.run(
-        [str(dvc), "exp", "show", "--json"], cwd=args.root, capture_output=True, text=True, check=False
+        [str(dvc), "exp", "show", "--json", "-A"], cwd=args.root, capture_output=True, text=True, check=False
     )
     if shown.returncode != 0:
         print(f"ablation_report: dvc exp show failed: {' '.join(shown.stderr.split())[-300:]}", file=sys.stderr)
         raise SystemExit(1)
-    runs = write_ablation_report(Layout(args.root.resolve()), json.loads(shown.stdout))
+    runs = write_ablation_report(Layout(args.root.resolve()), named_runs(json.loads(shown.stdout)))
     logging.getLogger("ablation_report").info(
         "%d runs -> %s", len(runs), Layout(args.root.resolve()).report_dir() / "ablations.md"
     )
