@@ -29,17 +29,20 @@ repro: setup
 
 ICT_NPZ := ../shared/data/ict-facekit/ict_facekit_light.npz
 
-# The realistic protocol: ICT-FaceKit heads, 40 training and 10 held-out subjects, 8
-# expressions each, networks sized to train on 2 CPU cores in a few hours. It runs as a
-# DVC experiment in a temporary copy (`dvc exp show` lists it; `dvc exp apply ict-protocol` brings it into the workspace).
-ICT_PROTOCOL := -S data.source=ict -S data.subjects=50 -S split.held_out=10 \
-	-S 'data.expressions=[neutral_open,smile,brow_raise,mouth_open,kiss,sad,jaw_left,cheek_puff]' \
+# The realistic protocol: ICT-FaceKit heads, 34 training and 6 held-out subjects, 5
+# expressions each, networks at the paper's code sizes with narrower members, trained
+# and evaluated end to end in about two hours on 2 CPU cores. It runs as a DVC experiment
+# in a temporary copy (`dvc exp show` lists it; `dvc exp apply ict-protocol` brings it
+# into the workspace).
+ICT_PROTOCOL := -S data.source=ict -S data.subjects=40 -S split.held_out=6 \
+	-S 'data.expressions=[neutral_open,smile,brow_raise,mouth_open,jaw_left]' \
 	-S nphm.identity.hidden=128 -S nphm.identity.global_dim=64 -S nphm.identity.local_dim=32 \
 	-S npm.identity.hidden=384 -S nphm.expression.hidden=256 -S npm.expression.hidden=256 \
-	-S train_identity.optimiser.steps=20000 -S train_identity.optimiser.halve_every=5000 \
-	-S train_identity.batch_subjects=8 -S train_expression.optimiser.steps=10000 \
-	-S train_expression.optimiser.halve_every=2500 -S train_expression.batch_scans=16 \
-	-S evaluate.fit.identity_steps=1000 -S evaluate.fit.expression_steps=500
+	-S train_identity.optimiser.steps=2000 -S train_identity.optimiser.halve_every=700 \
+	-S train_identity.batch_subjects=8 -S train_expression.optimiser.steps=2000 \
+	-S train_expression.optimiser.halve_every=700 -S train_expression.batch_scans=16 \
+	-S evaluate.fit.identity_steps=600 -S evaluate.fit.expression_steps=300 \
+	-S evaluate.fit.batch_points=1000
 
 repro-ict: setup
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n ict-protocol $(ICT_PROTOCOL)

@@ -217,6 +217,7 @@ evaluate:
     symmetry_regularisation: 0.01
     expression_regularisation: 0.0001
     root_iterations: 2
+    batch_points: 0
     linear_iterations: 15
     linear_landmark_weight: 1.0
     linear_regularisation: 1.0

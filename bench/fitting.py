@@ -41,6 +41,7 @@ def main() -> None:
     parser.add_argument("--identity-steps", type=int, default=1000)
     parser.add_argument("--expression-steps", type=int, default=500)
     parser.add_argument("--points", type=int, default=5000)
+    parser.add_argument("--batch-points", type=int, default=0, help="points per step (0: all)")
     parser.add_argument("--hidden", type=int, default=128)
     parser.add_argument("--expression-hidden", type=int, default=256)
     args = parser.parse_args()
@@ -61,7 +62,10 @@ def main() -> None:
     front = samples[samples[:, 2] > np.median(samples[:, 2])][: args.points]
     points = torch.as_tensor(front, dtype=torch.float32)
     params = NeuralFitParams(
-        identity_steps=args.identity_steps, expression_steps=args.expression_steps, root_iterations=2
+        identity_steps=args.identity_steps,
+        expression_steps=args.expression_steps,
+        root_iterations=2,
+        batch_points=args.batch_points,
     )
     bounds = np.stack([vertices.min(axis=0) - 0.1, vertices.max(axis=0) + 0.1]).astype(np.float32)
 
@@ -84,6 +88,7 @@ def main() -> None:
         },
         "expression_network": {"expression_dim": 32, "hidden": args.expression_hidden, "layers": 4},
         "points": int(len(points)),
+        "batch_points": args.batch_points or int(len(points)),
         "identity_steps": args.identity_steps,
         "expression_steps": args.expression_steps,
         "seconds_identity_fit": identity_seconds,

@@ -130,6 +130,8 @@ class EvaluateStep:
             symmetry_regularisation=fit.symmetry_regularisation,
             expression_regularisation=fit.expression_regularisation,
             root_iterations=fit.root_iterations,
+            batch_points=fit.batch_points,
+            seed=self.seed,
         )
 
     def _neural(self, model: str, scans: dict[ScanId, DepthInput]) -> dict[ScanId, Reconstruction]:

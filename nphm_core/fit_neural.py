@@ -21,7 +21,9 @@ in the canonical frame, NPHM units. The networks stay fixed; only latent codes m
   (:func:`canonical_points_with_gradient`), so the iterations are never differentiated.
 
 Both run Adam on the code alone, the learning rate halving at given fractions of the
-steps, and stop with ``ValueError`` as soon as the loss is non-finite. Non-finite points
+steps; each step may see a fresh random subset of the points (``batch_points``), which
+makes a step's cost independent of the input's size at little loss, since the code has
+far fewer unknowns than the points. They stop with ``ValueError`` as soon as the loss is non-finite. Non-finite points
 are rejected up front, and non-finite anchors or canonical points are caught per step:
 the identity network's sparse path drops members whose blend weight is NaN, so a NaN
 point gets SDF 0 there, which would pass for a perfect fit.
@@ -32,7 +34,7 @@ import dataclasses
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
 
@@ -58,6 +60,9 @@ class NeuralFitParams:
         expression_regularisation: weight of ||z_ex||^2.
         root_iterations: Newton iterations of the canonical-correspondence search per
             expression step.
+        batch_points: points per step, a fresh random subset each step; 0 (or at least
+            the number of points) uses every point at every step.
+        seed: seed of the subsets.
     """
 
     identity_steps: int = 1000
@@ -69,9 +74,11 @@ class NeuralFitParams:
     symmetry_regularisation: float = 0.01
     expression_regularisation: float = 1e-4
     root_iterations: int = 10
+    batch_points: int = 0
+    seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("identity_steps", "expression_steps", "root_iterations"):
+        for name in ("identity_steps", "expression_steps", "root_iterations", "batch_points"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0:
                 raise ValueError(f"NeuralFitParams.{name} must be a non-negative int, got {value!r}")
@@ -164,15 +171,17 @@ def fit_identity(
     """
     _check_points(points)
     _check_code(initial_code, network.code_dim, "initial_code")
-    observed = points.detach()[None]
+    observed = points.detach()
+    subsets = _point_subsets(len(observed), params, observed.device)
 
     def loss(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         codes = code[None]
+        rows = next(subsets)
         # The sparse path drops members whose blend weight is NaN, so non-finite anchors
         # would give SDF 0 (a perfect fit) instead of NaN: check them explicitly.
         if not bool(torch.isfinite(network.anchor_positions(codes)).all()):
             raise FloatingPointError("anchor positions are non-finite")
-        data = network(observed, codes).abs().mean()
+        data = network(observed[rows][None], codes).abs().mean()
         return data + identity_regulariser(network, codes, params)[0], data
 
     code, losses, seconds = _minimise(loss, initial_code, params.identity_steps, params, "identity")
@@ -209,29 +218,47 @@ def fit_expression(
     _check_points(points)
     _check_code(identity_code, identity.code_dim, "identity_code")
     _check_code(initial_code, expression.config.expression_dim, "initial_code")
-    observed = points.detach()[None]
+    observed = points.detach()
+    subsets = _point_subsets(len(observed), params, observed.device)
     identity_codes = identity_code.detach()[None]
     with torch.no_grad():
         identity_features = identity.identity_features(identity_codes)
     if not bool(torch.isfinite(identity_features).all()):
         raise ValueError("identity_code gives non-finite anchor positions")
-    previous_roots: torch.Tensor | None = None
+    # Every point's latest root, the warm start of its next Newton search; before the
+    # first step, x_obs - F(x_obs) at the initial code.
+    with torch.no_grad():
+        roots = observed - expression(observed[None], initial_code.detach()[None], identity_features)[0]
 
     def loss(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        nonlocal previous_roots
         codes = code[None]
-        previous_roots = invert_deformation(
-            expression, observed, codes, identity_features, iterations=params.root_iterations, initial=previous_roots
+        rows = next(subsets)
+        posed = observed[rows][None]
+        found = invert_deformation(
+            expression, posed, codes, identity_features, iterations=params.root_iterations, initial=roots[rows][None]
         )
         # As in fit_identity: a NaN point would get SDF 0 on the sparse path, not NaN.
-        if not bool(torch.isfinite(previous_roots).all()):
+        if not bool(torch.isfinite(found).all()):
             raise FloatingPointError("canonical correspondences are non-finite")
-        canonical = canonical_points_with_gradient(expression, previous_roots, observed, codes, identity_features)
+        roots[rows] = found[0]
+        canonical = canonical_points_with_gradient(expression, found, posed, codes, identity_features)
         data = identity(canonical, identity_codes).abs().mean()
         return data + params.expression_regularisation * code.square().sum(), data
 
     code, losses, seconds = _minimise(loss, initial_code, params.expression_steps, params, "expression")
     return ExpressionFit(code=code, losses=losses, seconds=seconds)
+
+
+def _point_subsets(count: int, params: NeuralFitParams, device: torch.device) -> Iterator[torch.Tensor]:
+    """Row indices of each step's points: all of them, or a fresh random subset of
+    ``params.batch_points`` (without replacement), reproducible from ``params.seed``."""
+    if params.batch_points == 0 or params.batch_points >= count:
+        every = torch.arange(count, device=device)
+        while True:
+            yield every
+    generator = torch.Generator().manual_seed(params.seed)
+    while True:
+        yield torch.randperm(count, generator=generator)[: params.batch_points].to(device)
 
 
 def _check_points(points: torch.Tensor) -> None:

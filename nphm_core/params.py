@@ -398,6 +398,9 @@ class EvaluateFitParams(Section):
     root_iterations: int = Field(
         2, ge=1, description="Newton iterations of the canonical-correspondence search per step (warm-started)."
     )
+    batch_points: int = Field(
+        0, ge=0, description="Points per neural fit step, a fresh random subset each step; 0 uses all of them."
+    )
     linear_iterations: int = Field(15, ge=1, description="Correspondence rounds of the PCA fits.")
     linear_landmark_weight: float = Field(
         1.0, ge=0.0, description="Landmark weight of the PCA fits (relative to the mean point term)."

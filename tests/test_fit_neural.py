@@ -286,3 +286,37 @@ def test_non_finite_or_misshapen_inputs_are_rejected_before_fitting(toy_identity
         fit_identity(network, points[:5], torch.zeros(59), params)
     with pytest.raises(ValueError, match="halve_at"):
         NeuralFitParams(halve_at=(0.5, 1.0))
+
+
+def test_fits_on_random_point_subsets_recover_the_same_answers(toy_identity, face_expression):
+    """batch_points = 60 of the 300 observed points per step: the identity fit still
+    reaches the points (mean |SDF| over all 300, not only the last subset) and the
+    expression fit still finds TRUE_EXPRESSION; the subsets are reproducible from the seed.
+    """
+    network, codes = toy_identity
+    target_code = codes[0]
+    points = level_set_points(network, target_code, front_directions(OBSERVED_POINTS, seed=0) * RADII[0])
+    params = NeuralFitParams(identity_steps=200, expression_steps=150, batch_points=60, seed=3)
+
+    fit = fit_identity(network, points, codes.mean(dim=0), params)
+    again = fit_identity(network, points, codes.mean(dim=0), params)
+    full = fit_identity(network, points, codes.mean(dim=0), dataclasses.replace(params, batch_points=0))
+    torch.testing.assert_close(fit.code, again.code, rtol=0.0, atol=0.0)
+    assert not torch.equal(fit.code, full.code)
+    mean_error = mean_abs_sdf(network, points, codes.mean(dim=0))
+    assert mean_abs_sdf(network, points, fit.code) < mean_error / 20
+
+    identity, _ = toy_identity
+    expression, identity_code, features = face_expression
+    canonical = level_set_points(
+        identity, identity_code, front_directions(OBSERVED_POINTS, seed=2) * RADII[EXPRESSION_SUBJECT]
+    )
+    with torch.no_grad():
+        observed = expression.deform(canonical[None], TRUE_EXPRESSION[None], features)[0]
+    expression_fit = fit_expression(identity, identity_code, expression, observed, torch.zeros(4), params)
+    torch.testing.assert_close(expression_fit.code, TRUE_EXPRESSION, atol=0.01, rtol=0.0)
+
+
+def test_batch_points_must_be_non_negative():
+    with pytest.raises(ValueError, match="batch_points"):
+        NeuralFitParams(batch_points=-1)
