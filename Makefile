@@ -34,7 +34,8 @@ ICT_NPZ := ../shared/data/ict-facekit/ict_facekit_light.npz
 # and evaluated end to end in about two hours on 2 CPU cores. It runs as a DVC experiment
 # in a temporary copy (`dvc exp show` lists it; `dvc exp apply ict-protocol` brings it
 # into the workspace).
-ICT_PROTOCOL := -S data.source=ict -S data.subjects=40 -S split.held_out=6 \
+# The experiment runs in .dvc/tmp/exps/, so the kit's path is made absolute here.
+ICT_PROTOCOL := -S data.source=ict -S data.ict_path=$(abspath $(ICT_NPZ)) -S data.subjects=40 -S split.held_out=6 \
 	-S 'data.expressions=[neutral_open,smile,brow_raise,mouth_open,jaw_left]' \
 	-S nphm.identity.hidden=128 -S nphm.identity.global_dim=64 -S nphm.identity.local_dim=32 \
 	-S npm.identity.hidden=384 -S nphm.expression.hidden=256 -S npm.expression.hidden=256 \
