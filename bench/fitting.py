@@ -2,13 +2,15 @@
 
 Times the evaluate stage's NPHM path for one scan at the network sizes and step counts
 of ``make repro-ict`` (identity: K = 39 symmetric, codes 64 + 40 x 32, members 4 x 128;
-expression: code 32, 4 x 256; 1000 identity steps, 500 expression steps, 5000 points):
+expression: code 32, 4 x 256; 600 identity steps, 300 expression steps, 5000 points of
+which each step sees a random 1000):
 the identity fit plus marching cubes at 129^3, and one expression fit. The networks are
 untrained (fitting time does not depend on what they learned, only on their size and
 the step counts); points are on the synthetic head template's front. Target: under 60 s
 per scan.
 
-    python -m bench.fitting --out bench/results/fitting.json [--identity-steps 1000] [--expression-steps 500]
+    python -m bench.fitting --out bench/results/fitting.json [--identity-steps 600] \
+        [--expression-steps 300] [--batch-points 1000]
 """
 
 from __future__ import annotations
@@ -38,10 +40,10 @@ logger = logging.getLogger("bench.fitting")
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--identity-steps", type=int, default=1000)
-    parser.add_argument("--expression-steps", type=int, default=500)
+    parser.add_argument("--identity-steps", type=int, default=600)
+    parser.add_argument("--expression-steps", type=int, default=300)
     parser.add_argument("--points", type=int, default=5000)
-    parser.add_argument("--batch-points", type=int, default=0, help="points per step (0: all)")
+    parser.add_argument("--batch-points", type=int, default=1000, help="points per step (0: all)")
     parser.add_argument("--hidden", type=int, default=128)
     parser.add_argument("--expression-hidden", type=int, default=256)
     args = parser.parse_args()
