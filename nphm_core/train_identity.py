@@ -75,15 +75,21 @@ def load_identity_data(layout: Layout, subjects: list[SubjectId]) -> IdentityDat
     return IdentityData(list(subjects), samples, neutral, bounds)
 
 
-def anchor_regions(layout: Layout, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
-    """(eligible, face): (V,) bool over the registration vertices; anchors sit on the outer
-    surface (no mouth or eye interior), denser on the face region."""
-    topology = np.load(layout.registration_topology())
+def registration_regions(layout: Layout, vertex_count: int) -> np.ndarray:
+    """(V,) uint8 :class:`Region` of each registration vertex: the template model's labels,
+    FACE for the vertices the upsampling added beyond them (they lie on the face)."""
     regions = np.full(vertex_count, Region.FACE, dtype=np.uint8)
     model_regions = template_model(layout).vertex_regions
     if model_regions is not None:
         regions[: len(model_regions)] = model_regions
-    eligible = np.isin(regions, [Region.FACE, Region.HEAD, Region.NECK])
+    return regions
+
+
+def anchor_regions(layout: Layout, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
+    """(eligible, face): (V,) bool over the registration vertices; anchors sit on the outer
+    surface (no mouth or eye interior), denser on the face region."""
+    topology = np.load(layout.registration_topology())
+    eligible = np.isin(registration_regions(layout, vertex_count), [Region.FACE, Region.HEAD, Region.NECK])
     return eligible, topology["face_mask"] & eligible
 
 
@@ -242,6 +248,7 @@ class IdentityModel:
     codes: torch.Tensor  # (S, D) training codes
     subjects: list[str]
     bounds: np.ndarray  # (2, 3)
+    fingerprint: str  # of the training run that wrote the checkpoint
 
 
 def load_identity_model(layout: Layout, model: str, device: torch.device | str = "cpu") -> IdentityModel:
@@ -262,7 +269,13 @@ def load_identity_model(layout: Layout, model: str, device: torch.device | str =
     network.load_state_dict(state["network"])
     network.to(device).eval()
     codes = state["codes"]["embedding.weight"].to(device)
-    return IdentityModel(network, codes, description["subjects"], np.asarray(description["bounds"], dtype=np.float32))
+    return IdentityModel(
+        network,
+        codes,
+        description["subjects"],
+        np.asarray(description["bounds"], dtype=np.float32),
+        state["fingerprint"],
+    )
 
 
 def sdf_function(network: IdentityNetwork, code: torch.Tensor, batch: int = 65536):
@@ -302,11 +315,8 @@ def mesh_coarse_resolution(resolution: int, minimum: int = 17) -> int:
 def outer_faces(layout: Layout, faces: np.ndarray) -> np.ndarray:
     """(F,) bool: registration triangles on the outer surface (not the mouth interior,
     which no scanner sees), the part of a mesh baseline that metrics sample."""
-    eligible, _ = anchor_regions(layout, int(faces.max()) + 1)
-    model_regions = template_model(layout).vertex_regions
-    visible = eligible.copy()
-    if model_regions is not None:
-        visible[: len(model_regions)] |= model_regions == Region.EYE
+    regions = registration_regions(layout, int(faces.max()) + 1)
+    visible = np.isin(regions, [Region.FACE, Region.HEAD, Region.NECK, Region.EYE])
     return visible[faces].all(axis=1)
 
 

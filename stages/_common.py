@@ -3,17 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import logging
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from nphm_core.atomic import write_json
 from nphm_core.errors import ParamsError
 from nphm_core.layout import Layout
 from nphm_core.params import BaseParams, ModelParams, Section, describe_section, load_params_file, parse_section
 from nphm_core.runner import StageReport, code_fingerprint
+
+if TYPE_CHECKING:
+    from nphm_core.training import Distributed
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
@@ -86,3 +92,23 @@ def finish(context: StageContext, report: StageReport, metrics: dict) -> None:
     if report.records and not report.ok_items:
         print(f"{report.stage}: every item failed; see {context.layout.report(report.stage)}", file=sys.stderr)
         raise SystemExit(1)
+
+
+@contextlib.contextmanager
+def training_session(stage: str, context: StageContext) -> Iterator["Distributed"]:
+    """This process's place in a (possibly ``torchrun``) training run on ``base.device``.
+
+    A :class:`~nphm_core.training.TrainingError` ends the stage with its one line on
+    stderr and status 1; the process group is closed either way.
+    """
+    # Imported here: torch would slow every other stage's start.
+    from nphm_core.training import TrainingError, close_distributed, init_distributed
+
+    distributed = init_distributed(context.base.device)
+    try:
+        yield distributed
+    except TrainingError as error:
+        print(f"{stage}: {error}", file=sys.stderr)
+        raise SystemExit(1) from None
+    finally:
+        close_distributed()

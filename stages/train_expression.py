@@ -7,7 +7,6 @@ Run directly or under ``torchrun --nproc-per-node N -m stages.train_expression``
 from __future__ import annotations
 
 import logging
-import sys
 
 import torch
 
@@ -16,8 +15,7 @@ from nphm_core.params import TrainExpressionParams
 from nphm_core.runner import fingerprint
 from nphm_core.train_expression import held_back_error_mm, train_expression_model
 from nphm_core.train_identity import load_identity_model
-from nphm_core.training import TrainingError, close_distributed, init_distributed, load_checkpoint
-from stages._common import start
+from stages._common import start, training_session
 
 logger = logging.getLogger("train_expression")
 
@@ -25,11 +23,11 @@ logger = logging.getLogger("train_expression")
 def main(argv: list[str] | None = None) -> None:
     context = start("train_expression", __doc__, {"train_expression": TrainExpressionParams}, argv, with_model=True)
     layout, params, model = context.layout, context.sections["train_expression"], context.model
-    distributed = init_distributed(context.base.device)
-    try:
+    with training_session("train_expression", context) as distributed:
         identity = load_identity_model(layout, model, distributed.device)
-        identity_step = load_checkpoint(layout.checkpoint("identity", model))["fingerprint"]
-        run = fingerprint(params, context.sections["model"].expression, context.base.seed, context.code, identity_step)
+        run = fingerprint(
+            params, context.sections["model"].expression, context.base.seed, context.code, identity.fingerprint
+        )
         network, codes, data, result = train_expression_model(
             layout, model, context.sections["model"].expression, params, identity, context.base.seed, distributed, run
         )
@@ -53,11 +51,6 @@ def main(argv: list[str] | None = None) -> None:
             }
             write_json(layout.metrics(layout.training_stage("expression", model)), metrics)
             logger.info("%s: held-back correspondence error %.3f mm", model, metrics["held_back_error_mm_mean"])
-    except TrainingError as error:
-        print(f"train_expression: {error}", file=sys.stderr)
-        raise SystemExit(1) from None
-    finally:
-        close_distributed()
 
 
 if __name__ == "__main__":

@@ -14,8 +14,7 @@ from nphm_core.atomic import write_json
 from nphm_core.params import TrainIdentityParams
 from nphm_core.runner import fingerprint, read_report
 from nphm_core.train_identity import train_identity_model, training_reconstruction_metrics, write_previews
-from nphm_core.training import TrainingError, close_distributed, init_distributed
-from stages._common import start
+from stages._common import start, training_session
 
 logger = logging.getLogger("train_identity")
 
@@ -27,11 +26,10 @@ def main(argv: list[str] | None = None) -> None:
     if not records:
         print("train_identity: no sampled training subject; see data/sample_sdf/report.json", file=sys.stderr)
         raise SystemExit(1)
-    distributed = init_distributed(context.base.device)
     run = fingerprint(
         params, context.sections["model"].identity, context.base.seed, context.code, [r.fingerprint for r in records]
     )
-    try:
+    with training_session("train_identity", context) as distributed:
         network, codes, data, result = train_identity_model(
             layout,
             model,
@@ -70,11 +68,6 @@ def main(argv: list[str] | None = None) -> None:
                 metrics[model]["head"]["chamfer_l1_mm"],
                 metrics["global_pca"]["head"]["chamfer_l1_mm"],
             )
-    except TrainingError as error:
-        print(f"train_identity: {error}", file=sys.stderr)
-        raise SystemExit(1) from None
-    finally:
-        close_distributed()
 
 
 if __name__ == "__main__":

@@ -124,3 +124,20 @@ def test_two_torchrun_processes_give_the_one_process_loss_curve(spheres, tmp_pat
     assert len(single) == len(double) == 6
     np.testing.assert_allclose(double, single, rtol=1e-4)
     assert single[-1] < single[0]
+
+
+def test_a_training_stage_without_its_identity_model_exits_with_one_line(tmp_path):
+    """train_expression on an empty project root: status 1 and one stderr line naming the
+    missing identity model (the training session's error path)."""
+    result = subprocess.run(
+        [sys.executable, "-m", "stages.train_expression", "--root", str(tmp_path), "--params", "params.yaml"],
+        cwd=PROJECT_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 1, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.startswith("train_expression:")]
+    assert len(lines) == 1, result.stderr
+    assert "identity model of 'nphm' missing or unreadable" in lines[0] and str(tmp_path) in lines[0]
+    assert "Traceback" not in result.stderr
