@@ -189,6 +189,38 @@ stages:
       - metrics/train_pca.json:
           cache: false
 
+  tune_pca:
+    cmd: python -m stages.tune_pca
+    deps:
+      - stages/tune_pca.py
+      - stages/_common.py
+      - nphm_core
+      - data/acquire
+      - data/backproject
+      - data/rigid_align
+      - data/arap_refine
+      - data/sample_sdf
+    params:
+      - base
+      - tune_pca
+      - train_pca
+      - nphm.identity
+      - evaluate.depth_size
+      - evaluate.fov_deg
+      - evaluate.max_incidence_deg
+      - evaluate.points
+      - evaluate.noise_mm
+      - evaluate.min_points
+      - evaluate.fit.linear_iterations
+      - evaluate.fit.linear_landmark_weight
+      - evaluate.fit.cutoff_mm
+    outs:
+      - data/tune_pca:
+          persist: true
+    metrics:
+      - metrics/tune_pca.json:
+          cache: false
+
   # The identity and expression stages run under torchrun: set
   # train_*.optimiser.processes for several processes (DDP over gloo on CPU, NCCL on GPU).
   train_identity:
@@ -292,6 +324,7 @@ stages:
       - data/rigid_align
       - data/arap_refine
       - data/train_pca
+      - data/tune_pca
       - data/train_identity
       - data/train_identity_npm
       - data/train_expression

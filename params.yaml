@@ -149,6 +149,11 @@ train_pca:
   local_components: 10
   coverage: 0.001
 
+tune_pca:                    # the PCA fits' ridge weight, chosen on validation subjects
+  validation_subjects: 2
+  regularisation_grid: [0.01, 0.1, 1.0, 10.0, 100.0]
+  metric_points: 50000
+
 train_identity:
   optimiser:
     steps: 600
@@ -220,5 +225,4 @@ evaluate:
     batch_points: 0
     linear_iterations: 15
     linear_landmark_weight: 1.0
-    linear_regularisation: 1.0
     cutoff_mm: 10.0

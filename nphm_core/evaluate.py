@@ -33,11 +33,11 @@ from nphm_core.frontend import read_lifted, read_transform
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.layout import Layout, ScanId, SubjectId
 from nphm_core.morphable import MM_PER_CANONICAL_UNIT, Region
-from nphm_core.params import EvaluateParams, FlameFitParams, RenderParams
+from nphm_core.params import EvaluateFitParams, EvaluateParams, FlameFitParams, RenderParams
 from nphm_core.pca_models import HeadPCA
 from nphm_core.render import cast_image, frontal_camera
 from nphm_core.scan_io import Scan, load_scan, save_scan
-from nphm_core.surface_metrics import sample_surface
+from nphm_core.surface_metrics import SurfaceSamples, sample_surface
 from nphm_core.train_expression import load_expression_model
 from nphm_core.train_identity import load_identity_model, outer_faces, reconstruct, surface_comparison
 from nphm_core.training import TrainingError
@@ -100,16 +100,83 @@ def _pca_model(path: Path) -> HeadPCA:
 
 @dataclasses.dataclass
 class Reconstruction:
+    """A method's mesh of one scan, canonical frame, NPHM units; ``sampled_faces`` (F,)
+    bool marks the triangles the metrics sample (None: all)."""
+
     vertices: np.ndarray
     faces: np.ndarray
     sampled_faces: np.ndarray | None
     seconds: float
 
 
+def registration_topology(layout: Layout) -> dict:
+    """The registration topology (faces, face mask, landmark embedding) with ``outer``, the
+    (F,) bool outer-surface triangles, and ``data_vertices``, the vertices a mesh fit
+    matches observed points to."""
+    topology = dict(np.load(layout.registration_topology()))
+    topology["outer"] = outer_faces(layout, topology["faces"])
+    topology["data_vertices"] = np.unique(topology["faces"][topology["outer"]])
+    return topology
+
+
+def linear_reconstruction(
+    model: HeadPCA, observed: DepthInput, topology: dict, fit: EvaluateFitParams, regularisation: float
+) -> Reconstruction:
+    """Global or Local PCA fitted to one depth input, identity and expression jointly,
+    with ridge weight ``regularisation`` (mm^2 per squared coefficient) on both."""
+    params = LinearFitParams(
+        iterations=fit.linear_iterations,
+        landmark_weight=fit.linear_landmark_weight,
+        identity_regularisation=regularisation,
+        expression_regularisation=regularisation,
+        cutoff_mm=fit.cutoff_mm,
+    )
+    started = time.perf_counter()
+    result = fit_linear_model(
+        model,
+        PointObservation(observed.points, observed.normals, observed.landmarks),
+        topology["data_vertices"],
+        topology["landmark_corners"],
+        topology["landmark_bary"],
+        params,
+    )
+    return Reconstruction(result.vertices, topology["faces"], topology["outer"], time.perf_counter() - started)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanTruth:
+    """What a reconstruction is measured against: samples of the scan's surface and the
+    subject's registration of the scan (which cuts both into head and face regions)."""
+
+    samples: SurfaceSamples
+    registration: np.ndarray
+
+
+def scan_truth(layout: Layout, scan_id: ScanId, scan: Scan, count: int, rng: np.random.Generator) -> ScanTruth:
+    return ScanTruth(sample_surface(scan.vertices, scan.faces, count, rng), load_scan(layout.registration(scan_id)).vertices)
+
+
+def compare(
+    reconstruction: Reconstruction, truth: ScanTruth, face_mask: np.ndarray, count: int, rng: np.random.Generator
+) -> dict[str, dict[str, float]]:
+    """{"head": metrics, "face": metrics} of a reconstruction against the scan."""
+    return surface_comparison(
+        reconstruction.vertices,
+        reconstruction.faces,
+        truth.samples,
+        truth.registration,
+        face_mask,
+        count,
+        rng,
+        reconstruction.sampled_faces,
+    )
+
+
 @dataclasses.dataclass(frozen=True)
 class EvaluateStep:
     """Picklable per-subject work of the ``evaluate`` stage; ``expressions`` maps each
-    held-out subject to its registered expressions (the canonical one first)."""
+    held-out subject to its registered expressions (the canonical one first),
+    ``linear_regularisation`` each PCA model to its ridge weight (chosen by ``tune_pca``)."""
 
     layout: Layout
     params: EvaluateParams
@@ -117,6 +184,7 @@ class EvaluateStep:
     canonical_expression: str
     seed: int
     expressions: dict[str, tuple[str, ...]]
+    linear_regularisation: dict[str, float]
     torch_threads: int = 1
 
     def _neural_fit_params(self) -> NeuralFitParams:
@@ -163,26 +231,11 @@ class EvaluateStep:
             results[scan_id] = Reconstruction(posed, mesh.faces, None, time.perf_counter() - started)
         return results
 
-    def _linear(self, name: str, scan_id: ScanId, observed: DepthInput, topology: dict) -> Reconstruction:
+    def _linear(self, name: str, observed: DepthInput, topology: dict) -> Reconstruction:
+        if name not in self.linear_regularisation:
+            raise TrainingError(f"{self.layout.pca_regularisation()}: no ridge weight chosen for {name}; run tune_pca")
         model = _pca_model(self.layout.pca_model(name))
-        fit = self.params.fit
-        params = LinearFitParams(
-            iterations=fit.linear_iterations,
-            landmark_weight=fit.linear_landmark_weight,
-            identity_regularisation=fit.linear_regularisation,
-            expression_regularisation=fit.linear_regularisation,
-            cutoff_mm=fit.cutoff_mm,
-        )
-        started = time.perf_counter()
-        result = fit_linear_model(
-            model,
-            PointObservation(observed.points, observed.normals, observed.landmarks),
-            topology["data_vertices"],
-            topology["landmark_corners"],
-            topology["landmark_bary"],
-            params,
-        )
-        return Reconstruction(result.vertices, topology["faces"], topology["outer"], time.perf_counter() - started)
+        return linear_reconstruction(model, observed, topology, self.params.fit, self.linear_regularisation[name])
 
     def _flame(self, observed: DepthInput) -> Reconstruction:
         model = template_model(self.layout)
@@ -199,9 +252,7 @@ class EvaluateStep:
         layout, params = self.layout, self.params
         scan_ids = [ScanId(subject.subject, expression) for expression in self.expressions[subject.subject]]
         rng = np.random.default_rng([self.seed, int.from_bytes(subject.subject.encode(), "little") % 2**32])
-        topology = dict(np.load(layout.registration_topology()))
-        topology["outer"] = outer_faces(layout, topology["faces"])
-        topology["data_vertices"] = np.unique(topology["faces"][topology["outer"]])
+        topology = registration_topology(layout)
         results: dict[str, dict] = {str(scan_id): {} for scan_id in scan_ids}
         inputs, truths = {}, {}
         for scan_id in scan_ids:
@@ -217,27 +268,14 @@ class EvaluateStep:
                 normals=inputs[scan_id].normals,
                 landmarks=inputs[scan_id].landmarks,
             )
-            truths[scan_id] = (
-                sample_surface(scan.vertices, scan.faces, params.metric_points, rng),
-                load_scan(layout.registration(scan_id)).vertices,
-            )
+            truths[scan_id] = scan_truth(layout, scan_id, scan, params.metric_points, rng)
 
         def score(scan_id: ScanId, method: str, reconstruction: Reconstruction) -> None:
             save_scan(
                 layout.evaluation_mesh(scan_id, method),
                 Scan(vertices=reconstruction.vertices, faces=reconstruction.faces),
             )
-            truth, registration = truths[scan_id]
-            metrics = surface_comparison(
-                reconstruction.vertices,
-                reconstruction.faces,
-                truth,
-                registration,
-                topology["face_mask"],
-                params.metric_points,
-                rng,
-                reconstruction.sampled_faces,
-            )
+            metrics = compare(reconstruction, truths[scan_id], topology["face_mask"], params.metric_points, rng)
             results[str(scan_id)][method] = {**metrics, "seconds_per_fit": reconstruction.seconds}
 
         for method in params.methods:
@@ -251,7 +289,7 @@ class EvaluateStep:
                     for scan_id, observed in inputs.items():
                         try:
                             fitted[scan_id] = (
-                                self._linear(method, scan_id, observed, topology)
+                                self._linear(method, observed, topology)
                                 if method in LINEAR
                                 else self._flame(observed)
                             )

@@ -182,6 +182,14 @@ class Layout:
         """A linear baseline (``global_pca`` or ``local_pca``): identity and expression."""
         return self.stage_dir("train_pca") / f"{name}.npz"
 
+    def validation_pca_model(self, name: str) -> Path:
+        """A linear baseline fitted without the validation subjects (stage ``tune_pca``)."""
+        return self.stage_dir("tune_pca") / f"{name}.npz"
+
+    def pca_regularisation(self) -> Path:
+        """The ridge weight of each linear baseline's fit, chosen on validation subjects."""
+        return self.stage_dir("tune_pca") / "regularisation.json"
+
     # training (one folder per stage and model) -------------------------------------------
     def training_stage(self, phase: str, model: str) -> str:
         """Stage name of training ``phase`` (identity / expression) of ``model``: the NPHM

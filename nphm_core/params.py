@@ -8,6 +8,7 @@ descriptions double as the stages' ``--help`` text.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Literal, TypeVar
 
@@ -381,6 +382,27 @@ class TrainPcaParams(Section):
     )
 
 
+class TunePcaParams(Section):
+    """Choosing the ridge weight of the PCA fits on validation subjects, never on held-out ones."""
+
+    validation_subjects: int = Field(
+        2, ge=1, description="The last N training subjects, left out of the PCA refit and fitted at every weight."
+    )
+    regularisation_grid: list[float] = Field(
+        default_factory=lambda: [0.01, 0.1, 1.0, 10.0, 100.0],
+        min_length=1,
+        description="Candidate ridge weights, mm^2 per squared coefficient (coefficients ~N(0, 1)).",
+    )
+    metric_points: int = Field(50000, ge=1000, description="Points sampled on each surface for the validation Chamfer.")
+
+    @pydantic.field_validator("regularisation_grid")
+    @classmethod
+    def _non_negative(cls, grid: list[float]) -> list[float]:
+        if any(not (math.isfinite(weight) and weight >= 0) for weight in grid):
+            raise ValueError(f"weights must be finite and non-negative, got {grid}")
+        return sorted(set(grid))
+
+
 class EvaluateFitParams(Section):
     """Fitting of every method to the depth points of one held-out scan."""
 
@@ -405,7 +427,6 @@ class EvaluateFitParams(Section):
     linear_landmark_weight: float = Field(
         1.0, ge=0.0, description="Landmark weight of the PCA fits (relative to the mean point term)."
     )
-    linear_regularisation: float = Field(1.0, ge=0.0, description="Ridge weight on the PCA coefficients (~N(0, 1)).")
     cutoff_mm: float = Field(10.0, gt=0.0, description="PCA fits ignore point pairs farther apart than this, mm.")
 
 

@@ -118,7 +118,10 @@ def write_report(
     methods: list[str],
     canonical_expression: str,
     held_out: list[str],
+    linear_regularisation: dict[str, float],
 ) -> None:
+    """``reports/evaluation.md`` and its figure; ``linear_regularisation``: the PCA fits'
+    ridge weight per model, as chosen by ``tune_pca``."""
     rows = evaluation_rows(report, canonical_expression)
     failures = [
         (task, method, row["scan"], row["error"])
@@ -136,6 +139,14 @@ def write_report(
         "Each method sees only the points of one frontal depth map of each scan (the mesh "
         "baselines also its 68 landmarks); metrics are against the whole scan, in the face "
         "region (tables below) and the head above the torso cut. Written by `python -m stages.evaluate`.",
+        "",
+        "Ridge weight of the PCA fits, chosen by `tune_pca` on validation subjects (the last "
+        "training subjects, left out of a PCA refit), never on the held-out ones: "
+        + (
+            ", ".join(f"{NAMES[name]} {weight:g}" for name, weight in sorted(linear_regularisation.items()))
+            or "none chosen"
+        )
+        + " (mm^2 per squared coefficient).",
         "",
         "## Identity (neutral scans; paper Table 2)",
         "",

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -43,9 +45,15 @@ def training_registrations(layout: Layout, subjects: list[SubjectId]) -> tuple[n
 
 
 def fit_baselines(
-    layout: Layout, subjects: list[SubjectId], params: TrainPcaParams, anchor_params: IdentityModelParams
+    layout: Layout,
+    subjects: list[SubjectId],
+    params: TrainPcaParams,
+    anchor_params: IdentityModelParams,
+    model_path: Callable[[str], Path] | None = None,
 ) -> dict:
-    """Fit and save both baselines; returns their component counts."""
+    """Fit both baselines to ``subjects`` and save them (default: ``layout.pca_model``);
+    returns their component counts."""
+    model_path = model_path or layout.pca_model
     neutral, posed, owner = training_registrations(layout, subjects)
     deltas = expression_deltas(neutral, posed, owner)
     global_model = HeadPCA(fit_pca(neutral, params.identity_components), fit_pca(deltas, params.expression_components))
@@ -63,7 +71,7 @@ def fit_baselines(
     local_model = HeadPCA(fit_local_pca(neutral, **regional), fit_local_pca(deltas, **regional))
     summary = {}
     for name, model in zip(PCA_MODELS, (global_model, local_model)):
-        model.save(layout.pca_model(name))
+        model.save(model_path(name))
         summary[name] = {
             "identity_components": model.identity.components,
             "expression_components": model.expression.components,

@@ -12,6 +12,7 @@ from nphm_core.params import EvaluateParams, FlameFitParams, SampleSdfParams, Sp
 from nphm_core.report import write_report
 from nphm_core.runner import fingerprint, run_stage, scans_by_subject
 from nphm_core.split import split_subjects
+from nphm_core.tune_pca import read_regularisation
 from stages._common import finish, start, torch_threads_per_worker
 
 
@@ -20,8 +21,8 @@ def model_artifacts_fingerprint(layout: Layout, methods: list[str]) -> str:
     paths = {
         "nphm": [layout.checkpoint("identity", "nphm"), layout.checkpoint("expression", "nphm")],
         "npm": [layout.checkpoint("identity", "npm"), layout.checkpoint("expression", "npm")],
-        "global_pca": [layout.pca_model("global_pca")],
-        "local_pca": [layout.pca_model("local_pca")],
+        "global_pca": [layout.pca_model("global_pca"), layout.pca_regularisation()],
+        "local_pca": [layout.pca_model("local_pca"), layout.pca_regularisation()],
         "flame": [layout.template_model()],
     }
     digest = hashlib.sha256()
@@ -46,6 +47,7 @@ def main(argv: list[str] | None = None) -> None:
     items, skipped = registered.items(held_out)
     expressions = registered.expressions
     ordered = {s: tuple(sorted(e, key=lambda name: (name != canonical, name))) for s, e in expressions.items()}
+    regularisation = read_regularisation(layout)
     step = EvaluateStep(
         layout,
         params,
@@ -53,6 +55,7 @@ def main(argv: list[str] | None = None) -> None:
         canonical,
         context.base.seed,
         ordered,
+        regularisation,
         torch_threads_per_worker(context, len(items)),
     )
     stage_fingerprint = fingerprint(
@@ -68,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
         items=items, skipped=skipped, record_path=lambda subject: layout.subject_record("evaluate", subject),
     )  # fmt: skip
     metrics = evaluate_metrics(report, canonical, params.methods)
-    write_report(layout, metrics, report, params.methods, canonical, [s.subject for s in held_out])
+    write_report(layout, metrics, report, params.methods, canonical, [s.subject for s in held_out], regularisation)
     finish(context, report, metrics)
 
 

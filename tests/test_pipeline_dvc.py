@@ -50,7 +50,7 @@ def _run(root: Path, *args: str) -> subprocess.CompletedProcess:
 
 TINY = {
     "base.executor.workers": 2,
-    "data.subjects": 3,
+    "data.subjects": 4,
     "data.expressions": ["neutral_open", "smile"],
     "data.scanner.vertices": 20000,
     "flame_fit.iterations": 120,
@@ -72,6 +72,9 @@ TINY = {
     "train_identity.previews": 1,
     "train_expression.optimiser.steps": 6,
     "train_expression.batch_scans": 4,
+    "tune_pca.validation_subjects": 1,
+    "tune_pca.regularisation_grid": [0.1, 10.0],
+    "tune_pca.metric_points": 2000,
     "evaluate.points": 2000,
     "evaluate.min_points": 500,
     "evaluate.metric_points": 5000,
@@ -99,7 +102,7 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
         metrics = json.loads((root / "metrics" / f"{stage}.json").read_text())
         assert metrics.get("seconds_per_scan", metrics.get("seconds_per_subject")) > 0
     landmarks = json.loads((root / "metrics/landmarks.json").read_text())
-    assert landmarks["scans"] == 6 and landmarks["detection_rate"] >= 0.75
+    assert landmarks["scans"] == 8 and landmarks["detection_rate"] >= 0.75
     rigid = json.loads((root / "metrics/rigid_align.json").read_text())
     assert rigid["rotation_error_deg_median"] < 5.0
     assert rigid["scale_error_pct_median"] < 8.0
@@ -135,7 +138,7 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     npm = json.loads((root / "metrics/train_identity_npm.json").read_text())
     assert npm["final_loss"]["anchors"] == 0.0 and npm["final_loss"]["symmetry"] == 0.0
     expression = json.loads((root / "metrics/train_expression.json").read_text())
-    assert expression["scans"] == 4 and expression["held_back_error_mm_mean"] > 0
+    assert expression["scans"] == 6 and expression["held_back_error_mm_mean"] > 0
     assert (root / "dvclive/train_identity/plots/metrics/loss/total.tsv").exists()
     assert (root / "previews/train_identity/samples.png").exists()
     plots = _run(root, "plots", "show", "--json")
@@ -144,6 +147,13 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     # Evaluation on the held-out subject: every method fitted, the metrics' exact shape.
     evaluated = _run(root, "repro", "evaluate")
     assert evaluated.returncode == 0, evaluated.stderr[-3000:]
+    # The PCA fits' ridge weight was chosen on the last training subject, not the held-out one.
+    assert "Running stage 'tune_pca'" in evaluated.stdout
+    tuned = json.loads((root / "metrics/tune_pca.json").read_text())
+    assert tuned["validation_subjects"] == ["002"] and tuned["refit_subjects"] == 2
+    for name in ("global_pca", "local_pca"):
+        assert tuned[name]["regularisation"] in (0.1, 10.0) and tuned[name]["scans"] == 2
+        assert all(value > 0 for value in tuned[name]["face_chamfer_l1_mm"].values())
     evaluation = json.loads((root / "metrics/evaluate.json").read_text())
     methods = {"nphm", "npm", "global_pca", "local_pca", "flame"}
     keys = {"chamfer_l1_mm", "normal_consistency", "fscore_1.5mm", "fscore_1mm", "fscore_5mm", "seconds_per_fit"}
