@@ -33,7 +33,7 @@ ICT_NPZ := ../shared/data/ict-facekit/ict_facekit_light.npz
 # expressions each, networks at the paper's code sizes with narrower members, trained
 # and evaluated end to end in about two hours on 2 CPU cores. It runs as a DVC experiment
 # in a temporary copy (`dvc exp show` lists it; `dvc exp apply ict-protocol` brings it
-# into the workspace).
+# into the workspace); its params, metrics and report are then copied to reports/ict-protocol/.
 # The experiment runs in .dvc/tmp/exps/, so the kit's path is made absolute here.
 ICT_PROTOCOL := -S data.source=ict -S data.ict_path=$(abspath $(ICT_NPZ)) -S data.subjects=40 -S split.held_out=6 \
 	-S 'data.expressions=[neutral_open,smile,brow_raise,mouth_open,jaw_left]' \
@@ -47,6 +47,7 @@ ICT_PROTOCOL := -S data.source=ict -S data.ict_path=$(abspath $(ICT_NPZ)) -S dat
 
 repro-ict: setup
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n ict-protocol $(ICT_PROTOCOL)
+	$(BIN)/python -m stages.export_experiment ict-protocol
 
 # The paper's Table 4 ablations as DVC experiments on the current params (K = 39 with
 # symmetry is the workspace run itself); `dvc exp show --only-changed` compares them.
