@@ -20,6 +20,7 @@ from nphm_core.atomic import write_bytes
 from nphm_core.layout import Layout
 
 logger = logging.getLogger("export_experiment")
+
 EXPORTED = ("params.yaml", "dvc.lock", "metrics", "reports/evaluation.md", "reports/evaluation.png")
 """Paths (files or folders) copied from the experiment's commit."""
 
