@@ -151,7 +151,7 @@ train_pca:
 
 tune_pca:                    # the PCA fits' ridge weight, chosen on validation subjects
   validation_subjects: 2
-  regularisation_grid: [0.01, 0.1, 1.0, 10.0, 100.0]
+  regularisation_grid: [0.01, 0.1, 1.0, 10.0, 100.0, 1000.0]
   metric_points: 50000
 
 train_identity:
