@@ -154,6 +154,17 @@ def face_expression(toy_identity):
     return network, identity_code, features
 
 
+def deformed_front(identity, identity_code, expression, features) -> tuple[torch.Tensor, torch.Tensor]:
+    """(canonical, observed): subject EXPRESSION_SUBJECT's front level-set points and the
+    same points deformed by the expression network at TRUE_EXPRESSION, (N, 3) each."""
+    canonical = level_set_points(
+        identity, identity_code, front_directions(OBSERVED_POINTS, seed=2) * RADII[EXPRESSION_SUBJECT]
+    )
+    with torch.no_grad():
+        observed = expression.deform(canonical[None], TRUE_EXPRESSION[None], features)[0]
+    return canonical, observed
+
+
 def test_expression_fit_recovers_a_known_face_deformation(toy_identity, face_expression):
     """Observed: subject 1's front surface deformed by the network at TRUE_EXPRESSION
     (mean displacement 0.056 units). Fitted from the zero code, 150 steps.
@@ -165,11 +176,7 @@ def test_expression_fit_recovers_a_known_face_deformation(toy_identity, face_exp
     """
     identity, _ = toy_identity
     network, identity_code, features = face_expression
-    canonical = level_set_points(
-        identity, identity_code, front_directions(OBSERVED_POINTS, seed=2) * RADII[EXPRESSION_SUBJECT]
-    )
-    with torch.no_grad():
-        observed = network.deform(canonical[None], TRUE_EXPRESSION[None], features)[0]
+    canonical, observed = deformed_front(identity, identity_code, network, features)
     assert (observed - canonical).norm(dim=1).mean() > 0.04
 
     params = NeuralFitParams(expression_steps=150)
@@ -308,11 +315,7 @@ def test_fits_on_random_point_subsets_recover_the_same_answers(toy_identity, fac
 
     identity, _ = toy_identity
     expression, identity_code, features = face_expression
-    canonical = level_set_points(
-        identity, identity_code, front_directions(OBSERVED_POINTS, seed=2) * RADII[EXPRESSION_SUBJECT]
-    )
-    with torch.no_grad():
-        observed = expression.deform(canonical[None], TRUE_EXPRESSION[None], features)[0]
+    _, observed = deformed_front(identity, identity_code, expression, features)
     expression_fit = fit_expression(identity, identity_code, expression, observed, torch.zeros(4), params)
     torch.testing.assert_close(expression_fit.code, TRUE_EXPRESSION, atol=0.01, rtol=0.0)
 
