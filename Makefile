@@ -7,7 +7,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test repro repro-ict ablations bench clean-data
+.PHONY: setup lint test repro repro-ict ablations bench clean-data
 
 setup: $(STAMP)
 
@@ -21,7 +21,10 @@ $(STAMP): requirements/base.txt tools/opencv-shim/pyproject.toml pyproject.toml 
 	$(BIN)/python tools/check_env.py
 	touch $(STAMP)
 
-test: setup
+lint: setup
+	$(BIN)/ruff check nphm_core stages tests bench tools
+
+test: setup lint
 	$(BIN)/python -m pytest -q tests
 
 repro: setup

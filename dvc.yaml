@@ -1,15 +1,17 @@
 # The pipeline DAG. Per-scan outputs persist between runs: each stage's runner reuses a
 # scan's result when its params, code and upstream result are unchanged, so a killed or
-# partly failed run redoes only what is missing (see nphm_core/runner.py).
+# partly failed run redoes only what is missing (see nphm_core/core/runner.py).
 stages:
   acquire:
     cmd: python -m stages.acquire
     deps:
       - stages/acquire.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/geometry
+      - nphm_core/sources
     params:
-      - base
+      - base.seed
       - data
     outs:
       - data/acquire:
@@ -25,10 +27,11 @@ stages:
     deps:
       - stages/render.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/frontend
+      - nphm_core/geometry
       - data/acquire
     params:
-      - base
       - render
     outs:
       - data/render:
@@ -44,10 +47,11 @@ stages:
     deps:
       - stages/landmarks.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/frontend
+      - nphm_core/geometry
       - data/render
     params:
-      - base
       - landmarks
     outs:
       - data/landmarks:
@@ -63,13 +67,15 @@ stages:
     deps:
       - stages/backproject.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/frontend
+      - nphm_core/geometry
+      - nphm_core/sources/config.py
       - data/acquire
       - data/render
       - data/landmarks
       - data/ground_truth
     params:
-      - base
       - backproject
       - data.scan_units
     outs:
@@ -86,13 +92,15 @@ stages:
     deps:
       - stages/rigid_align.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/frontend
+      - nphm_core/geometry
+      - nphm_core/sources/config.py
       - data/acquire
       - data/render
       - data/backproject
       - data/ground_truth
     params:
-      - base
       - rigid_align
       - data.scan_units
     outs:
@@ -109,7 +117,10 @@ stages:
     deps:
       - stages/flame_fit.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/frontend
+      - nphm_core/geometry
+      - nphm_core/registration
       - data/acquire
       - data/render
       - data/landmarks
@@ -117,7 +128,7 @@ stages:
       - data/rigid_align
       - data/ground_truth
     params:
-      - base
+      - base.seed
       - flame_fit
     outs:
       - data/flame_fit:
@@ -133,14 +144,17 @@ stages:
     deps:
       - stages/arap_refine.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/frontend
+      - nphm_core/geometry
+      - nphm_core/registration
       - data/acquire
       - data/backproject
       - data/rigid_align
       - data/flame_fit
       - data/ground_truth
     params:
-      - base
+      - base.seed
       - arap_refine
     outs:
       - data/arap_refine:
@@ -156,11 +170,13 @@ stages:
     deps:
       - stages/sample_sdf.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/geometry
+      - nphm_core/models
       - data/rigid_align
       - data/arap_refine
     params:
-      - base
+      - base.seed
       - split
       - sample_sdf
     outs:
@@ -175,14 +191,19 @@ stages:
     deps:
       - stages/train_pca.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/geometry
+      - nphm_core/models
       - data/acquire
       - data/arap_refine
       - data/sample_sdf
     params:
-      - base
       - train_pca
-      - nphm.identity
+      - nphm.identity.anchors
+      - nphm.identity.symmetric
+      - nphm.identity.face_density
+      - nphm.identity.blend_scale
+      - nphm.identity.global_distance_sq
     outs:
       - data/train_pca
     metrics:
@@ -194,17 +215,26 @@ stages:
     deps:
       - stages/tune_pca.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/evaluation
+      - nphm_core/frontend
+      - nphm_core/geometry
+      - nphm_core/models
+      - nphm_core/registration
       - data/acquire
       - data/backproject
       - data/rigid_align
       - data/arap_refine
       - data/sample_sdf
     params:
-      - base
+      - base.seed
       - tune_pca
       - train_pca
-      - nphm.identity
+      - nphm.identity.anchors
+      - nphm.identity.symmetric
+      - nphm.identity.face_density
+      - nphm.identity.blend_scale
+      - nphm.identity.global_distance_sq
       - evaluate.depth_size
       - evaluate.fov_deg
       - evaluate.max_incidence_deg
@@ -228,15 +258,37 @@ stages:
     deps: &identity_deps
       - stages/train_identity.py
       - stages/_common.py
-      - nphm_core
+      - stages/_training.py
+      - nphm_core/core
+      - nphm_core/geometry
+      - nphm_core/models
       - data/acquire
       - data/rigid_align
       - data/arap_refine
       - data/sample_sdf
       - data/train_pca
     params:
-      - base
-      - train_identity
+      - base.seed
+      - base.device
+      - train_identity.optimiser.steps
+      - train_identity.optimiser.learning_rate
+      - train_identity.optimiser.weight_decay
+      - train_identity.optimiser.code_learning_rate
+      - train_identity.optimiser.halve_every
+      - train_identity.optimiser.grad_clip
+      - train_identity.optimiser.code_init_std
+      - train_identity.optimiser.code_max_norm
+      - train_identity.optimiser.processes
+      - train_identity.batch_subjects
+      - train_identity.face_points
+      - train_identity.non_face_points
+      - train_identity.space_points
+      - train_identity.near_std
+      - train_identity.off_surface_alpha
+      - train_identity.weights
+      - train_identity.mesh_resolution
+      - train_identity.metric_points
+      - train_identity.previews
       - nphm.identity
     outs:
       - data/train_identity:
@@ -254,8 +306,27 @@ stages:
     cmd: torchrun --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model npm
     deps: *identity_deps
     params:
-      - base
-      - train_identity
+      - base.seed
+      - base.device
+      - train_identity.optimiser.steps
+      - train_identity.optimiser.learning_rate
+      - train_identity.optimiser.weight_decay
+      - train_identity.optimiser.code_learning_rate
+      - train_identity.optimiser.halve_every
+      - train_identity.optimiser.grad_clip
+      - train_identity.optimiser.code_init_std
+      - train_identity.optimiser.code_max_norm
+      - train_identity.optimiser.processes
+      - train_identity.batch_subjects
+      - train_identity.face_points
+      - train_identity.non_face_points
+      - train_identity.space_points
+      - train_identity.near_std
+      - train_identity.off_surface_alpha
+      - train_identity.weights
+      - train_identity.mesh_resolution
+      - train_identity.metric_points
+      - train_identity.previews
       - npm.identity
     outs:
       - data/train_identity_npm:
@@ -274,12 +345,28 @@ stages:
     deps:
       - stages/train_expression.py
       - stages/_common.py
-      - nphm_core
+      - stages/_training.py
+      - nphm_core/core
+      - nphm_core/geometry
+      - nphm_core/models
       - data/sample_sdf
       - data/train_identity
     params:
-      - base
-      - train_expression
+      - base.seed
+      - base.device
+      - train_expression.optimiser.steps
+      - train_expression.optimiser.learning_rate
+      - train_expression.optimiser.weight_decay
+      - train_expression.optimiser.code_learning_rate
+      - train_expression.optimiser.halve_every
+      - train_expression.optimiser.grad_clip
+      - train_expression.optimiser.code_init_std
+      - train_expression.optimiser.code_max_norm
+      - train_expression.optimiser.processes
+      - train_expression.batch_scans
+      - train_expression.pairs
+      - train_expression.correspondence_weight
+      - train_expression.code_weight
       - nphm.expression
     outs:
       - data/train_expression:
@@ -296,12 +383,28 @@ stages:
     deps:
       - stages/train_expression.py
       - stages/_common.py
-      - nphm_core
+      - stages/_training.py
+      - nphm_core/core
+      - nphm_core/geometry
+      - nphm_core/models
       - data/sample_sdf
       - data/train_identity_npm
     params:
-      - base
-      - train_expression
+      - base.seed
+      - base.device
+      - train_expression.optimiser.steps
+      - train_expression.optimiser.learning_rate
+      - train_expression.optimiser.weight_decay
+      - train_expression.optimiser.code_learning_rate
+      - train_expression.optimiser.halve_every
+      - train_expression.optimiser.grad_clip
+      - train_expression.optimiser.code_init_std
+      - train_expression.optimiser.code_max_norm
+      - train_expression.optimiser.processes
+      - train_expression.batch_scans
+      - train_expression.pairs
+      - train_expression.correspondence_weight
+      - train_expression.code_weight
       - npm.expression
     outs:
       - data/train_expression_npm:
@@ -318,7 +421,12 @@ stages:
     deps:
       - stages/evaluate.py
       - stages/_common.py
-      - nphm_core
+      - nphm_core/core
+      - nphm_core/evaluation
+      - nphm_core/frontend
+      - nphm_core/geometry
+      - nphm_core/models
+      - nphm_core/registration
       - data/acquire
       - data/backproject
       - data/rigid_align
@@ -330,7 +438,7 @@ stages:
       - data/train_expression
       - data/train_expression_npm
     params:
-      - base
+      - base.seed
       - split
       - sample_sdf.canonical_expression
       - flame_fit

@@ -98,9 +98,8 @@ sample_sdf:
   normal_offsets: [0.01, 0.002]
   held_back_share: 0.1
 
-# The neural models. Paper sizes: identity global_dim 64, local_dim 32, hidden 200,
-# layers 4, pos_hidden 256; expression expression_dim 200, identity_dim 32, hidden 512,
-# layers 6 (skip 3). The defaults here are small so that `make repro` trains on 2 cores.
+# The neural models, small so that `make repro` trains on 2 cores; the paper's sizes are
+# PAPER_IDENTITY and PAPER_EXPRESSION in nphm_core/models/config.py (and each key's --help).
 nphm:
   identity:
     anchors: 39
@@ -115,12 +114,16 @@ nphm:
     blend_scale: 0.01
     global_distance_sq: 0.2
     sparse_threshold: 0.00001
+    softplus_beta: 100.0
+    init_radius: 0.35
+    init_centre: [0.0, 0.0, -0.1]
   expression:
     expression_dim: 32
     identity_dim: 16
     hidden: 128
     layers: 4
     skip_layer: 2
+    softplus_beta: 100.0
 
 npm:                         # NPM: one global identity MLP and one global deformation MLP
   identity:
@@ -136,12 +139,16 @@ npm:                         # NPM: one global identity MLP and one global defor
     blend_scale: 0.01
     global_distance_sq: 0.2
     sparse_threshold: 0.00001
+    softplus_beta: 100.0
+    init_radius: 0.35
+    init_centre: [0.0, 0.0, -0.1]
   expression:
     expression_dim: 32
     identity_dim: 16
     hidden: 128
     layers: 4
     skip_layer: 2
+    softplus_beta: 100.0
 
 train_pca:
   identity_components: 100
@@ -217,6 +224,7 @@ evaluate:
     identity_steps: 200
     expression_steps: 100
     learning_rate: 0.01
+    halve_at: [0.5, 0.75, 0.9]
     global_regularisation: 0.01
     local_regularisation: 0.01
     symmetry_regularisation: 0.01

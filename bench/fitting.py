@@ -27,12 +27,14 @@ import torch
 import trimesh
 
 from bench.identity_network import template_head
-from nphm_core.anchors import choose_anchors
-from nphm_core.atomic import write_json
-from nphm_core.expression_network import ExpressionNetwork, ExpressionNetworkConfig
-from nphm_core.fit_neural import NeuralFitParams, fit_expression, fit_identity
-from nphm_core.identity_network import IdentityNetwork, IdentityNetworkConfig
-from nphm_core.train_identity import reconstruct
+from nphm_core.core.atomic import write_json
+from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
+from nphm_core.models.anchors import choose_anchors
+from nphm_core.models.config import PAPER_IDENTITY, ExpressionModelParams, IdentityModelParams
+from nphm_core.models.expression_network import ExpressionNetwork
+from nphm_core.models.identity_network import IdentityNetwork
+from nphm_core.models.train_identity import reconstruct
 
 logger = logging.getLogger("bench.fitting")
 
@@ -52,10 +54,11 @@ def main() -> None:
     surface, outer, face = template_head()
     vertices = np.asarray(surface.vertices)
     anchors = choose_anchors(vertices, outer, 39, True, face=face)
-    identity = IdentityNetwork(IdentityNetworkConfig(hidden=args.hidden), anchors, vertices[anchors.vertex_ids])
+    sizes = {**PAPER_IDENTITY, "hidden": args.hidden}
+    identity = IdentityNetwork(IdentityModelParams(**sizes), anchors, vertices[anchors.vertex_ids])
     features = identity.identity_features(torch.zeros(1, identity.code_dim)).shape[1]
     expression = ExpressionNetwork(
-        ExpressionNetworkConfig(
+        ExpressionModelParams(
             expression_dim=32, identity_dim=32, hidden=args.expression_hidden, layers=4, skip_layer=2
         ),
         features,
@@ -63,7 +66,7 @@ def main() -> None:
     samples = np.asarray(trimesh.sample.sample_surface(surface, 4 * args.points, seed=0)[0])
     front = samples[samples[:, 2] > np.median(samples[:, 2])][: args.points]
     points = torch.as_tensor(front, dtype=torch.float32)
-    params = NeuralFitParams(
+    params = EvaluateFitParams(
         identity_steps=args.identity_steps,
         expression_steps=args.expression_steps,
         root_iterations=2,

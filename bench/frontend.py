@@ -18,21 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.atomic import write_json
-from nphm_core.frontend import BackprojectStep, LandmarkStep, RenderStep, RigidAlignStep
+from nphm_core.core.atomic import write_json
+from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.render import RenderParams, cast_image, frontal_camera, render_scan
+from nphm_core.core.scan_io import load_scan
+from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
+from nphm_core.frontend.steps import BackprojectStep, LandmarkStep, RenderStep, RigidAlignStep
 from nphm_core.geometry.raycast import MeshRaycaster
-from nphm_core.layout import Layout, ScanId
-from nphm_core.params import (
-    BackprojectParams,
-    DataParams,
-    LandmarksParams,
-    RenderParams,
-    RigidAlignParams,
-    ScannerParams,
-)
-from nphm_core.render import cast_image, frontal_camera, render_scan
-from nphm_core.scan_io import load_scan
 from nphm_core.sources.acquire import SimulatedAcquisition, build_template_model
+from nphm_core.sources.config import DataParams, ScannerParams
 
 
 def run(vertices: int, scans: int, source: str, workdir: Path) -> dict:

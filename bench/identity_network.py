@@ -21,7 +21,6 @@ of the sparse threshold.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -33,10 +32,12 @@ import numpy as np
 import torch
 import trimesh
 
-from nphm_core.anchors import choose_anchors
-from nphm_core.atomic import write_json
-from nphm_core.identity_network import IdentityNetwork, IdentityNetworkConfig, sdf_with_gradient
-from nphm_core.morphable import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE, Region
+from nphm_core.core.atomic import write_json
+from nphm_core.core.morphable import Region
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
+from nphm_core.models.anchors import choose_anchors
+from nphm_core.models.config import PAPER_IDENTITY, IdentityModelParams
+from nphm_core.models.identity_network import IdentityNetwork, sdf_with_gradient
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 THRESHOLD_SWEEP = (1e-3, 1e-4, 1e-5, 1e-6)
@@ -132,7 +133,7 @@ def run(subjects: int, point_count: int, repeats: int, seed: int) -> dict:
     torch.manual_seed(seed)
     surface, eligible, face = template_head()
     layout = choose_anchors(surface.vertices, eligible, 39, True, face=face)
-    config = IdentityNetworkConfig()
+    config = IdentityModelParams(**PAPER_IDENTITY)
     network = IdentityNetwork(config, layout, layout.template_positions)
     points = sample_points(surface, subjects, point_count, seed)
     generator = torch.Generator().manual_seed(seed)
@@ -144,7 +145,7 @@ def run(subjects: int, point_count: int, repeats: int, seed: int) -> dict:
         timing = time_paths(network, points, codes, repeats)
         sweep = []
         for threshold in THRESHOLD_SWEEP:
-            variant_config = dataclasses.replace(config, sparse_threshold=threshold)
+            variant_config = config.model_copy(update={"sparse_threshold": threshold})
             variant = IdentityNetwork(variant_config, layout, layout.template_positions)
             variant.load_state_dict(network.state_dict())
             variant_seconds = statistics.median(training_step(variant, points, codes, False) for _ in range(repeats))
@@ -159,7 +160,7 @@ def run(subjects: int, point_count: int, repeats: int, seed: int) -> dict:
         "anchors": layout.count,
         "member_mlps": network.member_count,
         "symmetric": layout.symmetric,
-        "config": dataclasses.asdict(config),
+        "config": config.model_dump(mode="json"),
         "sparse_threshold": config.sparse_threshold,
         "subjects": subjects,
         "points_per_subject": point_count,

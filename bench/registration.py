@@ -18,21 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.arap_refine import ArapRefineStep, registration_topology
-from nphm_core.atomic import write_json
-from nphm_core.flame_fit import FlameFitStep, template_model
-from nphm_core.frontend import BackprojectStep, LandmarkStep, RenderStep, RigidAlignStep
-from nphm_core.layout import Layout, ScanId, SubjectId
-from nphm_core.params import (
-    ArapRefineParams,
-    BackprojectParams,
-    DataParams,
-    FlameFitParams,
-    LandmarksParams,
-    RenderParams,
-    RigidAlignParams,
-)
+from nphm_core.core.atomic import write_json
+from nphm_core.core.layout import Layout, ScanId, SubjectId
+from nphm_core.core.morphable import template_model
+from nphm_core.core.render import RenderParams
+from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
+from nphm_core.frontend.steps import BackprojectStep, LandmarkStep, RenderStep, RigidAlignStep
+from nphm_core.registration.arap_refine import ArapRefineStep, registration_topology
+from nphm_core.registration.config import ArapRefineParams, FlameFitParams
+from nphm_core.registration.flame_fit import FlameFitStep
 from nphm_core.sources.acquire import SimulatedAcquisition, build_template_model
+from nphm_core.sources.config import DataParams
 from nphm_core.sources.expressions import EXPRESSIONS
 
 

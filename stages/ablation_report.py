@@ -10,8 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from nphm_core.ablations import write_ablation_report
-from nphm_core.layout import Layout
+from nphm_core.core.layout import Layout
+from nphm_core.evaluation.ablations import write_ablation_report
 
 
 def named_runs(shown: list) -> list:

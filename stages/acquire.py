@@ -3,9 +3,8 @@ from __future__ import annotations
 
 import shutil
 
-from nphm_core.metrics import basic_metrics
-from nphm_core.params import DataParams
-from nphm_core.runner import ItemRecord, fingerprint, run_stage
+from nphm_core.core.runner import ItemRecord, fingerprint, run_stage
+from nphm_core.core.stage_metrics import basic_metrics
 from nphm_core.sources.acquire import (
     FolderAcquisition,
     SimulatedAcquisition,
@@ -14,11 +13,15 @@ from nphm_core.sources.acquire import (
     resolve_path,
     simulated_scan_ids,
 )
+from nphm_core.sources.config import DataParams
 from stages._common import finish, start
+
+SECTIONS = {"data": DataParams}
+"""The params sections this stage validates (besides ``base``)."""
 
 
 def main(argv: list[str] | None = None) -> None:
-    context = start("acquire", __doc__, {"data": DataParams}, argv)
+    context = start("acquire", __doc__, SECTIONS, argv)
     data, layout, seed = context.sections["data"], context.layout, context.base.seed
     build_template_model(data, layout.root, seed).save(layout.template_model())
     skipped: list[ItemRecord] = []

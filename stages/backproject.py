@@ -1,15 +1,19 @@
 """Stage ``backproject``: each 2D landmark to a 3D point on the scan by ray casting."""
 from __future__ import annotations
 
-from nphm_core.frontend import BackprojectStep
-from nphm_core.metrics import backproject_metrics
-from nphm_core.params import BackprojectParams, DataParams
-from nphm_core.runner import fingerprint, run_stage
+from nphm_core.core.runner import fingerprint, run_stage
+from nphm_core.frontend.config import BackprojectParams
+from nphm_core.frontend.metrics import backproject_metrics
+from nphm_core.frontend.steps import BackprojectStep
+from nphm_core.sources.config import DataParams
 from stages._common import finish, start
+
+SECTIONS = {"backproject": BackprojectParams, "data": DataParams}
+"""The params sections this stage validates (besides ``base``)."""
 
 
 def main(argv: list[str] | None = None) -> None:
-    context = start("backproject", __doc__, {"backproject": BackprojectParams, "data": DataParams}, argv)
+    context = start("backproject", __doc__, SECTIONS, argv)
     params, units = context.sections["backproject"], context.sections["data"].scan_units
     report = run_stage(
         "backproject", context.layout, BackprojectStep(context.layout, params, units),

@@ -3,43 +3,23 @@ measure against the scans, write ``metrics/evaluate.json`` and ``reports/evaluat
 
 from __future__ import annotations
 
-import hashlib
-
-from nphm_core.evaluate import EvaluateStep
-from nphm_core.layout import Layout
-from nphm_core.metrics import evaluate_metrics
-from nphm_core.params import EvaluateParams, FlameFitParams, SampleSdfParams, SplitParams
-from nphm_core.report import write_report
-from nphm_core.runner import fingerprint, run_stage, scans_by_subject
-from nphm_core.split import split_subjects
-from nphm_core.tune_pca import read_regularisation
+from nphm_core.core.runner import fingerprint, run_stage, scans_by_subject
+from nphm_core.core.split import SplitParams, split_subjects
+from nphm_core.evaluation.config import EvaluateParams
+from nphm_core.evaluation.evaluate import EvaluateStep, model_artifacts_fingerprint
+from nphm_core.evaluation.metrics import evaluate_metrics
+from nphm_core.evaluation.report import write_report
+from nphm_core.evaluation.tune_pca import read_regularisation
+from nphm_core.models.config import SampleSdfParams
+from nphm_core.registration.config import FlameFitParams
 from stages._common import finish, start, torch_threads_per_worker
 
-
-def model_artifacts_fingerprint(layout: Layout, methods: list[str]) -> str:
-    """Hash of the trained artifacts the methods read, so retrained models refit."""
-    paths = {
-        "nphm": [layout.checkpoint("identity", "nphm"), layout.checkpoint("expression", "nphm")],
-        "npm": [layout.checkpoint("identity", "npm"), layout.checkpoint("expression", "npm")],
-        "global_pca": [layout.pca_model("global_pca"), layout.pca_regularisation()],
-        "local_pca": [layout.pca_model("local_pca"), layout.pca_regularisation()],
-        "flame": [layout.template_model()],
-    }
-    digest = hashlib.sha256()
-    for method in methods:
-        for path in paths[method]:
-            digest.update(path.read_bytes() if path.exists() else b"missing")
-    return digest.hexdigest()[:16]
+SECTIONS = {"evaluate": EvaluateParams, "split": SplitParams, "sample_sdf": SampleSdfParams, "flame_fit": FlameFitParams}
+"""The params sections this stage validates (besides ``base``)."""
 
 
 def main(argv: list[str] | None = None) -> None:
-    sections = {
-        "evaluate": EvaluateParams,
-        "split": SplitParams,
-        "sample_sdf": SampleSdfParams,
-        "flame_fit": FlameFitParams,
-    }
-    context = start("evaluate", __doc__, sections, argv)
+    context = start("evaluate", __doc__, SECTIONS, argv)
     layout, params = context.layout, context.sections["evaluate"]
     canonical = context.sections["sample_sdf"].canonical_expression
     registered = scans_by_subject(layout, "arap_refine")

@@ -16,8 +16,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from nphm_core.atomic import write_bytes
-from nphm_core.layout import Layout
+from nphm_core.core.atomic import write_bytes
+from nphm_core.core.layout import Layout
 
 logger = logging.getLogger("export_experiment")
 

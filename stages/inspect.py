@@ -9,8 +9,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from nphm_core.inspect import format_summary, summarise, write_contact_sheet
-from nphm_core.layout import Layout, ScanId
+from nphm_core.core.inspect import format_summary, summarise, write_contact_sheet
+from nphm_core.core.layout import Layout, ScanId
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,15 +1,18 @@
 """Stage ``landmarks``: 2D face landmarks on each render (MediaPipe or dlib), as iBUG-68."""
 from __future__ import annotations
 
-from nphm_core.frontend import LandmarkStep
-from nphm_core.metrics import landmark_metrics
-from nphm_core.params import LandmarksParams
-from nphm_core.runner import fingerprint, run_stage
+from nphm_core.core.runner import fingerprint, run_stage
+from nphm_core.frontend.config import LandmarksParams
+from nphm_core.frontend.metrics import landmark_metrics
+from nphm_core.frontend.steps import LandmarkStep
 from stages._common import finish, start
+
+SECTIONS = {"landmarks": LandmarksParams}
+"""The params sections this stage validates (besides ``base``)."""
 
 
 def main(argv: list[str] | None = None) -> None:
-    context = start("landmarks", __doc__, {"landmarks": LandmarksParams}, argv)
+    context = start("landmarks", __doc__, SECTIONS, argv)
     params = context.sections["landmarks"]
     report = run_stage(
         "landmarks", context.layout, LandmarkStep(context.layout, params.detector, params.min_confidence),

@@ -1,15 +1,18 @@
 """Stage ``render``: a frontal view of each scan (RGB, depth, camera JSON, preview)."""
 from __future__ import annotations
 
-from nphm_core.frontend import RenderStep
-from nphm_core.metrics import basic_metrics
-from nphm_core.params import RenderParams
-from nphm_core.runner import fingerprint, run_stage
+from nphm_core.core.render import RenderParams
+from nphm_core.core.runner import fingerprint, run_stage
+from nphm_core.core.stage_metrics import basic_metrics
+from nphm_core.frontend.steps import RenderStep
 from stages._common import finish, start
+
+SECTIONS = {"render": RenderParams}
+"""The params sections this stage validates (besides ``base``)."""
 
 
 def main(argv: list[str] | None = None) -> None:
-    context = start("render", __doc__, {"render": RenderParams}, argv)
+    context = start("render", __doc__, SECTIONS, argv)
     params = context.sections["render"]
     report = run_stage(
         "render", context.layout, RenderStep(context.layout, params),

@@ -1,15 +1,19 @@
 """Stage ``rigid_align``: robust similarity from back-projected landmarks to the canonical frame."""
 from __future__ import annotations
 
-from nphm_core.frontend import RigidAlignStep
-from nphm_core.metrics import rigid_align_metrics
-from nphm_core.params import DataParams, RigidAlignParams
-from nphm_core.runner import fingerprint, run_stage
+from nphm_core.core.runner import fingerprint, run_stage
+from nphm_core.frontend.config import RigidAlignParams
+from nphm_core.frontend.metrics import rigid_align_metrics
+from nphm_core.frontend.steps import RigidAlignStep
+from nphm_core.sources.config import DataParams
 from stages._common import finish, start
+
+SECTIONS = {"rigid_align": RigidAlignParams, "data": DataParams}
+"""The params sections this stage validates (besides ``base``)."""
 
 
 def main(argv: list[str] | None = None) -> None:
-    context = start("rigid_align", __doc__, {"rigid_align": RigidAlignParams, "data": DataParams}, argv)
+    context = start("rigid_align", __doc__, SECTIONS, argv)
     params, units = context.sections["rigid_align"], context.sections["data"].scan_units
     report = run_stage(
         "rigid_align", context.layout, RigidAlignStep(context.layout, params, units),

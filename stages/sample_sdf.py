@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
-from nphm_core.metrics import sample_sdf_metrics
-from nphm_core.params import SampleSdfParams, SplitParams
-from nphm_core.runner import fingerprint, run_stage, scans_by_subject
-from nphm_core.sample_sdf import SampleSdfStep
-from nphm_core.split import split_subjects
+from nphm_core.core.runner import fingerprint, run_stage, scans_by_subject
+from nphm_core.core.split import SplitParams, split_subjects
+from nphm_core.models.config import SampleSdfParams
+from nphm_core.models.sample_sdf import SampleSdfStep, sample_sdf_metrics
 from stages._common import finish, start
+
+SECTIONS = {"sample_sdf": SampleSdfParams, "split": SplitParams}
+"""The params sections this stage validates (besides ``base``)."""
 
 
 def main(argv: list[str] | None = None) -> None:
-    context = start("sample_sdf", __doc__, {"sample_sdf": SampleSdfParams, "split": SplitParams}, argv)
+    context = start("sample_sdf", __doc__, SECTIONS, argv)
     params, layout = context.sections["sample_sdf"], context.layout
     registered = scans_by_subject(layout, "arap_refine")
     training, _ = split_subjects(registered.subjects, context.sections["split"].held_out)

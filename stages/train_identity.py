@@ -10,24 +10,29 @@ from __future__ import annotations
 import logging
 import sys
 
-from nphm_core.atomic import write_json
-from nphm_core.params import TrainIdentityParams
-from nphm_core.runner import fingerprint, read_report
-from nphm_core.train_identity import train_identity_model, training_reconstruction_metrics, write_previews
-from stages._common import start, training_session
+from nphm_core.core.atomic import write_json
+from nphm_core.core.runner import fingerprint, read_report
+from nphm_core.models.config import MODEL_SECTIONS, TrainIdentityParams
+from nphm_core.models.train_identity import identity_training_metrics, train_identity_model, write_previews
+from stages._common import start
+from stages._training import training_session
 
 logger = logging.getLogger("train_identity")
 
 
+SECTIONS = {"train_identity": TrainIdentityParams}
+"""The params sections this stage validates (besides ``base`` and the ``--model`` one)."""
+
+
 def main(argv: list[str] | None = None) -> None:
-    context = start("train_identity", __doc__, {"train_identity": TrainIdentityParams}, argv, with_model=True)
+    context = start("train_identity", __doc__, SECTIONS, argv, model_sections=MODEL_SECTIONS)
     layout, params, model = context.layout, context.sections["train_identity"], context.model
     records = [record for record in read_report(layout, "sample_sdf").records if record.ok]
     if not records:
         print("train_identity: no sampled training subject; see data/sample_sdf/report.json", file=sys.stderr)
         raise SystemExit(1)
     run = fingerprint(
-        params, context.sections["model"].identity, context.base.seed, context.code, [r.fingerprint for r in records]
+        params.result_dump(run_identity=True), context.sections["model"].identity, context.base.seed, context.code, [r.fingerprint for r in records]
     )
     with training_session("train_identity", context) as distributed:
         network, codes, data, result = train_identity_model(
@@ -41,24 +46,8 @@ def main(argv: list[str] | None = None) -> None:
             run,
         )
         if distributed.is_main:
-            points_per_step = params.batch_subjects * (
-                2 * (params.face_points + params.non_face_points) + params.space_points
-            )
-            metrics = {
-                "model": model,
-                "subjects": len(records),
-                "steps": result.steps,
-                "processes": distributed.world_size,
-                "device": str(distributed.device),
-                "final_loss": result.final_terms,
-                "points_per_second": points_per_step * (result.steps - result.resumed_from) / result.seconds
-                if result.seconds
-                else None,
-            }
-            metrics.update(
-                training_reconstruction_metrics(
-                    layout, model, network, codes.weight.detach(), data, params, context.base.seed
-                )
+            metrics = identity_training_metrics(
+                layout, model, network, codes.weight.detach(), data, params, context.base.seed, result, distributed
             )
             write_previews(layout, model, network, codes.weight.detach(), data, params, context.base.seed)
             write_json(layout.metrics(layout.training_stage("identity", model)), metrics)

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
-from nphm_core.atomic import write_json
-from nphm_core.params import ModelParams, TrainPcaParams
-from nphm_core.runner import read_report
-from nphm_core.train_pca import fit_baselines
+from nphm_core.core.atomic import write_json
+from nphm_core.core.runner import read_report
+from nphm_core.models.config import ModelParams, TrainPcaParams
+from nphm_core.models.train_pca import fit_baselines
 from stages._common import start
+
+SECTIONS = {"train_pca": TrainPcaParams, "nphm": ModelParams}
+"""The params sections this stage validates (besides ``base``)."""
 
 
 def main(argv: list[str] | None = None) -> None:
-    context = start("train_pca", __doc__, {"train_pca": TrainPcaParams, "nphm": ModelParams}, argv)
+    context = start("train_pca", __doc__, SECTIONS, argv)
     layout = context.layout
     subjects = [record.item_id for record in read_report(layout, "sample_sdf").records if record.ok]
     if not subjects:

@@ -6,17 +6,21 @@ from __future__ import annotations
 import hashlib
 import sys
 
-from nphm_core.atomic import write_json
-from nphm_core.params import EvaluateParams, ModelParams, TrainPcaParams, TunePcaParams
-from nphm_core.runner import fingerprint, read_report, run_stage, scans_by_subject
-from nphm_core.train_pca import PCA_MODELS, fit_baselines
-from nphm_core.tune_pca import TunePcaStep, choose_regularisation, split_validation
+from nphm_core.core.atomic import write_json
+from nphm_core.core.params import select
+from nphm_core.core.runner import fingerprint, read_report, run_stage, scans_by_subject
+from nphm_core.evaluation.config import EvaluateParams, TunePcaParams
+from nphm_core.evaluation.tune_pca import TunePcaStep, choose_regularisation, split_validation
+from nphm_core.models.config import ModelParams, TrainPcaParams
+from nphm_core.models.train_pca import PCA_MODELS, fit_baselines
 from stages._common import finish, start, torch_threads_per_worker
+
+SECTIONS = {"tune_pca": TunePcaParams, "train_pca": TrainPcaParams, "nphm": ModelParams, "evaluate": EvaluateParams}
+"""The params sections this stage validates (besides ``base``)."""
 
 
 def main(argv: list[str] | None = None) -> None:
-    sections = {"tune_pca": TunePcaParams, "train_pca": TrainPcaParams, "nphm": ModelParams, "evaluate": EvaluateParams}
-    context = start("tune_pca", __doc__, sections, argv)
+    context = start("tune_pca", __doc__, SECTIONS, argv)
     layout, params = context.layout, context.sections["tune_pca"]
     training = [record.item_id for record in read_report(layout, "sample_sdf").records if record.ok]
     try:
@@ -40,17 +44,10 @@ def main(argv: list[str] | None = None) -> None:
         {subject: tuple(sorted(expressions)) for subject, expressions in registered.expressions.items()},
         torch_threads_per_worker(context, len(items)),
     )
-    evaluate = context.sections["evaluate"]
-    # Only the evaluate keys this stage reads (as listed in dvc.yaml): the depth input and the linear fit.
-    inputs = evaluate.model_dump(
-        mode="json", include={"depth_size", "fov_deg", "max_incidence_deg", "points", "noise_mm", "min_points"}
-    )
-    linear_fit = evaluate.fit.model_dump(
-        mode="json", include={"linear_iterations", "linear_landmark_weight", "cutoff_mm"}
-    )
+    evaluate_inputs = select(context.sections["evaluate"], context.declared("evaluate"))  # the keys dvc.yaml lists
     report = run_stage(
         "tune_pca", layout, step,
-        fingerprint(params, inputs, linear_fit, context.base.seed, context.code, models.hexdigest()),
+        fingerprint(params, evaluate_inputs, context.base.seed, context.code, models.hexdigest()),
         context.base.executor, items=items, skipped=skipped,
         record_path=lambda subject: layout.subject_record("tune_pca", subject),
     )  # fmt: skip

@@ -1,4 +1,5 @@
-"""End to end: acquire -> arap_refine on a tiny synthetic set, through `dvc repro`."""
+"""End to end: every stage on a tiny synthetic set through `dvc repro`, and what reruns when
+params, code or the schedule change."""
 
 from __future__ import annotations
 
@@ -25,14 +26,8 @@ def _project_copy(tmp_path: Path, overrides: dict) -> Path:
         shutil.copytree(PROJECT_ROOT / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
     for name in ("dvc.yaml", ".dvcignore"):
         shutil.copy(PROJECT_ROOT / name, root / name)
-    params = yaml.safe_load((PROJECT_ROOT / "params.yaml").read_text())
-    for dotted, value in overrides.items():
-        section = params
-        *parents, key = dotted.split(".")
-        for parent in parents:
-            section = section[parent]
-        section[key] = value
-    (root / "params.yaml").write_text(yaml.safe_dump(params))
+    shutil.copy(PROJECT_ROOT / "params.yaml", root / "params.yaml")
+    _set_params(root, overrides)
     return root
 
 
@@ -118,14 +113,18 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     again = _run(root, "repro", "arap_refine")
     assert again.returncode == 0 and "Running stage" not in again.stdout
 
-    # One stage's params changed: that stage and those after it rerun; upstream ones do not.
-    params = yaml.safe_load((root / "params.yaml").read_text())
-    params["rigid_align"]["inlier_mm"] = 7.5
-    (root / "params.yaml").write_text(yaml.safe_dump(params))
-    partial = _run(root, "repro", "rigid_align")
+    # Executor settings change no result: nothing is out of date, nothing reruns.
+    _set_params(root, {"base.executor.workers": 1})
+    assert _changed_stages(root) == set()
+    unchanged = _run(root, "repro", "arap_refine")
+    assert unchanged.returncode == 0 and "Running stage" not in unchanged.stdout
+
+    # One stage's params changed: that stage and every stage after it rerun, none before it.
+    _set_params(root, {"rigid_align.inlier_mm": 7.5})
+    partial = _run(root, "repro", "arap_refine")
     assert partial.returncode == 0, partial.stderr[-2000:]
-    assert "Running stage 'rigid_align'" in partial.stdout
-    assert "Running stage 'render'" not in partial.stdout and "Running stage 'flame_fit'" not in partial.stdout
+    ran = _ran(partial)
+    assert ran == ["rigid_align", "flame_fit", "arap_refine"], ran
 
     # The model stages: supervision, baselines, both neural models, through torchrun.
     trained = _run(root, "repro", "train_expression", "train_expression_npm")
@@ -167,3 +166,42 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     report = (root / "reports/evaluation.md").read_text()
     assert "paper Table 2" in report and "NPHM better than NPM" in report
     assert (root / "reports/evaluation.png").exists()
+
+    # A docstring edited in the evaluation code: only the stages that run it are out of
+    # date, and no scan is acquired again even when acquire is forced to run.
+    evaluation_code = root / "nphm_core/evaluation/metrics.py"
+    evaluation_code.write_text(evaluation_code.read_text().replace('"""', '"""Edited. ', 1))
+    assert _changed_stages(root) == {"tune_pca", "evaluate"}
+    forced = _run(root, "repro", "--force", "--single-item", "acquire")
+    assert forced.returncode == 0, forced.stderr[-2000:]
+    assert "reusing 8 finished items, running 0" in forced.stdout + forced.stderr
+
+    # More training steps continue from the last checkpoint instead of starting over.
+    _set_params(root, {"train_identity.optimiser.steps": 8})
+    longer = _run(root, "repro", "--single-item", "train_identity")
+    assert longer.returncode == 0, longer.stderr[-2000:]
+    assert "at step 6" in longer.stdout + longer.stderr
+    assert json.loads((root / "metrics/train_identity.json").read_text())["steps"] == 8
+
+
+def _set_params(root: Path, values: dict) -> None:
+    params = yaml.safe_load((root / "params.yaml").read_text())
+    for dotted, value in values.items():
+        section = params
+        *parents, key = dotted.split(".")
+        for parent in parents:
+            section = section[parent]
+        section[key] = value
+    (root / "params.yaml").write_text(yaml.safe_dump(params))
+
+
+def _changed_stages(root: Path) -> set[str]:
+    """The stages ``dvc status`` reports out of date."""
+    status = _run(root, "status", "--json")
+    assert status.returncode == 0, status.stderr[-2000:]
+    return set(json.loads(status.stdout or "{}"))
+
+
+def _ran(result: subprocess.CompletedProcess) -> list[str]:
+    """The stages a ``dvc repro`` ran, in order."""
+    return [line.split("'")[1] for line in result.stdout.splitlines() if line.startswith("Running stage '")]

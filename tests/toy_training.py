@@ -13,19 +13,19 @@ import numpy as np
 import torch
 import trimesh
 
-from nphm_core.anchors import choose_anchors
-from nphm_core.atomic import write_npz
-from nphm_core.identity_network import IdentityNetwork, IdentityNetworkConfig
-from nphm_core.layout import Layout, ScanId, SubjectId
-from nphm_core.params import OptimiserParams, SampleSdfParams, TrainIdentityParams
-from nphm_core.sample_sdf import SampleSdfStep
-from nphm_core.scan_io import Scan, save_scan
-from nphm_core.train_identity import IdentityData, IdentityObjective, load_identity_data
-from nphm_core.training import CodeTable, Distributed, Trainer
+from nphm_core.core.atomic import write_npz
+from nphm_core.core.layout import Layout, ScanId, SubjectId
+from nphm_core.core.scan_io import Scan, save_scan
+from nphm_core.models.anchors import choose_anchors
+from nphm_core.models.config import IdentityModelParams, OptimiserParams, SampleSdfParams, TrainIdentityParams
+from nphm_core.models.identity_network import IdentityNetwork
+from nphm_core.models.sample_sdf import SampleSdfStep
+from nphm_core.models.train_identity import IdentityData, IdentityObjective, load_identity_data
+from nphm_core.models.training import CodeTable, Distributed, Trainer
 
 RADII = (0.30, 0.34, 0.38, 0.42)
 EXPRESSIONS = ("neutral_open", "smile")
-SMALL_NETWORK = IdentityNetworkConfig(
+SMALL_NETWORK = IdentityModelParams(
     global_dim=8,
     local_dim=4,
     hidden=16,
@@ -69,6 +69,7 @@ def identity_trainer(
     batch: int = 2,
     checkpoint_every: int = 4,
     anchors: int = 12,
+    halve_every: int = 1000,
 ) -> tuple[Trainer, IdentityObjective, IdentityData]:
     """A small identity network, codes, trainer and objective on the sphere subjects."""
     context = context or Distributed(0, 1, torch.device("cpu"))
@@ -86,7 +87,7 @@ def identity_trainer(
             log_every=1,
             learning_rate=2e-3,
             code_learning_rate=2e-3,
-            halve_every=1000,
+            halve_every=halve_every,
         ),
         batch_subjects=batch,
         face_points=64,

@@ -57,7 +57,7 @@ class MeshRaycaster:
         return RayHits(t=t, face=face, bary=bary, normal=result["primitive_normals"].numpy())
 
 
-def closest_points(raycaster: "MeshRaycaster", points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def closest_points(raycaster: MeshRaycaster, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest surface point of each of (N, 3) ``points``: (N, 3) positions, (N,) distances,
     (N,) triangle ids."""
     result = raycaster._scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32)))

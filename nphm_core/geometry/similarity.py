@@ -22,7 +22,7 @@ class Similarity:
         return {"s": float(self.scale), "R": self.rotation.tolist(), "t": self.translation.tolist()}
 
     @classmethod
-    def from_json(cls, data: dict) -> "Similarity":
+    def from_json(cls, data: dict) -> Similarity:
         return cls(float(data["s"]), np.array(data["R"]), np.array(data["t"]))
 
 

@@ -16,14 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.atomic import write_npz
-from nphm_core.errors import ScanError
-from nphm_core.layout import Layout, ScanId
-from nphm_core.morphable import MorphableModel, load_model_cached
-from nphm_core.params import DataParams
-from nphm_core.runner import FAILED, ItemRecord
-from nphm_core.scan_io import load_scan, save_scan
+from nphm_core.core.atomic import write_npz
+from nphm_core.core.errors import ScanError
+from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.morphable import MorphableModel, load_model_cached
+from nphm_core.core.runner import FAILED, ItemRecord
+from nphm_core.core.scan_io import load_scan, save_scan
 from nphm_core.sources.albedo import paint_albedo
+from nphm_core.sources.config import DataParams
 from nphm_core.sources.expressions import EXPRESSIONS, expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan
 

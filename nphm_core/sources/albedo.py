@@ -9,18 +9,9 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.path import Path as Polygon
 
+from nphm_core.core.morphable import Region
 from nphm_core.geometry.noise import fourier_noise
-from nphm_core.morphable import Region
-
-SKIN = np.array([214.0, 168.0, 140.0])
-LIPS = np.array([165.0, 78.0, 82.0])
-BROWS = np.array([62.0, 45.0, 36.0])
-SCLERA = np.array([236.0, 234.0, 228.0])
-IRIS = np.array([78.0, 96.0, 118.0])
-PUPIL = np.array([18.0, 18.0, 20.0])
-LASH = np.array([40.0, 30.0, 28.0])
-CAVITY = np.array([92.0, 34.0, 38.0])
-SOCKET = np.array([38.0, 30.0, 30.0])
+from nphm_core.sources import palette
 
 
 def _segment_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
@@ -51,32 +42,32 @@ def paint_albedo(
     front_z = landmarks[17:48, 2].min() - 0.025
     front = vertices[:, 2] > front_z
     rng = np.random.default_rng(seed)
-    color = SKIN[None] * (1.0 + 0.04 * fourier_noise(vertices, (0.03, 0.01), rng))[:, None]
+    color = palette.SKIN[None] * (1.0 + 0.04 * fourier_noise(vertices, (0.03, 0.01), rng))[:, None]
 
     def paint(mask: np.ndarray, rgb: np.ndarray) -> None:
         color[mask & front] = rgb
 
     if regions is not None:
         # Sockets first, so the painted eye (sclera, iris) lands on top of them.
-        color[regions == Region.EYE] = SOCKET
+        color[regions == Region.EYE] = palette.EYE_SHADOW
 
     for brow in (landmarks[17:22, :2], landmarks[22:27, :2]):
         # A band ~8 mm tall centred just below the iBUG brow line.
-        paint(_segment_distance(xy, brow - [0.0, 0.001]) < 0.004, BROWS)
-    paint(Polygon(landmarks[48:60, :2]).contains_points(xy), LIPS)
+        paint(_segment_distance(xy, brow - [0.0, 0.001]) < 0.004, palette.BROW)
+    paint(Polygon(landmarks[48:60, :2]).contains_points(xy), palette.LIP)
     for eye in (landmarks[36:42, :2], landmarks[42:48, :2]):
         outline = Polygon(eye)
         inside = outline.contains_points(xy)
         closed_loop = np.concatenate([eye, eye[:1]])
-        paint(_segment_distance(xy, closed_loop) < 0.0009, LASH)
-        paint(inside, SCLERA)
+        paint(_segment_distance(xy, closed_loop) < 0.0009, palette.LASH)
+        paint(inside, palette.SCLERA)
         centre = eye.mean(axis=0)
         radius = np.linalg.norm(xy - centre, axis=1)
-        paint(inside & (radius < 0.0055), IRIS)
-        paint(inside & (radius < 0.0022), PUPIL)
+        paint(inside & (radius < 0.0055), palette.IRISES[2])
+        paint(inside & (radius < 0.0022), palette.PUPIL)
     for nostril in (landmarks[32, :2], landmarks[34, :2]):
         near = np.linalg.norm(xy - (nostril + [0.0, 0.002]), axis=1) < 0.0035
         color[near & (vertices[:, 2] > front_z) & (vertices[:, 2] < landmarks[30, 2] - 0.008)] *= 0.55
     if regions is not None:
-        color[regions == Region.MOUTH] = CAVITY
+        color[regions == Region.MOUTH] = palette.MOUTH
     return np.clip(color, 0, 255).astype(np.uint8)

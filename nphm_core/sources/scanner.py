@@ -23,13 +23,14 @@ import scipy.sparse.csgraph
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from nphm_core.core.morphable import MorphableModel, Region
+from nphm_core.core.scan_io import Scan
 from nphm_core.geometry.noise import fourier_noise
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, visible_vertices
 from nphm_core.geometry.subdivide import midpoint_subdivide
-from nphm_core.morphable import NPHM_UNITS_PER_METRE, MorphableModel, Region
-from nphm_core.params import ScannerParams
-from nphm_core.scan_io import Scan
+from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
+from nphm_core.sources.config import ScannerParams
 
 logger = logging.getLogger(__name__)
 
@@ -54,7 +55,7 @@ class SubjectStyle:
     detail_seed: int
 
     @classmethod
-    def random(cls, rng: np.random.Generator) -> "SubjectStyle":
+    def random(cls, rng: np.random.Generator) -> SubjectStyle:
         brightness = rng.uniform(0.7, 1.08)
         skin_gain = brightness * np.array([1.0, rng.uniform(0.92, 1.02), rng.uniform(0.88, 1.04)])
         hair = rng.choice([[40, 28, 20], [85, 60, 38], [20, 18, 18], [150, 110, 70], [110, 105, 100]])

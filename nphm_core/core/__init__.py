@@ -1,0 +1,1 @@
+"""The house: artifact layout, params, the runner, file formats, renders and previews."""

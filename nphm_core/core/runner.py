@@ -1,0 +1,299 @@
+"""Map a function over scans (or subjects), locally or on Dask, recording every failure.
+
+A stage hands :func:`run_stage` its items, a picklable work function and a fingerprint
+of what the result depends on. Each item's outcome is written to its own record file the
+moment it finishes, so a killed run keeps everything already done, and a rerun with the
+same fingerprint reuses those results instead of recomputing them. A work function that
+raises fails only its own item; the reason is one line in the stage report.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+import traceback
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from nphm_core.core.atomic import write_json
+from nphm_core.core.errors import ScanError
+from nphm_core.core.layout import Layout, ScanId, SubjectId
+from nphm_core.core.params import ExecutorParams, Section
+
+logger = logging.getLogger(__name__)
+
+OK = "ok"
+FAILED = "failed"
+SKIPPED = "skipped"
+
+
+@dataclasses.dataclass
+class ItemRecord:
+    """Outcome of one item of one stage.
+
+    Attributes:
+        item: ``subject/expression`` (or ``subject`` for per-subject stages).
+        status: ``ok``, ``failed`` or ``skipped`` (an upstream stage failed it).
+        reason: one line saying why it failed or was skipped; empty when ok.
+        seconds: wall time of the work function.
+        values: key numbers the work function returned (JSON types).
+        fingerprint: what the result depends on; a rerun with the same one reuses it.
+    """
+
+    item: str
+    status: str
+    reason: str = ""
+    seconds: float = 0.0
+    values: dict[str, Any] = dataclasses.field(default_factory=dict)
+    fingerprint: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.status == OK
+
+    @property
+    def item_id(self) -> ScanId | SubjectId:
+        """The item as an id: ``subject/expression`` or ``subject``."""
+        return ScanId.parse(self.item) if "/" in self.item else SubjectId(self.item)
+
+
+@dataclasses.dataclass
+class StageReport:
+    stage: str
+    records: list[ItemRecord]
+
+    @property
+    def ok_items(self) -> list[str]:
+        return [record.item for record in self.records if record.ok]
+
+    def summary(self) -> dict[str, int]:
+        counts = {OK: 0, FAILED: 0, SKIPPED: 0}
+        for record in self.records:
+            counts[record.status] += 1
+        return counts
+
+    def seconds_per_item(self) -> float | None:
+        times = [record.seconds for record in self.records if record.ok]
+        return sum(times) / len(times) if times else None
+
+    def to_json(self) -> dict:
+        return {"stage": self.stage, "summary": self.summary(), "items": [dataclasses.asdict(r) for r in self.records]}
+
+
+def fingerprint(*parts: Any) -> str:
+    """Short stable hash of JSON-able parts; a params section counts by the values that change
+    a result (:meth:`~nphm_core.core.params.Section.result_dump`)."""
+    normalised = [part.result_dump() if isinstance(part, Section) else part for part in parts]
+    payload = json.dumps(normalised, sort_keys=True, default=str)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def read_record(path: Path) -> ItemRecord | None:
+    try:
+        return ItemRecord(**json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError):
+        return None
+
+
+def read_report(layout: Layout, stage: str) -> StageReport:
+    """The report an earlier run of ``stage`` wrote; a missing report reads as empty."""
+    path = layout.report(stage)
+    if not path.exists():
+        return StageReport(stage, [])
+    data = json.loads(path.read_text())
+    return StageReport(stage, [ItemRecord(**item) for item in data["items"]])
+
+
+def upstream_items(layout: Layout, upstream: str) -> tuple[dict[ScanId, str], list[ItemRecord]]:
+    """Scans an upstream stage finished (with their fingerprints), and skip records for the rest."""
+    report = read_report(layout, upstream)
+    ready, skipped = {}, []
+    for record in report.records:
+        if record.ok:
+            ready[ScanId.parse(record.item)] = record.fingerprint
+        else:
+            # The stage that failed it stays named, however far downstream the skip goes.
+            reason = record.reason if record.status == SKIPPED else f"{upstream}: {record.reason}"
+            skipped.append(ItemRecord(record.item, SKIPPED, reason=reason))
+    return ready, skipped
+
+
+@dataclasses.dataclass
+class SubjectScans:
+    """What a per-scan stage finished, grouped by subject (for per-subject stages after it).
+
+    subjects: every subject the stage saw (ok or not); expressions: each subject's
+    finished expressions; fingerprint: one hash of each subject's finished results.
+    """
+
+    stage: str
+    subjects: list[SubjectId]
+    expressions: dict[str, list[str]]
+    fingerprint: dict[str, str]
+
+    def items(self, subjects: list[SubjectId]) -> tuple[dict[SubjectId, str], list[ItemRecord]]:
+        """Run items (subject -> upstream fingerprint) among ``subjects``, and skip records
+        for those with no finished scan."""
+        ready = {s: self.fingerprint[s.subject] for s in subjects if s.subject in self.expressions}
+        skipped = [
+            ItemRecord(s.subject, SKIPPED, reason=f"{self.stage}: no finished scan")
+            for s in subjects
+            if s.subject not in self.expressions
+        ]
+        return ready, skipped
+
+
+def scans_by_subject(layout: Layout, stage: str) -> SubjectScans:
+    records = read_report(layout, stage).records
+    subjects = sorted({SubjectId(record.item_id.subject) for record in records})
+    expressions: dict[str, list[str]] = {}
+    upstream: dict[str, list[str]] = {}
+    for record in records:
+        if record.ok:
+            expressions.setdefault(record.item_id.subject, []).append(record.item_id.expression)
+            upstream.setdefault(record.item_id.subject, []).append(record.fingerprint)
+    return SubjectScans(stage, subjects, expressions, {s: fingerprint(sorted(f)) for s, f in upstream.items()})
+
+
+def _run_one(work: Callable[[Any], dict | None], item: Any, item_fingerprint: str) -> ItemRecord:
+    start = time.perf_counter()
+    try:
+        values = work(item) or {}
+        status, reason = OK, ""
+    except ScanError as error:
+        values, status, reason = {}, FAILED, _one_line(str(error))
+    except Exception as error:  # noqa: BLE001 - one bad item must not stop thousands; logged with traceback
+        logger.debug("item %s failed:\n%s", item, traceback.format_exc())
+        values, status, reason = {}, FAILED, _one_line(f"{type(error).__name__}: {error}")
+    return ItemRecord(str(item), status, reason, time.perf_counter() - start, values, item_fingerprint)
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())[:500]
+
+
+def run_stage(
+    stage: str,
+    layout: Layout,
+    work: Callable[[ScanId], dict | None],
+    stage_fingerprint: str,
+    executor: ExecutorParams,
+    *,
+    upstream: str | None = None,
+    items: Sequence[ScanId] | Mapping[ScanId, str] = (),
+    skipped: Iterable[ItemRecord] = (),
+    record_path: Callable[[ScanId], Path] | None = None,
+) -> StageReport:
+    """Run ``work`` on every item not already done with the same fingerprint; write the report.
+
+    Args:
+        stage: stage name (report and record locations).
+        layout: artifact layout.
+        work: picklable callable; returns key numbers or raises (ScanError for bad input).
+        stage_fingerprint: hash of the params and code the result depends on.
+        executor: ``workers`` for a local pool, or a Dask ``scheduler`` address.
+        upstream: take the items an upstream stage finished (and skip those it failed);
+            an item's fingerprint then also covers its upstream result.
+        items: the items to produce when there is no upstream stage; a mapping gives each
+            item a fingerprint of its inputs, combined with ``stage_fingerprint``.
+        skipped: records of items that failed before reaching this stage.
+        record_path: where an item's record lives (default: the per-scan record).
+    """
+    record_path = record_path or (lambda item: layout.record(stage, item))
+    if isinstance(items, Mapping):
+        wanted = {item: fingerprint(stage_fingerprint, item_fp) for item, item_fp in items.items()}
+    else:
+        wanted = {item: stage_fingerprint for item in items}
+    skipped = list(skipped)
+    if upstream is not None:
+        ready, upstream_skipped = upstream_items(layout, upstream)
+        wanted.update({item: fingerprint(stage_fingerprint, upstream_fp) for item, upstream_fp in ready.items()})
+        skipped += upstream_skipped
+    done: dict[str, ItemRecord] = {}
+    todo: list[tuple[ScanId, str]] = []
+    for item, item_fingerprint in wanted.items():
+        previous = read_record(record_path(item))
+        if previous is not None and previous.ok and previous.fingerprint == item_fingerprint:
+            done[str(item)] = previous
+        else:
+            todo.append((item, item_fingerprint))
+    if done:
+        logger.info("%s: reusing %d finished items, running %d", stage, len(done), len(todo))
+
+    def finish(record: ItemRecord, item: ScanId) -> None:
+        write_json(record_path(item), dataclasses.asdict(record))
+        if not record.ok:
+            logger.warning("%s: %s failed: %s", stage, record.item, record.reason)
+        done[record.item] = record
+
+    _dispatch(stage, todo, work, executor, finish)
+    ordered = [done[str(item)] for item in wanted] + skipped
+    report = StageReport(stage, sorted(ordered, key=lambda record: record.item))
+    write_json(layout.report(stage), report.to_json())
+    return report
+
+
+Todo = list[tuple[ScanId, str]]
+
+
+def _dispatch(stage: str, todo: Todo, work: Callable, executor: ExecutorParams, finish: Callable) -> None:
+    if not todo:
+        return
+    progress = tqdm(total=len(todo), desc=stage, unit="item", dynamic_ncols=True)
+    try:
+        if executor.scheduler:
+            _dispatch_dask(todo, work, executor.scheduler, finish, progress)
+        elif executor.workers == 1 or len(todo) == 1:
+            for item, item_fingerprint in todo:
+                finish(_run_one(work, item, item_fingerprint), item)
+                progress.update()
+        else:
+            _dispatch_pool(todo, work, executor.workers, finish, progress)
+    finally:
+        progress.close()
+
+
+def _dispatch_pool(todo: Todo, work: Callable, workers: int, finish: Callable, progress: tqdm) -> None:
+    """Local process pool; a crashed worker (segfault, OOM kill) fails only unfinished items."""
+    pending = list(todo)
+    for attempt in range(2):
+        with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(pending))) as pool:
+            futures = {pool.submit(_run_one, work, item, item_fp): (item, item_fp) for item, item_fp in pending}
+            crashed = []
+            for future in concurrent.futures.as_completed(futures):
+                try:
+                    finish(future.result(), futures[future][0])
+                    progress.update()
+                except concurrent.futures.process.BrokenProcessPool:
+                    crashed.append(futures[future])
+        if not crashed:
+            return
+        pending = crashed
+        logger.warning("a worker process died; retrying %d unfinished items (attempt %d)", len(pending), attempt + 2)
+    for item, _ in pending:
+        finish(ItemRecord(str(item), FAILED, "worker process died (crash or out of memory)"), item)
+        progress.update()
+
+
+def _dispatch_dask(todo: Todo, work: Callable, address: str, finish: Callable, progress: tqdm) -> None:
+    from distributed import Client, as_completed
+
+    with Client(address) as client:
+        items = [item for item, _ in todo]
+        futures = client.map(_run_one, [work] * len(todo), items, [fp for _, fp in todo], pure=False)
+        by_key = {future.key: item for future, item in zip(futures, items)}
+        for future in as_completed(futures):
+            item = by_key[future.key]
+            try:
+                record = future.result()
+            except Exception as error:  # noqa: BLE001 - a lost worker fails its item, not the stage
+                record = ItemRecord(str(item), FAILED, _one_line(f"dask: {type(error).__name__}: {error}"))
+            finish(record, item)
+            progress.update()

@@ -1,0 +1,266 @@
+"""Reading and writing a user's raw scans (PLY or OBJ triangle meshes, optionally coloured).
+
+A scan stays in its own frame and units here; aligning it to the NPHM frame is a later
+stage. Colour comes from vertex colours, from a texture image (OBJ + MTL + image, or PLY
+with per-vertex ``texture_u``/``texture_v`` or ``s``/``t`` and a
+``comment TextureFile <name>`` header line), or is absent. Scans are written as binary
+PLY with vertex colours, textures baked into those colours.
+
+Anything wrong with the file itself raises :class:`~nphm_core.core.errors.ScanError` with one
+line naming the file; a missing texture image only logs a warning and leaves the scan
+uncoloured.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+import PIL.Image
+import trimesh
+
+from nphm_core.core.atomic import write_bytes
+from nphm_core.core.errors import ScanError
+
+log = logging.getLogger(__name__)
+
+SCAN_SUFFIXES = (".ply", ".obj")
+PLY_TEXTURE_FILE_KEYWORD = "texturefile"
+"""PLY header comments name the texture as ``comment TextureFile <name>``."""
+
+
+@dataclasses.dataclass
+class Scan:
+    """A triangle mesh in its scan frame and scan units.
+
+    Attributes:
+        vertices: (N, 3) float64 positions.
+        faces: (F, 3) int64 vertex ids.
+        vertex_colors: (N, 3) uint8 RGB, or None.
+        uv: (N, 2) float64 texture coordinates (origin at the image's bottom left), or None.
+        texture: (H, W, 3) uint8 RGB image that ``uv`` points into, or None.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    vertex_colors: np.ndarray | None = None
+    uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
+
+
+def load_scan(path: Path | str) -> Scan:
+    """Read a PLY or OBJ scan, keeping the file's vertex order.
+
+    Polygons are split into triangles. OBJ vertices that carry several texture
+    coordinates (texture seams) are duplicated, one copy per coordinate, and OBJ vertices
+    used by no face are dropped (trimesh's OBJ reader); otherwise the vertices are the
+    file's, in its order.
+
+    Raises:
+        ScanError: the file is missing, unreadable, empty, has no faces or no surface,
+            has NaN or infinite coordinates, or faces that index missing vertices.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ScanError(f"{path}: scan file not found")
+    if path.suffix.lower() not in SCAN_SUFFIXES:
+        raise ScanError(f"{path}: unsupported scan format '{path.suffix}' (expected .ply or .obj)")
+    if path.stat().st_size == 0:
+        raise ScanError(f"{path}: empty file (0 bytes)")
+    mesh, assets = _read_mesh(path)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+    _check_geometry(path, vertices, faces)
+    return _with_colour(path, Scan(vertices=vertices, faces=faces), mesh.visual, assets)
+
+
+def save_scan(path: Path | str, scan: Scan) -> None:
+    """Write ``scan`` as a binary PLY with vertex colours (atomically).
+
+    A textured scan without vertex colours is baked first
+    (:func:`bake_texture_to_vertex_colors`); an uncoloured scan is written without colours.
+    """
+    if scan.vertex_colors is None and scan.texture is not None:
+        scan = bake_texture_to_vertex_colors(scan)
+    mesh = trimesh.Trimesh(vertices=scan.vertices, faces=scan.faces, vertex_colors=scan.vertex_colors, process=False)
+    write_bytes(path, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
+
+
+def bake_texture_to_vertex_colors(scan: Scan) -> Scan:
+    """A copy of ``scan`` whose vertex colours are its texture sampled (bilinearly) at each
+    vertex's uv; the copy has no uv and no texture.
+
+    Raises:
+        ValueError: the scan has no texture or no uv.
+    """
+    if scan.texture is None or scan.uv is None:
+        raise ValueError("scan has no texture and uv to bake into vertex colours")
+    colors = sample_texture_bilinear(scan.texture, scan.uv)
+    return dataclasses.replace(scan, vertex_colors=colors, uv=None, texture=None)
+
+
+def sample_texture_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear texture lookup.
+
+    Args:
+        texture: (H, W, 3) uint8 image, row 0 at the top.
+        uv: (N, 2) float64 texture coordinates in [0, 1], v = 0 at the image's bottom;
+            texel centres sit at ((i + 0.5) / W, 1 - (j + 0.5) / H); coordinates outside
+            the image take the colour of its edge.
+
+    Returns:
+        (N, 3) uint8 colours.
+    """
+    height, width = texture.shape[:2]
+    column = np.clip(uv[:, 0] * width - 0.5, 0.0, width - 1)
+    row = np.clip((1.0 - uv[:, 1]) * height - 0.5, 0.0, height - 1)
+    column0, row0 = np.floor(column).astype(np.int64), np.floor(row).astype(np.int64)
+    column1, row1 = np.minimum(column0 + 1, width - 1), np.minimum(row0 + 1, height - 1)
+    across, down = (column - column0)[:, None], (row - row0)[:, None]
+    # index before converting so that a large texture is never copied as floats
+    top = texture[row0, column0] * (1.0 - across) + texture[row0, column1] * across
+    bottom = texture[row1, column0] * (1.0 - across) + texture[row1, column1] * across
+    return np.rint(top * (1.0 - down) + bottom * down).clip(0, 255).astype(np.uint8)
+
+
+class _AssetLog(trimesh.resolvers.FilePathResolver):
+    """trimesh's file resolver, remembering the names of the assets (MTL, images) it read."""
+
+    def __init__(self, source: Path):
+        super().__init__(str(source))
+        self.read_names: list[str] = []
+
+    def get(self, name: str) -> bytes:
+        data = super().get(name)
+        self.read_names.append(name)
+        return data
+
+
+def _read_mesh(path: Path) -> tuple[trimesh.Trimesh, _AssetLog]:
+    """Load ``path`` as one mesh (what ``trimesh.load(force='mesh')`` does, keeping the
+    scene so that a point cloud can be told from an empty file)."""
+    assets = _AssetLog(path)
+    # PLY textures are read here, not by trimesh, which substitutes a placeholder image
+    # for a missing one
+    options = {"skip_materials": True} if path.suffix.lower() == ".ply" else {}
+    try:
+        if path.suffix.lower() == ".ply":
+            # PLY holds one mesh: its reader alone is ~20x faster than a scene at 1.5M vertices.
+            with open(path, "rb") as handle:
+                loaded = trimesh.exchange.ply.load_ply(handle, **options)
+            geometry = trimesh.Trimesh(**loaded, process=False) if len(loaded.get("faces", ())) else trimesh.PointCloud(loaded["vertices"])
+            scene = trimesh.Scene(geometry)
+            mesh = geometry if isinstance(geometry, trimesh.Trimesh) else None
+        else:
+            scene = trimesh.load_scene(str(path), process=False, resolver=assets, **options)
+            surfaces = [geometry for geometry in scene.geometry.values() if isinstance(geometry, trimesh.Trimesh)]
+            mesh = scene.to_mesh() if surfaces else None
+    except IndexError as error:
+        raise ScanError(f"{path}: faces index vertices that do not exist ({_one_line(error)})") from error
+    except Exception as error:  # trimesh's readers raise many types on malformed input
+        raise ScanError(f"{path}: unreadable mesh file ({_one_line(error)})") from error
+    if mesh is None or len(mesh.faces) == 0:
+        point_count = sum(len(getattr(geometry, "vertices", ())) for geometry in scene.geometry.values())
+        if point_count == 0:
+            raise ScanError(f"{path}: empty scan, no vertices")
+        raise ScanError(f"{path}: no faces, {point_count} points only (a point cloud or polylines, not a surface mesh)")
+    return mesh, assets
+
+
+def _check_geometry(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Raise ScanError unless the vertices are finite and the faces index them and span an area."""
+    if len(vertices) == 0:
+        raise ScanError(f"{path}: empty scan, no vertices")
+    not_finite = ~np.isfinite(vertices).all(axis=1)
+    if not_finite.any():
+        raise ScanError(f"{path}: {not_finite.sum()} of {len(vertices)} vertices have NaN or infinite coordinates")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ScanError(
+            f"{path}: faces index vertices {faces.min()}..{faces.max()} but there are {len(vertices)} vertices"
+        )
+    if not _any_face_has_area(vertices, faces[:10000]) and not _any_face_has_area(vertices, faces):
+        raise ScanError(f"{path}: all {len(faces)} faces have zero area, no surface")
+
+
+def _any_face_has_area(vertices: np.ndarray, faces: np.ndarray) -> bool:
+    corners = vertices[faces]
+    return bool((np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1) > 0).any())
+
+
+def _with_colour(path: Path, scan: Scan, visual: trimesh.visual.base.Visuals, assets: _AssetLog) -> Scan:
+    """``scan`` with the colour the file carries: vertex colours, face colours averaged
+    onto vertices, or uv and texture image."""
+    if visual.kind in ("vertex", "face"):
+        return dataclasses.replace(scan, vertex_colors=np.asarray(visual.vertex_colors, dtype=np.uint8)[:, :3].copy())
+    if visual.kind != "texture":
+        return scan
+    uv = None if visual.uv is None else np.asarray(visual.uv, dtype=np.float64)
+    if uv is None or uv.shape != (len(scan.vertices), 2):
+        log.warning("%s: texture without one uv per vertex; the scan has no colour", path)
+        return scan
+    texture = _ply_texture(path) if path.suffix.lower() == ".ply" else _obj_texture(path, visual.material, assets)
+    return dataclasses.replace(scan, uv=uv, texture=texture)
+
+
+def _ply_texture(path: Path) -> np.ndarray | None:
+    """(H, W, 3) uint8 image named by the PLY header's TextureFile comment, or None (warned)."""
+    name = _ply_texture_file_name(path)
+    if name is None:
+        log.warning("%s: texture coordinates but no 'comment TextureFile' line; the scan has no colour", path)
+        return None
+    image_path = path.parent / name
+    if not image_path.is_file():
+        log.warning("%s: texture image %s not found; the scan has no colour", path, image_path)
+        return None
+    try:
+        with PIL.Image.open(image_path) as image:
+            return _rgb_array(image)
+    except OSError as error:
+        log.warning("%s: texture image %s unreadable (%s); the scan has no colour", path, image_path, _one_line(error))
+        return None
+
+
+def _ply_texture_file_name(path: Path) -> str | None:
+    """The name in a ``comment TextureFile <name>`` (or ``obj_info``) header line, or None."""
+    with open(path, "rb") as handle:
+        for raw_line in handle:
+            line = raw_line.decode("ascii", errors="replace").strip()
+            if line == "end_header":
+                break
+            words = line.split(maxsplit=2)
+            if len(words) == 3 and words[0] in ("comment", "obj_info") and words[1].lower() == PLY_TEXTURE_FILE_KEYWORD:
+                return words[2]
+    return None
+
+
+def _obj_texture(path: Path, material: trimesh.visual.material.Material, assets: _AssetLog) -> np.ndarray | None:
+    """(H, W, 3) uint8 texture of the OBJ's material, or None (warned).
+
+    trimesh gives a material without a material library a placeholder image, so an image
+    only counts when an MTL file was actually read.
+    """
+    read_material_library = any(name.lower().endswith(".mtl") for name in assets.read_names)
+    if isinstance(material, trimesh.visual.material.PBRMaterial):
+        image = material.baseColorTexture
+    else:
+        image = getattr(material, "image", None)
+    if not read_material_library or image is None:
+        log.warning("%s: texture coordinates but no texture image (MTL or map_Kd file); the scan has no colour", path)
+        return None
+    try:
+        return _rgb_array(image)
+    except OSError as error:
+        log.warning("%s: texture image unreadable (%s); the scan has no colour", path, _one_line(error))
+        return None
+
+
+def _rgb_array(image: PIL.Image.Image) -> np.ndarray:
+    """(H, W, 3) uint8 RGB pixels of a PIL image (alpha dropped, palettes expanded)."""
+    return np.array(image.convert("RGB"), dtype=np.uint8)
+
+
+def _one_line(error: BaseException) -> str:
+    """``Type: message`` of an exception on a single line."""
+    message = " ".join(str(error).split())
+    return f"{type(error).__name__}: {message}" if message else type(error).__name__

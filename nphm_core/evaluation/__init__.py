@@ -1,0 +1,1 @@
+"""Evaluation: fitting every model to single-view depth maps, surface metrics, reports."""

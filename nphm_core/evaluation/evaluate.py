@@ -1,0 +1,315 @@
+"""Fitting every model to a single frontal depth map of each held-out scan, and the metrics
+against the scan (stage ``evaluate``; paper sec. 5).
+
+Per held-out subject: a frontal depth map of each aligned scan is cast in the canonical
+frame and ``points`` of its valid pixels are the only input, with the scan's 68
+back-projected landmarks for the mesh baselines. NPHM and NPM fit an identity code to the
+canonical (neutral) scan against |SDF|, then an expression code per other scan with the
+identity kept; Global PCA, Local PCA and the FLAME-format model are fitted per scan,
+identity and expression jointly, to the same points and landmarks. Each reconstruction is
+compared with the whole scan over ``metric_points`` samples per surface, in the head
+(above the torso cut) and face regions of the subject's registration. A method that
+fails on a scan (missing checkpoint, diverged fit, too few depth points) is recorded for
+that scan and method; the others go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nphm_core.core.atomic import write_npz
+from nphm_core.core.errors import ScanError
+from nphm_core.core.layout import Layout, ScanId, SubjectId
+from nphm_core.core.morphable import Region, template_model
+from nphm_core.core.render import RenderParams, cast_image, frontal_camera
+from nphm_core.core.scan_io import Scan, load_scan, save_scan
+from nphm_core.evaluation.config import EvaluateFitParams, EvaluateParams
+from nphm_core.evaluation.fit_linear import LinearFitParams, PointObservation, fit_linear_model
+from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
+from nphm_core.frontend.steps import read_lifted, read_transform
+from nphm_core.geometry.raycast import MeshRaycaster
+from nphm_core.geometry.surface_metrics import SurfaceSamples, sample_surface
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.models.pca_models import HeadPCA
+from nphm_core.models.train_expression import load_expression_model
+from nphm_core.models.train_identity import load_identity_model, outer_faces, reconstruct, surface_comparison
+from nphm_core.models.training import TrainingError
+from nphm_core.registration.config import FlameFitParams
+from nphm_core.registration.flame_fit import ScanTarget, fit_subject
+
+logger = logging.getLogger(__name__)
+
+NEURAL = ("nphm", "npm")
+LINEAR = ("global_pca", "local_pca")
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthInput:
+    """What a method sees of one scan: (N, 3) points, (N, 3) normals facing the camera and
+    (68, 3) landmarks (NaN where not found), canonical frame, NPHM units."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    landmarks: np.ndarray
+
+
+def depth_input(
+    layout: Layout, scan_id: ScanId, scan: Scan, params: EvaluateParams, rng: np.random.Generator
+) -> DepthInput:
+    """Cast a frontal depth map of the aligned scan and sample ``params.points`` of its pixels.
+
+    Raises:
+        ScanError: fewer than ``params.min_points`` valid depth pixels.
+    """
+    camera = frontal_camera(
+        scan.vertices, RenderParams(width=params.depth_size, height=params.depth_size, fov_deg=params.fov_deg)
+    )
+    hits, rays = cast_image(MeshRaycaster(scan.vertices, scan.faces), camera)
+    directions = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+    facing = -np.einsum("ij,ij->i", np.nan_to_num(hits.normal), directions)
+    # Back faces (scan holes seen from inside) count as seen too: orient normals to the camera.
+    valid = hits.hit & (np.abs(facing) > np.cos(np.deg2rad(params.max_incidence_deg)))
+    count = int(valid.sum())
+    if count < params.min_points:
+        raise ScanError(
+            f"{layout.aligned_scan(scan_id)}: only {count} valid depth points (evaluate.min_points is {params.min_points})"
+        )
+    chosen = rng.choice(np.flatnonzero(valid), size=min(params.points, count), replace=False)
+    points = camera.centre + hits.t[chosen, None].astype(np.float64) * rays[chosen]
+    normals = hits.normal[chosen].astype(np.float64) * np.sign(facing[chosen])[:, None]
+    points = points + rng.normal(scale=params.noise_mm / MM_PER_CANONICAL_UNIT, size=points.shape)
+    lifted, _ = read_lifted(layout, scan_id)
+    return DepthInput(points, normals, read_transform(layout, scan_id).apply(lifted))
+
+
+@functools.lru_cache(maxsize=4)
+def _neural_models(root: Path, model: str):
+    layout = Layout(root)
+    return load_identity_model(layout, model), load_expression_model(layout, model)
+
+
+@functools.lru_cache(maxsize=4)
+def _pca_model(path: Path) -> HeadPCA:
+    return HeadPCA.load(path)
+
+
+@dataclasses.dataclass
+class Reconstruction:
+    """A method's mesh of one scan, canonical frame, NPHM units; ``sampled_faces`` (F,)
+    bool marks the triangles the metrics sample (None: all)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    sampled_faces: np.ndarray | None
+    seconds: float
+
+
+def registration_topology(layout: Layout) -> dict:
+    """The registration topology (faces, face mask, landmark embedding) with ``outer``, the
+    (F,) bool outer-surface triangles, and ``data_vertices``, the vertices a mesh fit
+    matches observed points to."""
+    topology = dict(np.load(layout.registration_topology()))
+    topology["outer"] = outer_faces(layout, topology["faces"])
+    topology["data_vertices"] = np.unique(topology["faces"][topology["outer"]])
+    return topology
+
+
+def linear_reconstruction(
+    model: HeadPCA, observed: DepthInput, topology: dict, fit: EvaluateFitParams, regularisation: float
+) -> Reconstruction:
+    """Global or Local PCA fitted to one depth input, identity and expression jointly,
+    with ridge weight ``regularisation`` (mm^2 per squared coefficient) on both."""
+    params = LinearFitParams(
+        iterations=fit.linear_iterations,
+        landmark_weight=fit.linear_landmark_weight,
+        identity_regularisation=regularisation,
+        expression_regularisation=regularisation,
+        cutoff_mm=fit.cutoff_mm,
+    )
+    started = time.perf_counter()
+    result = fit_linear_model(
+        model,
+        PointObservation(observed.points, observed.normals, observed.landmarks),
+        topology["data_vertices"],
+        topology["landmark_corners"],
+        topology["landmark_bary"],
+        params,
+    )
+    return Reconstruction(result.vertices, topology["faces"], topology["outer"], time.perf_counter() - started)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanTruth:
+    """What a reconstruction is measured against: samples of the scan's surface and the
+    subject's registration of the scan (which cuts both into head and face regions)."""
+
+    samples: SurfaceSamples
+    registration: np.ndarray
+
+
+def scan_truth(layout: Layout, scan_id: ScanId, scan: Scan, count: int, rng: np.random.Generator) -> ScanTruth:
+    return ScanTruth(sample_surface(scan.vertices, scan.faces, count, rng), load_scan(layout.registration(scan_id)).vertices)
+
+
+def compare(
+    reconstruction: Reconstruction, truth: ScanTruth, face_mask: np.ndarray, count: int, rng: np.random.Generator
+) -> dict[str, dict[str, float]]:
+    """{"head": metrics, "face": metrics} of a reconstruction against the scan."""
+    return surface_comparison(
+        reconstruction.vertices,
+        reconstruction.faces,
+        truth.samples,
+        truth.registration,
+        face_mask,
+        count,
+        rng,
+        reconstruction.sampled_faces,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateStep:
+    """Picklable per-subject work of the ``evaluate`` stage; ``expressions`` maps each
+    held-out subject to its registered expressions (the canonical one first),
+    ``linear_regularisation`` each PCA model to its ridge weight (chosen by ``tune_pca``)."""
+
+    layout: Layout
+    params: EvaluateParams
+    flame_params: FlameFitParams
+    canonical_expression: str
+    seed: int
+    expressions: dict[str, tuple[str, ...]]
+    linear_regularisation: dict[str, float]
+    torch_threads: int = 1
+
+    def _neural(self, model: str, scans: dict[ScanId, DepthInput]) -> dict[ScanId, Reconstruction]:
+        """Identity from the canonical scan, then an expression code per scan."""
+        identity, expression = _neural_models(self.layout.root, model)
+        fit_params = self.params.fit
+        canonical = next(scan_id for scan_id in scans if scan_id.expression == self.canonical_expression)
+        started = time.perf_counter()
+        points = torch.as_tensor(scans[canonical].points, dtype=torch.float32)
+        code = fit_identity(identity.network, points, identity.codes.mean(dim=0), fit_params, self.seed).code
+        mesh = reconstruct(identity.network, code, identity.bounds, self.params.mesh_resolution)
+        if len(mesh.faces) == 0:
+            raise ScanError("the fitted identity has no surface in the bounding box")
+        results = {canonical: Reconstruction(mesh.vertices, mesh.faces, None, time.perf_counter() - started)}
+        features = identity.network.identity_features(code[None]).detach()
+        canonical_vertices = torch.as_tensor(mesh.vertices[None], dtype=torch.float32)
+        for scan_id, observed in scans.items():
+            if scan_id == canonical:
+                continue
+            started = time.perf_counter()
+            points = torch.as_tensor(observed.points, dtype=torch.float32)
+            expression_code = fit_expression(
+                identity.network, code, expression.network, points, expression.codes.mean(dim=0), fit_params, self.seed
+            ).code
+            with torch.no_grad():
+                posed = (
+                    expression.network.deform(canonical_vertices, expression_code[None], features)[0].double().numpy()
+                )
+            results[scan_id] = Reconstruction(posed, mesh.faces, None, time.perf_counter() - started)
+        return results
+
+    def _linear(self, name: str, observed: DepthInput, topology: dict) -> Reconstruction:
+        if name not in self.linear_regularisation:
+            raise TrainingError(f"{self.layout.pca_regularisation()}: no ridge weight chosen for {name}; run tune_pca")
+        model = _pca_model(self.layout.pca_model(name))
+        return linear_reconstruction(model, observed, topology, self.params.fit, self.linear_regularisation[name])
+
+    def _flame(self, observed: DepthInput) -> Reconstruction:
+        model = template_model(self.layout)
+        started = time.perf_counter()
+        face = np.flatnonzero(model.vertex_regions == Region.FACE)
+        fit = fit_subject(
+            model, [ScanTarget(observed.points, observed.normals, observed.landmarks)], face, self.flame_params
+        )
+        outer = ~np.isin(model.vertex_regions, [Region.MOUTH])[model.faces].any(axis=1)
+        return Reconstruction(fit.vertices[0], model.faces, outer, time.perf_counter() - started)
+
+    def __call__(self, subject: SubjectId) -> dict:
+        torch.set_num_threads(self.torch_threads)
+        layout, params = self.layout, self.params
+        scan_ids = [ScanId(subject.subject, expression) for expression in self.expressions[subject.subject]]
+        rng = np.random.default_rng([self.seed, int.from_bytes(subject.subject.encode(), "little") % 2**32])
+        topology = registration_topology(layout)
+        results: dict[str, dict] = {str(scan_id): {} for scan_id in scan_ids}
+        inputs, truths = {}, {}
+        for scan_id in scan_ids:
+            scan = load_scan(layout.aligned_scan(scan_id))
+            try:
+                inputs[scan_id] = depth_input(layout, scan_id, scan, params, rng)
+            except ScanError as error:
+                results[str(scan_id)] = {method: {"error": str(error)} for method in params.methods}
+                continue
+            write_npz(
+                layout.evaluation_input(scan_id),
+                points=inputs[scan_id].points,
+                normals=inputs[scan_id].normals,
+                landmarks=inputs[scan_id].landmarks,
+            )
+            truths[scan_id] = scan_truth(layout, scan_id, scan, params.metric_points, rng)
+
+        def score(scan_id: ScanId, method: str, reconstruction: Reconstruction) -> None:
+            save_scan(
+                layout.evaluation_mesh(scan_id, method),
+                Scan(vertices=reconstruction.vertices, faces=reconstruction.faces),
+            )
+            metrics = compare(reconstruction, truths[scan_id], topology["face_mask"], params.metric_points, rng)
+            results[str(scan_id)][method] = {**metrics, "seconds_per_fit": reconstruction.seconds}
+
+        for method in params.methods:
+            try:
+                if method in NEURAL:
+                    if not any(s.expression == self.canonical_expression for s in inputs):
+                        raise ScanError(f"no usable {self.canonical_expression} scan to fit the identity to")
+                    fitted = self._neural(method, inputs)
+                else:
+                    fitted = {}
+                    for scan_id, observed in inputs.items():
+                        try:
+                            fitted[scan_id] = (
+                                self._linear(method, observed, topology)
+                                if method in LINEAR
+                                else self._flame(observed)
+                            )
+                        except (ScanError, ValueError) as error:
+                            results[str(scan_id)][method] = {"error": _one_line(error)}
+                for scan_id, reconstruction in fitted.items():
+                    score(scan_id, method, reconstruction)
+            except (ScanError, TrainingError, ValueError, OSError) as error:
+                for scan_id in inputs:
+                    results[str(scan_id)].setdefault(method, {"error": f"{method}: {_one_line(error)}"})
+        for scan_id, by_method in results.items():
+            for method, value in by_method.items():
+                if "error" in value:
+                    logger.warning("%s %s: %s", scan_id, method, value["error"])
+        return {"scans": results}
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split())
+
+
+def model_artifacts_fingerprint(layout: Layout, methods: list[str]) -> str:
+    """Hash of the trained artifacts the methods read, so retrained models refit."""
+    paths = {
+        "nphm": [layout.checkpoint("identity", "nphm"), layout.checkpoint("expression", "nphm")],
+        "npm": [layout.checkpoint("identity", "npm"), layout.checkpoint("expression", "npm")],
+        "global_pca": [layout.pca_model("global_pca"), layout.pca_regularisation()],
+        "local_pca": [layout.pca_model("local_pca"), layout.pca_regularisation()],
+        "flame": [layout.template_model()],
+    }
+    digest = hashlib.sha256()
+    for method in methods:
+        for path in paths[method]:
+            digest.update(path.read_bytes() if path.exists() else b"missing")
+    return digest.hexdigest()[:16]

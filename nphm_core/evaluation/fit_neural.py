@@ -1,0 +1,287 @@
+"""Fitting a trained neural head model (NPHM or NPM) to a sparse point cloud (paper sec. 5).
+
+An unseen person is observed as a sparse, partial point cloud (a single frontal depth map)
+in the canonical frame, NPHM units. The networks stay fixed; only latent codes move.
+
+- Identity (:func:`fit_identity`): the code z_id = [z_glob, z_1..z_K, z_0] minimising
+
+      mean_i |SDF(x_i; z_id)| + lambda_glob (||z_glob||^2 + ||z_0||^2)
+          + lambda_loc sum_k ||z_k||^2 + lambda_sym sum_(k, k*) ||z_k - z_k*||^2,
+
+  the observed points lying on the zero level set; the last sum runs over mirror-partner
+  anchors. NPM (no anchors) is the same code with empty local and symmetry terms.
+- Expression (:func:`fit_expression`): identity fixed, the code z_ex minimising
+
+      mean_i |SDF_id(x_c,i)| + lambda_ex ||z_ex||^2,    x_c,i + F_ex(x_c,i; z_ex) = x_obs,i,
+
+  i.e. the observed points pulled back to the canonical space must lie on the neutral
+  surface. The roots x_c come from Newton's method (:func:`invert_deformation`, warm-started
+  from the previous step's roots since the code changes little per step) and their gradient
+  with respect to z_ex from the implicit function theorem
+  (:func:`canonical_points_with_gradient`), so the iterations are never differentiated.
+
+Both run Adam on the code alone, the learning rate halving at given fractions of the
+steps; each step may see a fresh random subset of the points (``batch_points``), which
+makes a step's cost independent of the input's size at little loss, since the code has
+far fewer unknowns than the points. They stop with ``ValueError`` as soon as the loss is non-finite. Non-finite points
+are rejected up front, and non-finite anchors or canonical points are caught per step:
+the identity network's sparse path drops members whose blend weight is NaN, so a NaN
+point gets SDF 0 there, which would pass for a perfect fit.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable, Iterator
+
+import torch
+
+from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.models.expression_network import ExpressionNetwork, canonical_points_with_gradient, invert_deformation
+from nphm_core.models.identity_network import IdentityNetwork
+
+logger = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class IdentityFit:
+    """Result of :func:`fit_identity`.
+
+    Attributes:
+        code: (D,) fitted identity code [z_glob, z_1..z_K, z_0], detached, dtype and device
+            of the initial code.
+        losses: data term mean |SDF| (NPHM units) at the code before each step.
+        seconds: wall time of the fit.
+    """
+
+    code: torch.Tensor
+    losses: list[float]
+    seconds: float
+
+
+@dataclasses.dataclass
+class ExpressionFit:
+    """Result of :func:`fit_expression`.
+
+    Attributes:
+        code: (d_ex,) fitted expression code, detached, dtype and device of the initial code.
+        losses: data term mean |SDF_id(x_c)| (NPHM units) at the code before each step.
+        seconds: wall time of the fit.
+    """
+
+    code: torch.Tensor
+    losses: list[float]
+    seconds: float
+
+
+def identity_regulariser(network: IdentityNetwork, codes: torch.Tensor, params: EvaluateFitParams) -> torch.Tensor:
+    """Code regularisers of the identity fit (global, local and symmetry terms).
+
+    Args:
+        network: the identity network (gives the code split and the mirror pairs).
+        codes: (B, D) identity codes.
+        params: the regularisation weights.
+
+    Returns:
+        (B,) lambda_glob (||z_glob||^2 + ||z_0||^2) + lambda_loc sum_k ||z_k||^2
+        + lambda_sym sum_(k, k*) ||z_k - z_k*||^2.
+    """
+    glob, local, global_member = network.split_code(codes)
+    first, second = network.symmetry_pairs()
+    global_norm = glob.square().sum(dim=1) + global_member.square().sum(dim=1)
+    local_norm = local.square().sum(dim=(1, 2))
+    asymmetry = (local[:, first] - local[:, second]).square().sum(dim=(1, 2))
+    return (
+        params.global_regularisation * global_norm
+        + params.local_regularisation * local_norm
+        + params.symmetry_regularisation * asymmetry
+    )
+
+
+def fit_identity(
+    network: IdentityNetwork,
+    points: torch.Tensor,
+    initial_code: torch.Tensor,
+    params: EvaluateFitParams,
+    seed: int = 0,
+) -> IdentityFit:
+    """Identity code whose zero level set passes through the observed points.
+
+    Args:
+        network: trained identity network (NPHM, or NPM without anchors); left unchanged,
+            no gradients are accumulated in its parameters.
+        points: (N, 3) float observed points, canonical frame, NPHM units, on the device
+            and with the dtype of the network.
+        initial_code: (D,) start of the fit (usually the mean training code), same device.
+        params: the ``evaluate.fit`` section: steps, learning rate and its halvings,
+            regularisation weights, points per step.
+        seed: seed of the random point subsets (``params.batch_points``).
+
+    Returns:
+        The fitted code, the data term per step and the wall time.
+
+    Raises:
+        ValueError: wrong shapes or non-finite inputs; "fit diverged: ..." (naming the
+            step) when the loss or the anchor positions become non-finite.
+    """
+    _check_points(points)
+    _check_code(initial_code, network.code_dim, "initial_code")
+    observed = points.detach()
+    subsets = _point_subsets(len(observed), params.batch_points, seed, observed.device)
+
+    def loss(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        codes = code[None]
+        rows = next(subsets)
+        # The sparse path drops members whose blend weight is NaN, so non-finite anchors
+        # would give SDF 0 (a perfect fit) instead of NaN: check them explicitly.
+        if not bool(torch.isfinite(network.anchor_positions(codes)).all()):
+            raise FloatingPointError("anchor positions are non-finite")
+        data = network(observed[rows][None], codes).abs().mean()
+        return data + identity_regulariser(network, codes, params)[0], data
+
+    code, losses, seconds = _minimise(loss, initial_code, params.identity_steps, params, "identity")
+    return IdentityFit(code=code, losses=losses, seconds=seconds)
+
+
+def fit_expression(
+    identity: IdentityNetwork,
+    identity_code: torch.Tensor,
+    expression: ExpressionNetwork,
+    points: torch.Tensor,
+    initial_code: torch.Tensor,
+    params: EvaluateFitParams,
+    seed: int = 0,
+) -> ExpressionFit:
+    """Expression code whose deformation carries the neutral surface onto the observed points.
+
+    Args:
+        identity: trained identity network; fixed.
+        identity_code: (D,) the person's identity code (e.g. from :func:`fit_identity`); fixed.
+        expression: trained expression network; fixed.
+        points: (N, 3) float observed (posed) points, canonical frame, NPHM units, on the
+            device and with the dtype of the networks.
+        initial_code: (d_ex,) start of the fit (usually zero), same device.
+        params: steps, learning rate and its halvings, expression regularisation weight,
+            Newton iterations per step.
+
+    Returns:
+        The fitted code, the data term per step and the wall time.
+
+    Raises:
+        ValueError: wrong shapes or non-finite inputs; "fit diverged: ..." (naming the
+            step) when the loss or the canonical correspondences become non-finite.
+    """
+    _check_points(points)
+    _check_code(identity_code, identity.code_dim, "identity_code")
+    _check_code(initial_code, expression.config.expression_dim, "initial_code")
+    observed = points.detach()
+    subsets = _point_subsets(len(observed), params.batch_points, seed, observed.device)
+    identity_codes = identity_code.detach()[None]
+    with torch.no_grad():
+        identity_features = identity.identity_features(identity_codes)
+    if not bool(torch.isfinite(identity_features).all()):
+        raise ValueError("identity_code gives non-finite anchor positions")
+    # Every point's latest root, the warm start of its next Newton search; before the
+    # first step, x_obs - F(x_obs) at the initial code.
+    with torch.no_grad():
+        roots = observed - expression(observed[None], initial_code.detach()[None], identity_features)[0]
+
+    def loss(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        codes = code[None]
+        rows = next(subsets)
+        posed = observed[rows][None]
+        found = invert_deformation(
+            expression, posed, codes, identity_features, iterations=params.root_iterations, initial=roots[rows][None]
+        )
+        # As in fit_identity: a NaN point would get SDF 0 on the sparse path, not NaN.
+        if not bool(torch.isfinite(found).all()):
+            raise FloatingPointError("canonical correspondences are non-finite")
+        roots[rows] = found[0]
+        canonical = canonical_points_with_gradient(expression, found, posed, codes, identity_features)
+        data = identity(canonical, identity_codes).abs().mean()
+        return data + params.expression_regularisation * code.square().sum(), data
+
+    code, losses, seconds = _minimise(loss, initial_code, params.expression_steps, params, "expression")
+    return ExpressionFit(code=code, losses=losses, seconds=seconds)
+
+
+def _point_subsets(count: int, batch_points: int, seed: int, device: torch.device) -> Iterator[torch.Tensor]:
+    """Row indices of each step's points: all of them, or a fresh random subset of
+    ``batch_points`` (without replacement), reproducible from ``seed``."""
+    if batch_points == 0 or batch_points >= count:
+        every = torch.arange(count, device=device)
+        while True:
+            yield every
+    generator = torch.Generator().manual_seed(seed)
+    while True:
+        yield torch.randperm(count, generator=generator)[:batch_points].to(device)
+
+
+def _check_points(points: torch.Tensor) -> None:
+    if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] == 0:
+        raise ValueError(f"points must be (N, 3) with N >= 1, got {tuple(points.shape)}")
+    bad = ~torch.isfinite(points).all(dim=1)
+    if bool(bad.any()):
+        first = int(torch.nonzero(bad)[0, 0])
+        raise ValueError(f"points: {int(bad.sum())} of {len(points)} are non-finite (first at row {first})")
+
+
+def _check_code(code: torch.Tensor, length: int, name: str) -> None:
+    if code.shape != (length,):
+        raise ValueError(f"{name} must be ({length},), got {tuple(code.shape)}")
+    if not bool(torch.isfinite(code).all()):
+        raise ValueError(f"{name} is non-finite")
+
+
+def _minimise(
+    loss: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
+    initial_code: torch.Tensor,
+    steps: int,
+    params: EvaluateFitParams,
+    what: str,
+) -> tuple[torch.Tensor, list[float], float]:
+    """Adam on one code with the halving schedule; stops on a non-finite loss.
+
+    Args:
+        loss: code (D,) -> (total loss, data term), both scalars; raises
+            ``FloatingPointError`` when an intermediate is non-finite.
+        initial_code: (D,) start.
+        steps: Adam steps.
+        params: learning rate and halving fractions.
+        what: "identity" or "expression", for messages.
+
+    Returns:
+        (fitted code (D,) detached, data term before each step, wall seconds).
+    """
+    start = time.perf_counter()
+    code = initial_code.detach().clone().requires_grad_(True)
+    optimiser = torch.optim.Adam([code], lr=params.learning_rate)
+    halving_steps = [int(fraction * steps) for fraction in params.halve_at]
+    losses: list[float] = []
+    for step in range(steps):
+        learning_rate = params.learning_rate * 0.5 ** sum(step >= halving for halving in halving_steps)
+        for group in optimiser.param_groups:
+            group["lr"] = learning_rate
+        with torch.enable_grad():
+            try:
+                total, data = loss(code)
+                total_value, data_value = float(total.detach()), float(data.detach())
+                if not math.isfinite(total_value):
+                    raise FloatingPointError(f"loss is {total_value} (data term {data_value})")
+            except FloatingPointError as error:
+                raise ValueError(
+                    f"fit diverged: {what} fit, step {step + 1} of {steps} (learning rate {learning_rate:.3g}): {error}"
+                ) from None
+            # Gradient of the code only: the networks' parameters get no .grad.
+            (code.grad,) = torch.autograd.grad(total, [code])
+        optimiser.step()
+        losses.append(data_value)
+    seconds = time.perf_counter() - start
+    if losses:
+        logger.info(
+            "%s fit: %d steps in %.2f s, data term %.4g -> %.4g (NPHM units)",
+            what, steps, seconds, losses[0], losses[-1],
+        )
+    return code.detach(), losses, seconds

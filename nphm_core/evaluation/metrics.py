@@ -1,0 +1,45 @@
+"""``metrics/evaluate.json``: the paper's figures per task and method over the held-out scans."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nphm_core.core.layout import ScanId
+from nphm_core.core.runner import StageReport
+
+EVALUATION_KEYS = ("chamfer_l1_mm", "normal_consistency", "fscore_1.5mm", "fscore_1mm", "fscore_5mm", "seconds_per_fit")
+
+
+def evaluation_rows(report: StageReport, canonical_expression: str) -> dict[str, dict[str, list[dict]]]:
+    """{"identity" | "expression": {method: [per-scan result dicts]}} from the evaluate
+    report; failed fits are kept (they carry ``error``)."""
+    rows: dict[str, dict[str, list[dict]]] = {"identity": {}, "expression": {}}
+    for record in report.records:
+        if not record.ok:
+            continue
+        for scan, by_method in record.values["scans"].items():
+            task = "identity" if ScanId.parse(scan).expression == canonical_expression else "expression"
+            for method, result in by_method.items():
+                rows[task].setdefault(method, []).append({"scan": scan, **result})
+    return rows
+
+
+def evaluate_metrics(report: StageReport, canonical_expression: str, methods: list[str]) -> dict:
+    """``metrics/evaluate.json``: per task and method, the mean over held-out scans of the
+    face-region figures, and under ``head`` the same for the whole head; a method with no
+    successful fit in a task has None values."""
+    rows = evaluation_rows(report, canonical_expression)
+
+    def mean(task: str, method: str, region: str) -> dict:
+        fitted = [row for row in rows[task].get(method, []) if "error" not in row]
+        values = {}
+        for key in EVALUATION_KEYS:
+            numbers = [row["seconds_per_fit"] if key == "seconds_per_fit" else row[region][key] for row in fitted]
+            values[key] = float(np.mean(numbers)) if numbers else None
+        return values
+
+    out = {task: {method: mean(task, method, "face") for method in methods} for task in ("identity", "expression")}
+    out["head"] = {
+        task: {method: mean(task, method, "head") for method in methods} for task in ("identity", "expression")
+    }
+    return out

@@ -1,0 +1,202 @@
+"""``reports/evaluation.md`` and its figure: the paper's Tables 2 and 3 measured on the
+held-out subjects, the paper's own numbers alongside, fitting times, failures, and a
+picture of input points, every method's reconstruction and the scan side by side."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from nphm_core.core.atomic import write_bytes
+from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.previews import grid, render_mesh, save_png, splat_points
+from nphm_core.core.render import RenderParams, frontal_camera
+from nphm_core.core.runner import StageReport
+from nphm_core.core.scan_io import load_scan
+from nphm_core.evaluation.metrics import evaluation_rows
+
+logger = logging.getLogger(__name__)
+
+ORDER = ("flame", "global_pca", "local_pca", "npm", "nphm")
+NAMES = {
+    "flame": "FLAME-format model",
+    "global_pca": "Global PCA",
+    "local_pca": "Local PCA",
+    "npm": "NPM",
+    "nphm": "NPHM",
+}
+PAPER_IDENTITY = {
+    "flame": (0.640, 0.931, 0.530),
+    "global_pca": (0.563, 0.954, 0.571),
+    "local_pca": (0.416, 0.960, 0.756),
+    "npm": (0.200, 0.975, 0.947),
+    "nphm": (0.182, 0.978, 0.954),
+}
+"""Paper Table 2 (L1-Chamfer x 1e-2 as printed, N.C., F@1.5 mm)."""
+PAPER_EXPRESSION = {"npm": (0.299, 0.962, 0.891), "nphm": (0.272, 0.969, 0.913)}
+"""Paper Table 3."""
+ORDERING = ("nphm", "npm", "local_pca", "global_pca")
+"""The paper's ranking on L1-Chamfer, best first."""
+
+
+def _cell(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _table(metrics: dict, paper: dict, methods: list[str]) -> list[str]:
+    lines = [
+        "| method | L1-Chamfer (mm) | N.C. | F@1mm | F@1.5mm | F@5mm | paper: L1-Chamfer (x1e-2) / N.C. / F@1.5 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for method in [m for m in ORDER if m in methods]:
+        row = metrics.get(method, {})
+        quoted = " / ".join(f"{v:.3f}" for v in paper[method]) if method in paper else "-"
+        lines.append(
+            f"| {NAMES[method]} | {_cell(row.get('chamfer_l1_mm'), 3)} | {_cell(row.get('normal_consistency'), 3)} | "
+            f"{_cell(row.get('fscore_1mm'), 3)} | {_cell(row.get('fscore_1.5mm'), 3)} | {_cell(row.get('fscore_5mm'), 3)} | {quoted} |"
+        )
+    return lines
+
+
+def ordering_verdict(metrics: dict) -> list[str]:
+    """Which of the paper's pairwise orderings (NPHM < NPM < Local PCA < Global PCA on
+    L1-Chamfer) hold on the face-region figures of each task."""
+    lines = []
+    for task in ("identity", "expression"):
+        chamfer = {m: metrics[task].get(m, {}).get("chamfer_l1_mm") for m in ORDERING}
+        for better, worse in zip(ORDERING, ORDERING[1:]):
+            a, b = chamfer[better], chamfer[worse]
+            if a is None or b is None:
+                verdict = "not measured (a method has no successful fit)"
+            else:
+                verdict = ("holds" if a < b else "does NOT hold") + f" ({a:.3f} vs {b:.3f} mm)"
+            lines.append(f"- {task}: {NAMES[better]} better than {NAMES[worse]}: {verdict}")
+    return lines
+
+
+def write_figure(
+    layout: Layout, report: StageReport, methods: list[str], canonical_expression: str, rows: int = 4
+) -> None:
+    """One row per held-out scan (neutral and one expression per subject, up to ``rows``):
+    input points, each method's reconstruction, the scan."""
+    shown: list[ScanId] = []
+    for record in report.records:
+        if record.ok:
+            scans = sorted(ScanId.parse(s) for s in record.values["scans"])
+            shown += [s for s in scans if s.expression == canonical_expression][:1] + [
+                s for s in scans if s.expression != canonical_expression
+            ][:1]
+    images = []
+    for scan_id in shown[:rows]:
+        scan = load_scan(layout.aligned_scan(scan_id))
+        camera = frontal_camera(scan.vertices, RenderParams(width=256, height=256))
+        row = [
+            splat_points(np.load(layout.evaluation_input(scan_id))["points"], camera)
+            if layout.evaluation_input(scan_id).exists()
+            else np.zeros((256, 256, 3), np.uint8)
+        ]
+        for method in [m for m in ORDER if m in methods]:
+            path = layout.evaluation_mesh(scan_id, method)
+            mesh = load_scan(path) if path.exists() else None
+            row.append(
+                render_mesh(mesh.vertices, mesh.faces, camera=camera)
+                if mesh is not None
+                else np.zeros((256, 256, 3), np.uint8)
+            )
+        row.append(render_mesh(scan.vertices, scan.faces, camera=camera))
+        images += row
+    if images:
+        labels = ["input points", *(NAMES[m] for m in ORDER if m in methods), "scan"]
+        figure = grid(images, len(labels), column_labels=labels, row_labels=[str(s) for s in shown[:rows]])
+        save_png(layout.evaluation_figure(), figure)
+
+
+def write_report(
+    layout: Layout,
+    metrics: dict,
+    report: StageReport,
+    methods: list[str],
+    canonical_expression: str,
+    held_out: list[str],
+    linear_regularisation: dict[str, float],
+) -> None:
+    """``reports/evaluation.md`` and its figure; ``linear_regularisation``: the PCA fits'
+    ridge weight per model, as chosen by ``tune_pca``."""
+    rows = evaluation_rows(report, canonical_expression)
+    failures = [
+        (task, method, row["scan"], row["error"])
+        for task, by_method in rows.items()
+        for method, results in by_method.items()
+        for row in results
+        if "error" in row
+    ]
+    skipped = [(record.item, record.reason) for record in report.records if not record.ok]
+    counts = {task: {m: sum("error" not in r for r in rows[task].get(m, [])) for m in methods} for task in rows}
+    lines = [
+        "# Evaluation: fitting to a single frontal depth map of unseen people",
+        "",
+        f"Held-out subjects: {', '.join(held_out) or 'none'} (never seen by a training stage). "
+        "Each method sees only the points of one frontal depth map of each scan (the mesh "
+        "baselines also its 68 landmarks); metrics are against the whole scan, in the face "
+        "region (tables below) and the head above the torso cut. Written by `python -m stages.evaluate`.",
+        "",
+        "Ridge weight of the PCA fits, chosen by `tune_pca` on validation subjects (the last "
+        "training subjects, left out of a PCA refit), never on the held-out ones: "
+        + (
+            ", ".join(f"{NAMES[name]} {weight:g}" for name, weight in sorted(linear_regularisation.items()))
+            or "none chosen"
+        )
+        + " (mm^2 per squared coefficient).",
+        "",
+        "## Identity (neutral scans; paper Table 2)",
+        "",
+        *_table(metrics["identity"], PAPER_IDENTITY, methods),
+        "",
+        "## Expression (other scans, identity fixed for NPHM / NPM; paper Table 3)",
+        "",
+        *_table(metrics["expression"], PAPER_EXPRESSION, methods),
+        "",
+        "## Whole head (above the torso cut)",
+        "",
+        "Identity:",
+        "",
+        *_table(metrics["head"]["identity"], {}, methods),
+        "",
+        "Expression:",
+        "",
+        *_table(metrics["head"]["expression"], {}, methods),
+        "",
+        "## The paper's ordering, measured here (face region, L1-Chamfer)",
+        "",
+        *ordering_verdict(metrics),
+        "",
+        "The paper's numbers come from 87 training identities at full network size; compare "
+        "the ordering, not the values (the paper prints Chamfer in units of 1e-2 of its frame).",
+        "",
+        "Identity ablations over K and symmetry (paper Table 4): `make ablations` writes `ablations.md`.",
+        "",
+        "## Fitting time per scan (s)",
+        "",
+        "| method | identity | expression | fits (identity / expression) |",
+        "|---|---|---|---|",
+        *[
+            f"| {NAMES[m]} | {_cell(metrics['identity'][m]['seconds_per_fit'], 1)} | {_cell(metrics['expression'][m]['seconds_per_fit'], 1)} | "
+            f"{counts['identity'][m]} / {counts['expression'][m]} |"
+            for m in ORDER
+            if m in methods
+        ],
+        "",
+        "## Failures",
+        "",
+        *(
+            [f"- {task} {scan} {NAMES.get(method, method)}: {error}" for task, method, scan, error in failures]
+            or ["- none"]
+        ),
+        *[f"- subject {item}: {reason}" for item, reason in skipped],
+        "",
+        "![input points, FLAME, Global PCA, Local PCA, NPM, NPHM, scan](evaluation.png)",
+        "",
+    ]
+    write_bytes(layout.evaluation_report(), "\n".join(lines).encode())
+    write_figure(layout, report, methods, canonical_expression)

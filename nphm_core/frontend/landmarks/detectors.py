@@ -1,0 +1,84 @@
+"""Face landmark detectors on an RGB image, returning iBUG-68 pixel positions.
+
+``mediapipe``: MediaPipe's face mesh (478 points with refined irises) mapped to iBUG-68.
+``dlib``: dlib's 68-point shape predictor (the model file ships in the
+``face_recognition_models`` package), which gives iBUG-68 directly.
+Detectors are built once per process and reused across scans.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+from nphm_core.core.errors import ScanError
+from nphm_core.frontend.landmarks.ibug import mediapipe_to_ibug68
+
+
+@dataclasses.dataclass
+class Detection:
+    """ibug68: (68, 2) float64 pixel positions (x right, y down); raw: the detector's own points."""
+
+    ibug68: np.ndarray
+    raw: np.ndarray
+    detector: str
+
+
+@functools.lru_cache(maxsize=4)
+def _mediapipe_face_mesh(min_confidence: float):
+    import mediapipe as mp
+
+    return mp.solutions.face_mesh.FaceMesh(
+        static_image_mode=True, max_num_faces=1, refine_landmarks=True, min_detection_confidence=min_confidence
+    )
+
+
+DLIB_PREDICTOR_FILE = "models/shape_predictor_68_face_landmarks.dat"
+
+
+@functools.lru_cache(maxsize=1)
+def _dlib_models():
+    import dlib
+
+    # Locate the model without importing face_recognition_models: its __init__ needs
+    # pkg_resources, which current setuptools no longer ships.
+    spec = importlib.util.find_spec("face_recognition_models")
+    if spec is None or not spec.submodule_search_locations:
+        raise ScanError("dlib detector needs the face_recognition_models package (pip install face_recognition_models)")
+    predictor = Path(list(spec.submodule_search_locations)[0]) / DLIB_PREDICTOR_FILE
+    return dlib.get_frontal_face_detector(), dlib.shape_predictor(str(predictor))
+
+
+def detect_mediapipe(rgb: np.ndarray, min_confidence: float) -> Detection:
+    result = _mediapipe_face_mesh(min_confidence).process(np.ascontiguousarray(rgb))
+    if not result.multi_face_landmarks:
+        raise ScanError("no face found by mediapipe")
+    height, width = rgb.shape[:2]
+    points = np.array([[p.x * width - 0.5, p.y * height - 0.5] for p in result.multi_face_landmarks[0].landmark])
+    return Detection(mediapipe_to_ibug68(points), points, "mediapipe")
+
+
+def detect_dlib(rgb: np.ndarray, min_confidence: float) -> Detection:
+    detector, predictor = _dlib_models()
+    boxes, scores, _ = detector.run(np.ascontiguousarray(rgb), 1, -1.0)
+    # dlib's HOG scores are not probabilities: map min_confidence onto its usual 0..1 range.
+    candidates = [(score, box) for score, box in zip(scores, boxes) if score >= min_confidence - 0.5]
+    if not candidates:
+        raise ScanError("no face found by dlib")
+    _, box = max(candidates, key=lambda pair: pair[0] * pair[1].area())
+    shape = predictor(np.ascontiguousarray(rgb), box)
+    points = np.array([[shape.part(i).x, shape.part(i).y] for i in range(68)], dtype=np.float64)
+    return Detection(points, points, "dlib")
+
+
+DETECTORS = {"mediapipe": detect_mediapipe, "dlib": detect_dlib}
+
+
+def detect_landmarks(rgb: np.ndarray, detector: str, min_confidence: float) -> Detection:
+    """Run ``detector`` on an (H, W, 3) uint8 RGB image; ScanError when no face is found."""
+    if detector not in DETECTORS:
+        raise ScanError(f"unknown landmark detector {detector!r}; choose from {', '.join(DETECTORS)}")
+    return DETECTORS[detector](rgb, min_confidence)

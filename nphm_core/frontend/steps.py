@@ -1,0 +1,176 @@
+"""Per-scan work of the front half of registration: render, landmarks, backproject, rigid_align.
+
+Each step reads one scan's upstream artifacts through the :class:`Layout`, writes its
+own artifacts atomically, and returns a few key numbers for the stage report. Steps are
+picklable dataclasses so the runner can ship them to worker processes or Dask.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import cv2
+import numpy as np
+
+from nphm_core.core.atomic import atomic_path, write_json
+from nphm_core.core.errors import ScanError
+from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.morphable import LANDMARKS_USED, load_model_cached
+from nphm_core.core.previews import depth_to_rgb, draw_points, save_png, side_by_side
+from nphm_core.core.render import Camera, RenderParams, frontal_camera, render_scan
+from nphm_core.core.scan_io import Scan, load_scan, save_scan
+from nphm_core.frontend.backproject import MM_PER_UNIT, LiftedLandmarks, backproject, check_units
+from nphm_core.frontend.config import BackprojectParams, LandmarkGroupWeights, RigidAlignParams
+from nphm_core.frontend.landmarks.detectors import detect_landmarks
+from nphm_core.geometry.raycast import MeshRaycaster
+from nphm_core.geometry.similarity import Similarity, robust_umeyama
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
+
+
+def read_rgb(path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ScanError(f"{path}: cannot read image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderStep:
+    layout: Layout
+    params: RenderParams
+
+    def __call__(self, scan_id: ScanId) -> dict:
+        scan = load_scan(self.layout.scan_mesh(scan_id))
+        camera = frontal_camera(scan.vertices, self.params)
+        image = render_scan(scan, camera, self.params.shading)
+        coverage = float((image.depth > 0).mean())
+        if coverage < 0.01:
+            raise ScanError(f"{self.layout.scan_mesh(scan_id)}: the frontal render shows almost nothing ({coverage:.1%} of pixels)")
+        save_png(self.layout.render_rgb(scan_id), image.rgb)
+        with atomic_path(self.layout.render_depth(scan_id)) as tmp:
+            np.save(tmp, image.depth)
+        camera.save(self.layout.camera(scan_id))
+        save_png(self.layout.preview("render", scan_id), side_by_side(image.rgb, depth_to_rgb(image.depth), labels=["colour", "depth (near = bright)"]))
+        return {"coverage": coverage, "scan_vertices": len(scan.vertices)}
+
+
+@dataclasses.dataclass(frozen=True)
+class LandmarkStep:
+    layout: Layout
+    detector: str
+    min_confidence: float
+
+    def __call__(self, scan_id: ScanId) -> dict:
+        rgb = read_rgb(self.layout.render_rgb(scan_id))
+        try:
+            detection = detect_landmarks(rgb, self.detector, self.min_confidence)
+        except ScanError as error:
+            raise ScanError(f"{self.layout.render_rgb(scan_id)}: {error}") from None
+        write_json(
+            self.layout.landmarks_2d(scan_id),
+            {"detector": detection.detector, "ibug68_px": detection.ibug68, "raw_px": detection.raw},
+        )
+        preview = draw_points(rgb, detection.ibug68[LANDMARKS_USED], (0, 255, 0))
+        preview = draw_points(preview, detection.ibug68[:17], (255, 200, 0))
+        save_png(self.layout.preview("landmarks", scan_id), preview)
+        return {"detector": detection.detector}
+
+
+@dataclasses.dataclass(frozen=True)
+class BackprojectStep:
+    layout: Layout
+    params: BackprojectParams
+    scan_units: str
+
+    def __call__(self, scan_id: ScanId) -> dict:
+        scan = load_scan(self.layout.scan_mesh(scan_id))
+        camera = Camera.load(self.layout.camera(scan_id))
+        depth = np.load(self.layout.render_depth(scan_id))
+        pixels = np.asarray(json.loads(self.layout.landmarks_2d(scan_id).read_text())["ibug68_px"], dtype=np.float64)
+        lifted = backproject(MeshRaycaster(scan.vertices, scan.faces), camera, depth, pixels, self.params, MM_PER_UNIT[self.scan_units])
+        write_json(
+            self.layout.landmarks_3d(scan_id),
+            {"units": self.scan_units, "points": np.where(np.isnan(lifted.points), None, lifted.points).tolist(), "status": lifted.status},
+        )
+        self._preview(scan_id, camera, lifted)
+        counts = lifted.counts()
+        used = lifted.valid[LANDMARKS_USED]
+        return {"used_valid": int(used.sum()), "dropped": {k: v for k, v in counts.items() if k != "ok"}}
+
+    def _preview(self, scan_id: ScanId, camera: Camera, lifted: LiftedLandmarks) -> None:
+        rgb = read_rgb(self.layout.render_rgb(scan_id))
+        pixels, _ = camera.project(np.nan_to_num(lifted.points[lifted.valid]))
+        save_png(self.layout.preview("backproject", scan_id), draw_points(rgb, pixels, (0, 255, 0)))
+
+
+def read_lifted(layout: Layout, scan_id: ScanId) -> tuple[np.ndarray, np.ndarray]:
+    """(68, 3) back-projected landmarks (NaN where dropped) and their units."""
+    data = json.loads(layout.landmarks_3d(scan_id).read_text())
+    points = np.array([[np.nan] * 3 if p is None else p for p in data["points"]], dtype=np.float64)
+    return points, data["units"]
+
+
+def canonical_landmarks(layout: Layout) -> np.ndarray:
+    """(68, 3) the template model's mean-face landmarks in the canonical NPHM frame."""
+    model = load_model_cached(layout.template_model())
+    return NPHM_UNITS_PER_METRE * model.landmarks(model.v_template)
+
+
+def landmark_weights(groups: LandmarkGroupWeights) -> np.ndarray:
+    """(68,) per-landmark weights from per-group ones (jaw contour 0)."""
+    weights = np.zeros(68)
+    weights[17:27], weights[27:36], weights[36:48], weights[48:68] = groups.brows, groups.nose, groups.eyes, groups.mouth
+    return weights
+
+
+@dataclasses.dataclass(frozen=True)
+class RigidAlignStep:
+    layout: Layout
+    params: RigidAlignParams
+    scan_units: str
+
+    def __call__(self, scan_id: ScanId) -> dict:
+        target = canonical_landmarks(self.layout)
+        points, _ = read_lifted(self.layout, scan_id)
+        used = LANDMARKS_USED[np.isfinite(points[LANDMARKS_USED]).all(axis=1)]
+        if len(used) < self.params.min_inliers:
+            raise ScanError(f"{self.layout.landmarks_3d(scan_id)}: only {len(used)} usable landmarks (need {self.params.min_inliers})")
+        try:
+            fit = robust_umeyama(
+                points[used], target[used], self.params.inlier_mm / MM_PER_CANONICAL_UNIT, self.params.iterations,
+                self.params.min_inliers, landmark_weights(self.params.weights)[used],
+            )
+        except ValueError as error:
+            raise ScanError(f"{self.layout.landmarks_3d(scan_id)}: {error}") from None
+        transform = fit.transform
+        check_units(transform.scale, self.scan_units, str(self.layout.scan_mesh(scan_id)))
+        scan = load_scan(self.layout.scan_mesh(scan_id))
+        aligned = Scan(vertices=transform.apply(scan.vertices), faces=scan.faces, vertex_colors=scan.vertex_colors)
+        save_scan(self.layout.aligned_scan(scan_id), aligned)
+        residual_mm = fit.residuals[fit.inliers] * MM_PER_CANONICAL_UNIT
+        write_json(
+            self.layout.transform(scan_id),
+            {
+                "maps": "raw scan -> NPHM canonical frame: x' = s R x + t",
+                **transform.to_json(),
+                "landmark_ids": used,
+                "inliers": fit.inliers,
+                "residual_mm": fit.residuals * MM_PER_CANONICAL_UNIT,
+            },
+        )
+        self._preview(scan_id, transform, points[used], target[used])
+        return {"inliers": int(fit.inliers.sum()), "residual_mm_median": float(np.median(residual_mm)), "scale": transform.scale}
+
+    def _preview(self, scan_id: ScanId, transform: Similarity, lifted: np.ndarray, target: np.ndarray) -> None:
+        """The frontal render with the canonical mean-face landmarks mapped back onto the
+        scan (green) beside the scan's own landmarks (red): they coincide when aligned."""
+        camera = Camera.load(self.layout.camera(scan_id))
+        rgb = read_rgb(self.layout.render_rgb(scan_id))
+        template_on_scan = (target - transform.translation) @ transform.rotation / transform.scale
+        image = draw_points(rgb, camera.project(template_on_scan)[0], (0, 255, 0))
+        image = draw_points(image, camera.project(lifted)[0], (255, 0, 0), radius=2)
+        save_png(self.layout.preview("rigid_align", scan_id), image)
+
+
+def read_transform(layout: Layout, scan_id: ScanId) -> Similarity:
+    return Similarity.from_json(json.loads(layout.transform(scan_id).read_text()))

@@ -1,1 +1,0 @@
-"""2D face landmarks on renders: detectors and the MediaPipe -> iBUG-68 mapping."""

@@ -1,0 +1,1 @@
+"""The models: SDF sampling, anchors, identity and expression networks, PCA baselines, training."""

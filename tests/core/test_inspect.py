@@ -1,0 +1,33 @@
+import numpy as np
+
+from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.params import ExecutorParams
+from nphm_core.core.previews import save_png
+from nphm_core.core.runner import run_stage
+from stages import inspect
+
+
+def _work_ok(scan):
+    return {"answer": 42}
+
+
+def _work_fail(scan):
+    raise ValueError("mesh has NaN vertices")
+
+
+def test_inspect_lists_outputs_failures_and_writes_a_contact_sheet(tmp_path, capsys):
+    layout = Layout(tmp_path)
+    scan = ScanId("000", "neutral_open")
+    run_stage("acquire", layout, _work_ok, "fp", ExecutorParams(workers=1), items=[scan])
+    (layout.scan_dir("acquire", scan) / "scan.ply").write_bytes(b"x" * 2048)
+    save_png(layout.preview("render", scan), np.full((40, 60, 3), 200, np.uint8))
+    run_stage("render", layout, _work_ok, "fp", ExecutorParams(workers=1), upstream="acquire")
+    run_stage("landmarks", layout, _work_fail, "fp", ExecutorParams(workers=1), upstream="render")
+    inspect.main([str(scan), "--root", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert "acquire: ok" in out and "answer: 42" in out
+    assert "data/acquire/000/neutral_open/scan.ply  (2.0 KiB)" in out
+    assert "landmarks: failed - ValueError: mesh has NaN vertices" in out
+    assert "rigid_align: not run" in out
+    sheet = layout.contact_sheet(scan)
+    assert sheet.exists() and f"contact sheet: {sheet}" in out

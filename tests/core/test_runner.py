@@ -1,0 +1,107 @@
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from nphm_core.core.errors import ScanError
+from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.params import ExecutorParams
+from nphm_core.core.runner import FAILED, OK, SKIPPED, fingerprint, read_report, run_stage
+
+ITEMS = [ScanId(f"{i:03d}", "neutral_open") for i in range(6)]
+
+
+@dataclasses.dataclass(frozen=True)
+class Square:
+    """Writes a marker per call (to count calls) and fails scans 002 (bad input) and 004 (bug)."""
+
+    calls_dir: Path
+
+    def __call__(self, scan: ScanId) -> dict:
+        (self.calls_dir / f"{scan.subject}.{len(list(self.calls_dir.glob(scan.subject + '.*')))}").touch()
+        if scan.subject == "002":
+            raise ScanError(f"{scan}: scan.ply is empty")
+        if scan.subject == "004":
+            raise ZeroDivisionError("division by zero\nsecond line")
+        return {"square": int(scan.subject) ** 2}
+
+
+def _calls(path: Path) -> int:
+    return len(list(path.iterdir()))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_failures_are_recorded_and_the_rest_run(tmp_path, workers):
+    layout, calls = Layout(tmp_path), tmp_path / "calls"
+    calls.mkdir()
+    report = run_stage("toy", layout, Square(calls), "fp", ExecutorParams(workers=workers), items=ITEMS)
+    status = {r.item: r for r in report.records}
+    assert [status[str(s)].status for s in ITEMS] == [OK, OK, FAILED, OK, FAILED, OK]
+    assert status["002/neutral_open"].reason == "002/neutral_open: scan.ply is empty"
+    assert status["004/neutral_open"].reason == "ZeroDivisionError: division by zero second line"
+    assert status["003/neutral_open"].values == {"square": 9}
+    on_disk = json.loads(layout.report("toy").read_text())
+    assert on_disk["summary"] == {"ok": 4, "failed": 2, "skipped": 0}
+
+
+def test_rerun_reuses_finished_items_and_retries_failed_ones(tmp_path):
+    layout, calls = Layout(tmp_path), tmp_path / "calls"
+    calls.mkdir()
+    run_stage("toy", layout, Square(calls), "fp", ExecutorParams(workers=1), items=ITEMS)
+    assert _calls(calls) == 6
+    run_stage("toy", layout, Square(calls), "fp", ExecutorParams(workers=1), items=ITEMS)
+    assert _calls(calls) == 8  # only the two failed scans ran again
+    run_stage("toy", layout, Square(calls), "other params", ExecutorParams(workers=1), items=ITEMS)
+    assert _calls(calls) == 14  # a new fingerprint invalidates everything
+
+
+def test_a_killed_run_keeps_finished_records(tmp_path):
+    layout, calls = Layout(tmp_path), tmp_path / "calls"
+    calls.mkdir()
+    run_stage("toy", layout, Square(calls), "fp", ExecutorParams(workers=1), items=ITEMS[:3])
+    layout.report("toy").unlink()  # as if killed before the report was written
+    run_stage("toy", layout, Square(calls), "fp", ExecutorParams(workers=1), items=ITEMS)
+    assert _calls(calls) == 3 + 1 + 3  # 002 retried, 003-005 new, 000-001 reused
+
+
+def test_downstream_skips_what_upstream_failed(tmp_path):
+    layout, calls = Layout(tmp_path), tmp_path / "calls"
+    calls.mkdir()
+    run_stage("toy", layout, Square(calls), "fp", ExecutorParams(workers=1), items=ITEMS)
+    report = run_stage("next", layout, Square(calls), "fp2", ExecutorParams(workers=1), upstream="toy")
+    status = {r.item: r for r in report.records}
+    assert status["002/neutral_open"].status == SKIPPED
+    assert status["002/neutral_open"].reason.startswith("toy: ")
+    assert sorted(report.ok_items) == ["000/neutral_open", "001/neutral_open", "003/neutral_open", "005/neutral_open"]
+    assert read_report(layout, "next").summary() == {"ok": 4, "failed": 0, "skipped": 2}
+
+
+def test_upstream_change_invalidates_downstream_reuse(tmp_path):
+    layout, calls = Layout(tmp_path), tmp_path / "calls"
+    calls.mkdir()
+    run_stage("toy", layout, Square(calls), "fp", ExecutorParams(workers=1), items=ITEMS[:2])
+    run_stage("next", layout, Square(calls), "fp2", ExecutorParams(workers=1), upstream="toy")
+    before = _calls(calls)
+    run_stage("next", layout, Square(calls), "fp2", ExecutorParams(workers=1), upstream="toy")
+    assert _calls(calls) == before
+    run_stage("toy", layout, Square(calls), "fp-new", ExecutorParams(workers=1), items=ITEMS[:2])
+    run_stage("next", layout, Square(calls), "fp2", ExecutorParams(workers=1), upstream="toy")
+    assert _calls(calls) == before + 4
+
+
+def test_dask_cluster_runs_items(tmp_path):
+    distributed = pytest.importorskip("distributed", reason="dask distributed is part of the environment")
+    layout, calls = Layout(tmp_path), tmp_path / "calls"
+    calls.mkdir()
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        report = run_stage(
+            "toy", layout, Square(calls), "fp", ExecutorParams(workers=1, scheduler=cluster.scheduler_address), items=ITEMS
+        )
+    assert report.summary() == {"ok": 4, "failed": 2, "skipped": 0}
+    assert {r.item: r.values for r in report.records}["005/neutral_open"] == {"square": 25}
+
+
+def test_fingerprint_is_stable_and_sensitive():
+    assert fingerprint({"a": 1, "b": [1, 2]}) == fingerprint({"b": [1, 2], "a": 1})
+    assert fingerprint({"a": 1}) != fingerprint({"a": 2})

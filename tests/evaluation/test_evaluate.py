@@ -1,0 +1,141 @@
+"""Evaluation pieces: the depth-map input, the metrics' shape, the report's verdicts."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from nphm_core.core.atomic import write_json
+from nphm_core.core.errors import ScanError
+from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.runner import OK, ItemRecord, StageReport
+from nphm_core.core.scan_io import Scan, save_scan
+from nphm_core.evaluation.ablations import ablation_report, ablation_runs
+from nphm_core.evaluation.config import EvaluateParams
+from nphm_core.evaluation.evaluate import depth_input
+from nphm_core.evaluation.metrics import EVALUATION_KEYS, evaluate_metrics
+from nphm_core.evaluation.report import ordering_verdict
+from nphm_core.geometry.similarity import Similarity
+
+SCAN = ScanId("000", "neutral_open")
+
+
+def _sphere_scan(tmp_path, radius=0.3):
+    layout = Layout(tmp_path)
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    scan = Scan(vertices=np.asarray(sphere.vertices), faces=np.asarray(sphere.faces))
+    save_scan(layout.aligned_scan(SCAN), scan)
+    landmarks = np.full((68, 3), np.nan)
+    landmarks[30] = [0.0, 0.0, radius]
+    write_json(
+        layout.landmarks_3d(SCAN),
+        {"points": [None if np.isnan(p[0]) else p.tolist() for p in landmarks], "units": "mm"},
+    )
+    identity = Similarity(1.0, np.eye(3), np.zeros(3))
+    write_json(layout.transform(SCAN), identity.to_json())
+    return layout, scan
+
+
+def test_depth_points_lie_on_the_front_of_the_scan_with_normals_to_the_camera(tmp_path):
+    layout, scan = _sphere_scan(tmp_path)
+    observed = depth_input(
+        layout, SCAN, scan, EvaluateParams(points=3000, min_points=100, depth_size=128), np.random.default_rng(0)
+    )
+    assert observed.points.shape == (3000, 3) and observed.normals.shape == (3000, 3)
+    radius = np.linalg.norm(observed.points, axis=1)
+    assert np.abs(radius - 0.3).max() < 2e-3  # on the facets of the icosphere
+    assert observed.points[:, 2].min() > -0.05  # the front only, seen from +z
+    assert np.all(observed.normals[:, 2] > 0)  # facing the camera
+    np.testing.assert_allclose(observed.landmarks[30], [0.0, 0.0, 0.3])
+    noisy = depth_input(
+        layout,
+        SCAN,
+        scan,
+        EvaluateParams(points=3000, min_points=100, depth_size=128, noise_mm=1.0),
+        np.random.default_rng(0),
+    )
+    assert 0.7 < np.std(np.linalg.norm(noisy.points, axis=1) - 0.3) * 250 < 1.3
+
+
+def test_too_few_depth_points_fail_the_scan_with_the_file_named(tmp_path):
+    layout, _ = _sphere_scan(tmp_path)
+    # A sheet seen edge-on from the camera: rays miss it or graze it.
+    sheet = Scan(
+        vertices=np.array([[0, -0.3, -0.3], [0, 0.3, -0.3], [0, 0.3, 0.3], [0, -0.3, 0.3]], float),
+        faces=np.array([[0, 1, 2], [0, 2, 3]]),
+    )
+    scan = sheet
+    with pytest.raises(
+        ScanError, match=r"scan_canonical.ply: only \d+ valid depth points \(evaluate.min_points is 1000\)"
+    ):
+        depth_input(layout, SCAN, scan, EvaluateParams(), np.random.default_rng(0))
+
+
+def _result(chamfer):
+    region = {
+        "chamfer_l1_mm": chamfer,
+        "normal_consistency": 0.9,
+        "fscore_1mm": 0.5,
+        "fscore_1.5mm": 0.6,
+        "fscore_5mm": 0.9,
+    }
+    return {"face": region, "head": {**region, "chamfer_l1_mm": 2 * chamfer}, "seconds_per_fit": 1.0}
+
+
+def test_metrics_have_the_issue_shape_and_failed_fits_leave_the_rest_filled():
+    values = {
+        "scans": {
+            "000/neutral_open": {
+                "nphm": _result(1.0),
+                "npm": {"error": "npm: checkpoint missing"},
+                "global_pca": _result(3.0),
+            },
+            "000/smile": {
+                "nphm": _result(2.0),
+                "npm": {"error": "npm: checkpoint missing"},
+                "global_pca": _result(4.0),
+            },
+        }
+    }
+    report = StageReport("evaluate", [ItemRecord("000", OK, values=values)])
+    metrics = evaluate_metrics(report, "neutral_open", ["nphm", "npm", "global_pca"])
+    assert set(metrics) == {"identity", "expression", "head"}
+    assert all(set(row) == set(EVALUATION_KEYS) for row in metrics["identity"].values())
+    assert metrics["identity"]["nphm"]["chamfer_l1_mm"] == 1.0 and metrics["expression"]["nphm"]["chamfer_l1_mm"] == 2.0
+    assert metrics["head"]["identity"]["global_pca"]["chamfer_l1_mm"] == 6.0
+    assert metrics["identity"]["npm"]["chamfer_l1_mm"] is None
+    json.dumps(metrics)
+    verdict = "\n".join(ordering_verdict(metrics))
+    assert "NPHM better than NPM: not measured" in verdict
+
+
+def test_ablation_table_reads_dvc_experiments():
+    def run(name, anchors, symmetric, chamfer):
+        evaluation = {"identity": {"nphm": {"chamfer_l1_mm": chamfer, "normal_consistency": 0.9, "fscore_1.5mm": 0.8}}}
+        evaluation["head"] = {"identity": {"nphm": {"chamfer_l1_mm": 2 * chamfer}}}
+        params = {"params.yaml": {"data": {"nphm": {"identity": {"anchors": anchors, "symmetric": symmetric}}}}}
+        return {
+            "rev": name[:7],
+            "name": name,
+            "data": {"params": params, "metrics": {"metrics/evaluate.json": {"data": evaluation}}},
+        }
+
+    # The layout of `dvc exp show --json` (dvc 3): baselines, each with experiment revisions.
+    shown = [
+        {
+            **run("workspace", 39, True, 0.8),
+            "experiments": [{"revs": [run("k12", 12, True, 1.0)]}, {"revs": [run("npm-k1", 1, False, 1.4)]}],
+        }
+    ]
+    runs = ablation_runs(shown)
+    assert [(r.name, r.anchors, r.symmetric) for r in runs] == [
+        ("npm-k1", 1, False),
+        ("k12", 12, True),
+        ("workspace", 39, True),
+    ]
+    table = ablation_report(runs)
+    assert "| k12 | 12 | yes | 1.000 | 0.900 | 0.800 | 2.000 | 0.289 |" in table
+    assert "| workspace | 39 | yes | 0.800" in table and "0.206 |" in table
