@@ -21,6 +21,10 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 @dataclasses.dataclass
 class StageContext:
+    """What a stage's ``main`` works with: its name, the artifact layout, ``base``, its
+    validated sections (``model``: the ``--model`` one), the hash of the code it runs
+    (its code deps in ``dvc.yaml``) and the chosen model's name."""
+
     stage: str
     layout: Layout
     base: BaseParams
@@ -34,7 +38,10 @@ class StageContext:
 
 
 def start(
-    stage: str, doc: str, sections: dict[str, type[Section]], argv: list[str] | None = None,
+    stage: str,
+    doc: str,
+    sections: dict[str, type[Section]],
+    argv: list[str] | None = None,
     model_sections: dict[str, type[Section]] | None = None,
 ) -> StageContext:
     """Parse the CLI, set up logging, validate ``base`` and the stage's sections.

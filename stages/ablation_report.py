@@ -11,13 +11,7 @@ import sys
 from pathlib import Path
 
 from nphm_core.core.layout import Layout
-from nphm_core.evaluation.ablations import write_ablation_report
-
-
-def named_runs(shown: list) -> list:
-    """Hide the results of unnamed commits (the same workspace run seen at each commit);
-    their experiments and the workspace stay."""
-    return [entry if entry.get("name") or entry.get("rev") == "workspace" else {**entry, "data": {}} for entry in shown]
+from nphm_core.evaluation.ablations import named_runs, write_ablation_report
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,8 +1,6 @@
 """Stage ``acquire``: scans from the chosen source into data/acquire (truth into data/ground_truth)."""
 from __future__ import annotations
 
-import shutil
-
 from nphm_core.core.runner import ItemRecord, fingerprint, run_stage
 from nphm_core.core.stage_metrics import basic_metrics
 from nphm_core.sources.acquire import (
@@ -10,6 +8,7 @@ from nphm_core.sources.acquire import (
     SimulatedAcquisition,
     build_template_model,
     folder_scan_ids,
+    reset_ground_truth,
     resolve_path,
     simulated_scan_ids,
 )
@@ -24,9 +23,9 @@ def main(argv: list[str] | None = None) -> None:
     context = start("acquire", __doc__, SECTIONS, argv)
     data, layout, seed = context.sections["data"], context.layout, context.base.seed
     build_template_model(data, layout.root, seed).save(layout.template_model())
+    reset_ground_truth(layout, data)
     skipped: list[ItemRecord] = []
     if data.source == "folder":
-        shutil.rmtree(layout.ground_truth_dir(), ignore_errors=True)  # stale truth would be read as this data's
         items, skipped = folder_scan_ids(resolve_path(layout.root, data.root))
         work = FolderAcquisition(layout, resolve_path(layout.root, data.root))
     else:

@@ -13,7 +13,12 @@ import sys
 from nphm_core.core.atomic import write_json
 from nphm_core.core.runner import fingerprint, read_report
 from nphm_core.models.config import MODEL_SECTIONS, TrainIdentityParams
-from nphm_core.models.train_identity import identity_training_metrics, train_identity_model, write_previews
+from nphm_core.models.train_identity import (
+    TrainedIdentity,
+    identity_training_metrics,
+    train_identity_model,
+    write_previews,
+)
 from stages._common import start
 from stages._training import training_session
 
@@ -46,10 +51,9 @@ def main(argv: list[str] | None = None) -> None:
             run,
         )
         if distributed.is_main:
-            metrics = identity_training_metrics(
-                layout, model, network, codes.weight.detach(), data, params, context.base.seed, result, distributed
-            )
-            write_previews(layout, model, network, codes.weight.detach(), data, params, context.base.seed)
+            trained = TrainedIdentity(layout, model, network, codes.weight.detach(), data, params, context.base.seed)
+            metrics = identity_training_metrics(trained, result, distributed)
+            write_previews(trained)
             write_json(layout.metrics(layout.training_stage("identity", model)), metrics)
             logger.info(
                 "%s: chamfer head %.3f mm (global PCA %.3f mm)",

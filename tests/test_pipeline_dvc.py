@@ -115,7 +115,7 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
 
     # Executor settings change no result: nothing is out of date, nothing reruns.
     _set_params(root, {"base.executor.workers": 1})
-    assert _changed_stages(root) == set()
+    assert _changed_stages(root, "arap_refine") == set()
     unchanged = _run(root, "repro", "arap_refine")
     assert unchanged.returncode == 0 and "Running stage" not in unchanged.stdout
 
@@ -195,9 +195,9 @@ def _set_params(root: Path, values: dict) -> None:
     (root / "params.yaml").write_text(yaml.safe_dump(params))
 
 
-def _changed_stages(root: Path) -> set[str]:
-    """The stages ``dvc status`` reports out of date."""
-    status = _run(root, "status", "--json")
+def _changed_stages(root: Path, *targets: str) -> set[str]:
+    """The stages ``dvc status`` reports out of date (``targets`` and the stages before them)."""
+    status = _run(root, "status", "--json", *(("--with-deps", *targets) if targets else ()))
     assert status.returncode == 0, status.stderr[-2000:]
     return set(json.loads(status.stdout or "{}"))
 

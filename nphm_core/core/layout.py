@@ -109,6 +109,11 @@ class Layout:
     def ground_truth_dir(self) -> Path:
         return self.root / "data" / "ground_truth"
 
+    def ground_truth_source(self) -> Path:
+        """Which source the truth folder belongs to and whether it holds any truth; written
+        for every source, so the folder DVC declares always exists."""
+        return self.ground_truth_dir() / "source.json"
+
     def ground_truth(self, scan: ScanId) -> Path:
         """Scanner truth of one scan; read only by metrics, never by a stage's computation."""
         return self.ground_truth_dir() / scan.subject / scan.expression / "truth.npz"

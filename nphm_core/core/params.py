@@ -25,9 +25,11 @@ NOT_A_RESULT = {"affects_result": False}
 (workers, logging and checkpoint cadence): it is left out of every fingerprint and of the
 stage's DVC params, so changing it reruns nothing."""
 
-EXTENDS_RUN = {"extends_run": True}
-"""``json_schema_extra`` of a schedule length (training steps): raising it reruns the stage,
-which continues from its last checkpoint, so it is left out of the training run's identity."""
+OUTSIDE_RUN = {"outside_run": True}
+"""``json_schema_extra`` of a training field that changes the result but not the path of the
+weights: the schedule's length (raising it continues from the last checkpoint) and what is
+computed after training (reconstruction sizes, previews). It is left out of the training
+run's identity, so a checkpoint survives a change of it."""
 
 
 def _field_flag(info, flag: str) -> bool:
@@ -43,10 +45,10 @@ class Section(BaseModel):
     def result_dump(self, run_identity: bool = False) -> dict:
         """The values that change the stage's result, as JSON types, nested sections included:
         every field but those marked :data:`NOT_A_RESULT` (and, with ``run_identity``,
-        those marked :data:`EXTENDS_RUN`)."""
+        those marked :data:`OUTSIDE_RUN`)."""
         out = {}
         for name, info in type(self).model_fields.items():
-            if _field_flag(info, "affects_result") or (run_identity and _field_flag(info, "extends_run")):
+            if _field_flag(info, "affects_result") or (run_identity and _field_flag(info, "outside_run")):
                 continue
             value = getattr(self, name)
             out[name] = value.result_dump(run_identity) if isinstance(value, Section) else _json(value)
@@ -149,6 +151,7 @@ def describe_section(name: str, model: type[Section], defaults: Section | None =
             lines.append("\n".join("  " + line for line in nested.split("\n")))
             continue
         type_name = getattr(info.annotation, "__name__", str(info.annotation)).replace("typing.", "")
-        rerun = "" if not _field_flag(info, "affects_result") else " [reruns nothing]"
+        rerun = " [reruns nothing]" if _field_flag(info, "affects_result") else ""
+        rerun += " [keeps the checkpoint]" if _field_flag(info, "outside_run") else ""
         lines.append(f"  {field_name} ({type_name}, default {value!r}): {info.description}{rerun}")
     return "\n".join(lines)

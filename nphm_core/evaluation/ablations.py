@@ -93,3 +93,9 @@ def write_ablation_report(layout: Layout, exp_show: list) -> list[AblationRun]:
     runs = ablation_runs(exp_show)
     write_bytes(layout.report_dir() / "ablations.md", ablation_report(runs).encode())
     return runs
+
+
+def named_runs(shown: list) -> list:
+    """Hide the results of unnamed commits (the same workspace run seen at each commit);
+    their experiments and the workspace stay."""
+    return [entry if entry.get("name") or entry.get("rev") == "workspace" else {**entry, "data": {}} for entry in shown]

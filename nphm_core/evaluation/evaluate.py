@@ -20,6 +20,7 @@ import functools
 import hashlib
 import logging
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -32,15 +33,15 @@ from nphm_core.core.morphable import Region, template_model
 from nphm_core.core.render import RenderParams, cast_image, frontal_camera
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.evaluation.config import EvaluateFitParams, EvaluateParams
-from nphm_core.evaluation.fit_linear import LinearFitParams, PointObservation, fit_linear_model
+from nphm_core.evaluation.fit_linear import PointObservation, fit_linear_model
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
 from nphm_core.frontend.steps import read_lifted, read_transform
 from nphm_core.geometry.raycast import MeshRaycaster
-from nphm_core.geometry.surface_metrics import SurfaceSamples, sample_surface
+from nphm_core.geometry.surface_metrics import SurfaceSamples, sample_surface, surface_comparison
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.pca_models import HeadPCA
 from nphm_core.models.train_expression import load_expression_model
-from nphm_core.models.train_identity import load_identity_model, outer_faces, reconstruct, surface_comparison
+from nphm_core.models.train_identity import load_identity_model, outer_faces, reconstruct
 from nphm_core.models.training import TrainingError
 from nphm_core.registration.config import FlameFitParams
 from nphm_core.registration.flame_fit import ScanTarget, fit_subject
@@ -127,13 +128,6 @@ def linear_reconstruction(
 ) -> Reconstruction:
     """Global or Local PCA fitted to one depth input, identity and expression jointly,
     with ridge weight ``regularisation`` (mm^2 per squared coefficient) on both."""
-    params = LinearFitParams(
-        iterations=fit.linear_iterations,
-        landmark_weight=fit.linear_landmark_weight,
-        identity_regularisation=regularisation,
-        expression_regularisation=regularisation,
-        cutoff_mm=fit.cutoff_mm,
-    )
     started = time.perf_counter()
     result = fit_linear_model(
         model,
@@ -141,7 +135,8 @@ def linear_reconstruction(
         topology["data_vertices"],
         topology["landmark_corners"],
         topology["landmark_bary"],
-        params,
+        fit,
+        regularisation,
     )
     return Reconstruction(result.vertices, topology["faces"], topology["outer"], time.perf_counter() - started)
 
@@ -159,10 +154,17 @@ def scan_truth(layout: Layout, scan_id: ScanId, scan: Scan, count: int, rng: np.
     return ScanTruth(sample_surface(scan.vertices, scan.faces, count, rng), load_scan(layout.registration(scan_id)).vertices)
 
 
+def metric_rng(seed: int, scan_id: ScanId, method: str) -> np.random.Generator:
+    """The random stream of one method's metric samples on one scan: its own, so a method's
+    figures do not depend on which methods were fitted before it."""
+    return np.random.default_rng([seed, zlib.crc32(f"{scan_id}/{method}".encode())])
+
+
 def compare(
     reconstruction: Reconstruction, truth: ScanTruth, face_mask: np.ndarray, count: int, rng: np.random.Generator
 ) -> dict[str, dict[str, float]]:
-    """{"head": metrics, "face": metrics} of a reconstruction against the scan."""
+    """{"head": metrics, "face": metrics} of a reconstruction against the scan; ``rng``
+    draws the reconstruction's surface samples (:func:`metric_rng`)."""
     return surface_comparison(
         reconstruction.vertices,
         reconstruction.faces,
@@ -263,7 +265,8 @@ class EvaluateStep:
                 layout.evaluation_mesh(scan_id, method),
                 Scan(vertices=reconstruction.vertices, faces=reconstruction.faces),
             )
-            metrics = compare(reconstruction, truths[scan_id], topology["face_mask"], params.metric_points, rng)
+            samples = metric_rng(self.seed, scan_id, method)
+            metrics = compare(reconstruction, truths[scan_id], topology["face_mask"], params.metric_points, samples)
             results[str(scan_id)][method] = {**metrics, "seconds_per_fit": reconstruction.seconds}
 
         for method in params.methods:

@@ -24,6 +24,7 @@ import numpy as np
 import scipy.linalg
 from scipy.spatial import cKDTree
 
+from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.pca_models import HeadPCA
 
@@ -57,32 +58,6 @@ class PointObservation:
     points: np.ndarray
     normals: np.ndarray
     landmarks: np.ndarray
-
-
-@dataclasses.dataclass(frozen=True)
-class LinearFitParams:
-    """Settings of :func:`fit_linear_model`.
-
-    Attributes:
-        iterations: correspondence / solve rounds, >= 1.
-        landmark_weight: weight of the landmark term (mean squared landmark distance over
-            observed landmarks) relative to the data term (mean squared residual over
-            matched points), >= 0.
-        identity_regularisation: ridge weight on the identity coefficients, in mm^2 per
-            squared coefficient, >= 0.
-        expression_regularisation: the same for the expression coefficients.
-        cutoff_mm: pairs of an observed point and its nearest data vertex farther apart
-            than this (mm) are ignored, > 0.
-        point_to_plane: residual along the observed normal where it is known; otherwise
-            every point is fitted point-to-point.
-    """
-
-    iterations: int = 15
-    landmark_weight: float = 1.0
-    identity_regularisation: float = 1e-3
-    expression_regularisation: float = 1e-3
-    cutoff_mm: float = 10.0
-    point_to_plane: bool = True
 
 
 @dataclasses.dataclass
@@ -130,7 +105,9 @@ def fit_linear_model(
     data_vertices: np.ndarray,
     landmark_corners: np.ndarray,
     landmark_bary: np.ndarray,
-    params: LinearFitParams,
+    params: EvaluateFitParams,
+    regularisation: float,
+    point_to_plane: bool = True,
 ) -> LinearFit:
     """Fit identity and expression coefficients of a linear head model to a partial scan.
 
@@ -138,13 +115,14 @@ def fit_linear_model(
 
         mean_i r_i(c)^2
         + landmark_weight * mean_l ||lm_l(c) - observed_l||^2
-        + identity_regularisation * ||c_id||^2 + expression_regularisation * ||c_ex||^2,
+        + regularisation * (||c_id||^2 + ||c_ex||^2),
 
     where ``i`` runs over the observed points matched (within ``cutoff_mm``) to their
     nearest vertex among ``data_vertices`` on the current mesh, ``r_i`` is the
     point-to-plane distance along the observed normal (or the point-to-point distance
     where the normal is unknown or ``point_to_plane`` is off), and ``l`` runs over the
-    observed (non-NaN) landmarks. Correspondences are refound up to ``iterations``
+    observed (non-NaN) landmarks (``landmark_weight``: ``params.linear_landmark_weight``).
+    Correspondences are refound up to ``params.linear_iterations``
     times, starting from the mean (zero coefficients); the loop stops early once a
     round finds the same pairs as the one before, as its solve would only repeat.
 
@@ -156,7 +134,12 @@ def fit_linear_model(
             to (e.g. the face region).
         landmark_corners: (68, 3) int vertex ids of the landmark embedding's triangles.
         landmark_bary: (68, 3) barycentric weights of the embedding.
-        params: see :class:`LinearFitParams`.
+        params: the ``evaluate.fit`` section: ``linear_iterations``, ``linear_landmark_weight``,
+            ``cutoff_mm``.
+        regularisation: ridge weight on every coefficient, mm^2 per squared coefficient
+            (coefficients ~N(0, 1)), >= 0.
+        point_to_plane: residuals along the observed normals where they are known; off,
+            every point is fitted point-to-point.
 
     Returns:
         The fitted coefficients, vertices and residual.
@@ -169,7 +152,7 @@ def fit_linear_model(
     if not isinstance(model, HeadPCA):
         raise ValueError(f"model must be a HeadPCA, got {type(model).__name__}")
     vertex_count = model.identity.vertex_count
-    _check_params(params)
+    _check_regularisation(regularisation)
     points, normals, observed_landmarks = _check_observation(observation)
     data_ids = _check_vertex_ids(data_vertices, vertex_count)
     corners, bary = _check_embedding(landmark_corners, landmark_bary, vertex_count, LANDMARK_COUNT)
@@ -180,21 +163,18 @@ def fit_linear_model(
     points_mm = points * MM_PER_CANONICAL_UNIT
     mean_mm = (model.identity.mean.astype(np.float64) + model.expression.mean) * MM_PER_CANONICAL_UNIT
     normal_lengths = np.linalg.norm(normals, axis=1)
-    along_normal = (normal_lengths > _UNKNOWN_NORMAL_LENGTH) & bool(params.point_to_plane)
+    along_normal = (normal_lengths > _UNKNOWN_NORMAL_LENGTH) & bool(point_to_plane)
     unit_normals = np.where(along_normal[:, None], normals / np.where(along_normal, normal_lengths, 1.0)[:, None], 0.0)
 
     landmark_normal, landmark_rhs, landmark_count = _landmark_system(
-        model, observed_landmarks, corners, bary, mean_mm, params.landmark_weight
+        model, observed_landmarks, corners, bary, mean_mm, params.linear_landmark_weight
     )
-    ridge = np.concatenate([
-        np.full(identity_count, float(params.identity_regularisation)),
-        np.full(expression_count, float(params.expression_regularisation)),
-    ])
+    ridge = np.full(identity_count + expression_count, float(regularisation))
 
     coefficients = np.zeros(identity_count + expression_count)
     previous_pairs = None
     rounds = 0
-    for round_index in range(params.iterations):
+    for round_index in range(params.linear_iterations):
         data_mm = _current_vertices(model, coefficients, data_ids) * MM_PER_CANONICAL_UNIT
         matched_points, matched_vertices = _correspondences(data_mm, points_mm, params.cutoff_mm)
         pairs = np.stack([matched_points, matched_vertices])
@@ -231,7 +211,7 @@ def fit_linear_model(
     logger.info(
         "linear fit: %d points (%d landmarks observed), %d rounds (at most %d), "
         "median residual %.3f mm, |c_id| %.2f, |c_ex| %.2f",
-        points.shape[0], landmark_count, rounds, params.iterations, residual_mm,
+        points.shape[0], landmark_count, rounds, params.linear_iterations, residual_mm,
         np.linalg.norm(identity), np.linalg.norm(expression),
     )
     return LinearFit(identity=identity, expression=expression, vertices=vertices, residual_mm=residual_mm)
@@ -348,17 +328,9 @@ def _median_residual_mm(
     return float(np.median(residuals))
 
 
-def _check_params(params: LinearFitParams) -> None:
-    if not isinstance(params, LinearFitParams):
-        raise ValueError(f"params must be LinearFitParams, got {type(params).__name__}")
-    if int(params.iterations) != params.iterations or params.iterations < 1:
-        raise ValueError(f"iterations must be an integer >= 1, got {params.iterations}")
-    for name in ("landmark_weight", "identity_regularisation", "expression_regularisation"):
-        value = getattr(params, name)
-        if not (np.isfinite(value) and value >= 0.0):
-            raise ValueError(f"{name} must be finite and >= 0, got {value}")
-    if not (np.isfinite(params.cutoff_mm) and params.cutoff_mm > 0.0):
-        raise ValueError(f"cutoff_mm must be finite and > 0, got {params.cutoff_mm}")
+def _check_regularisation(regularisation: float) -> None:
+    if not (np.isfinite(regularisation) and regularisation >= 0.0):
+        raise ValueError(f"regularisation must be finite and >= 0, got {regularisation}")
 
 
 def _check_observation(observation: PointObservation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -21,6 +21,7 @@ import logging
 import numpy as np
 from scipy.spatial import cKDTree
 
+from nphm_core.geometry.regions import region_masks
 from nphm_core.geometry.sampling import sample_barycentric
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 
@@ -202,3 +203,39 @@ def compare_surfaces(
         metrics[f"fscore_{threshold:g}mm"] = _fscore_from(pred_to_truth_mm, truth_to_pred_mm, threshold)
     logger.debug("compared %d predicted with %d true points: %s", len(pred), len(truth), metrics)
     return metrics
+
+
+def surface_comparison(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    scan_samples: SurfaceSamples,
+    registration: np.ndarray,
+    face_mask: np.ndarray,
+    count: int,
+    rng: np.random.Generator,
+    sampled_faces: np.ndarray | None = None,
+) -> dict[str, dict[str, float]]:
+    """{"head": metrics, "face": metrics} of a mesh against a scan's samples, both cut to
+    the same regions of the subject's registration.
+
+    Args:
+        vertices, faces: (V, 3) float and (F, 3) int mesh, canonical frame, NPHM units.
+        scan_samples: the scan's surface samples.
+        registration: (R, 3) the subject's registration vertices, same frame.
+        face_mask: (R,) bool, the registration's face region.
+        count: samples drawn on the mesh.
+        rng: draws them.
+        sampled_faces: (F,) bool, the triangles of the mesh to sample (None: all).
+
+    Raises:
+        ValueError: the mesh has no faces.
+    """
+    if len(faces) == 0:
+        raise ValueError("reconstruction is empty (no zero level set in the bounding box)")
+    predicted = sample_surface(vertices, faces, count, rng, face_mask=sampled_faces)
+    masks_pred = region_masks(predicted.points, registration, face_mask)
+    masks_truth = region_masks(scan_samples.points, registration, face_mask)
+    return {
+        region: compare_surfaces(restrict(predicted, masks_pred[region]), restrict(scan_samples, masks_truth[region]))
+        for region in ("head", "face")
+    }

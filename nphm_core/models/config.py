@@ -5,7 +5,7 @@ from __future__ import annotations
 import pydantic
 from pydantic import Field
 
-from nphm_core.core.params import EXTENDS_RUN, NOT_A_RESULT, Section
+from nphm_core.core.params import NOT_A_RESULT, OUTSIDE_RUN, Section
 
 
 class SampleSdfParams(Section):
@@ -185,7 +185,7 @@ class OptimiserParams(Section):
         ge=1,
         le=10_000_000,
         description="Optimisation steps (one batch of subjects or scans each); raising it continues from the last checkpoint.",
-        json_schema_extra=EXTENDS_RUN,
+        json_schema_extra=OUTSIDE_RUN,
     )
     learning_rate: float = Field(5e-4, gt=0.0, le=1.0, description="AdamW learning rate of the network weights.")
     weight_decay: float = Field(0.01, ge=0.0, le=1.0, description="AdamW weight decay of the network weights.")
@@ -233,10 +233,22 @@ class TrainIdentityParams(Section):
         default_factory=IdentityLossWeights, description="Loss weights (reference values)."
     )
     mesh_resolution: int = Field(
-        129, ge=9, le=1025, description="Marching-cubes lattice points per axis for reconstructions and metrics."
+        129,
+        ge=9,
+        le=1025,
+        description="Marching-cubes lattice points per axis for reconstructions and metrics.",
+        json_schema_extra=OUTSIDE_RUN,
     )
-    metric_points: int = Field(50000, ge=1000, description="Points sampled on each surface for the Chamfer metric.")
-    previews: int = Field(4, ge=0, le=64, description="Training reconstructions and random samples rendered to PNG.")
+    metric_points: int = Field(
+        50000, ge=1000, description="Points sampled on each surface for the Chamfer metric.", json_schema_extra=OUTSIDE_RUN
+    )
+    previews: int = Field(
+        4,
+        ge=0,
+        le=64,
+        description="Training reconstructions and random samples rendered to PNG.",
+        json_schema_extra=OUTSIDE_RUN,
+    )
 
 
 class TrainExpressionParams(Section):

@@ -184,7 +184,7 @@ def expression_training_metrics(
     terms, pairs per second of this session's steps) and the held-back pairs' error (mm)."""
     with torch.no_grad():
         features = identity.network.identity_features(identity.codes)
-    trained = result.steps - result.resumed_from
+    steps_run = result.steps - result.resumed_from
     return {
         "model": model,
         "scans": len(data.scans),
@@ -192,6 +192,6 @@ def expression_training_metrics(
         "processes": distributed.world_size,
         "device": str(distributed.device),
         "final_loss": result.final_terms,
-        "points_per_second": params.batch_scans * params.pairs * trained / result.seconds if result.seconds else None,
+        "points_per_second": params.batch_scans * params.pairs * steps_run / result.seconds if steps_run and result.seconds else None,
         **held_back_error_mm(network.eval(), codes, features, data),
     }

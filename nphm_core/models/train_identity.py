@@ -25,13 +25,12 @@ from nphm_core.core.morphable import Region, template_model
 from nphm_core.core.previews import grid, label, render_mesh, save_png, side_by_side
 from nphm_core.core.runner import fingerprint
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
-from nphm_core.geometry.surface_metrics import SurfaceSamples, compare_surfaces, restrict, sample_surface
+from nphm_core.geometry.surface_metrics import sample_surface, surface_comparison
 from nphm_core.models.anchors import AnchorLayout, choose_anchors
 from nphm_core.models.config import IdentityModelParams, TrainIdentityParams
 from nphm_core.models.identity_network import IdentityNetwork, sdf_with_gradient
 from nphm_core.models.marching import ExtractedMesh, extract_mesh
 from nphm_core.models.pca_models import HeadPCA
-from nphm_core.models.regions import region_masks
 from nphm_core.models.sample_sdf import SubjectSamples
 from nphm_core.models.training import CodeTable, Distributed, Trainer, TrainingError, TrainingResult, load_checkpoint
 
@@ -304,41 +303,34 @@ def outer_faces(layout: Layout, faces: np.ndarray) -> np.ndarray:
     return visible[faces].all(axis=1)
 
 
-def surface_comparison(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    scan_samples: SurfaceSamples,
-    registration: np.ndarray,
-    face_mask: np.ndarray,
-    count: int,
-    rng: np.random.Generator,
-    sampled_faces: np.ndarray | None = None,
-) -> dict[str, dict[str, float]]:
-    """{"head": metrics, "face": metrics} of a mesh against a scan's samples, both cut to
-    the same regions of the subject's registration (``sampled_faces``: (F,) bool, the
-    triangles of the mesh to sample)."""
-    if len(faces) == 0:
-        raise TrainingError("reconstruction is empty (no zero level set in the bounding box)")
-    predicted = sample_surface(vertices, faces, count, rng, face_mask=sampled_faces)
-    masks_pred = region_masks(predicted.points, registration, face_mask)
-    masks_truth = region_masks(scan_samples.points, registration, face_mask)
-    return {
-        region: compare_surfaces(restrict(predicted, masks_pred[region]), restrict(scan_samples, masks_truth[region]))
-        for region in ("head", "face")
-    }
+@dataclasses.dataclass(frozen=True)
+class TrainedIdentity:
+    """A finished identity training run, for what is computed from it afterwards.
+
+    Attributes:
+        layout: artifact layout.
+        model: ``nphm`` or ``npm``.
+        network: the trained network (left in eval mode by the readers).
+        codes: (S, D) float32 training codes, detached.
+        data: the training subjects' samples and registrations.
+        params: the ``train_identity`` section.
+        seed: ``base.seed``.
+    """
+
+    layout: Layout
+    model: str
+    network: IdentityNetwork
+    codes: torch.Tensor
+    data: IdentityData
+    params: TrainIdentityParams
+    seed: int
 
 
-def training_reconstruction_metrics(
-    layout: Layout,
-    model: str,
-    network: IdentityNetwork,
-    codes: torch.Tensor,
-    data: IdentityData,
-    params: TrainIdentityParams,
-    seed: int,
-) -> dict:
+def training_reconstruction_metrics(trained: TrainedIdentity) -> dict:
     """Chamfer etc. of every training identity's reconstruction, and of its Global PCA
     reconstruction (the neutral registration projected on the PCA), against its scan."""
+    layout, model, network, codes = trained.layout, trained.model, trained.network, trained.codes
+    data, params, seed = trained.data, trained.params, trained.seed
     topology = np.load(layout.registration_topology())
     faces, face_mask = topology["faces"], topology["face_mask"]
     pca = HeadPCA.load(layout.pca_model("global_pca"))
@@ -351,6 +343,8 @@ def training_reconstruction_metrics(
         truth = sample_surface(scan.vertices, scan.faces, params.metric_points, rng)
         registration = data.neutral[index].astype(np.float64)
         mesh = reconstruct(network, codes[index], data.bounds, params.mesh_resolution)
+        if len(mesh.faces) == 0:
+            raise TrainingError(f"{subject.subject}: reconstruction is empty (no zero level set in the bounding box)")
         save_scan(layout.reconstruction(model, subject), Scan(vertices=mesh.vertices, faces=mesh.faces))
         evaluations.append(mesh.evaluations / params.mesh_resolution**3)
         pca_vertices = pca.identity.reconstruct(pca.identity.project(registration)).astype(np.float64)
@@ -385,17 +379,11 @@ def sample_codes(codes: torch.Tensor, count: int, seed: int) -> torch.Tensor:
     return mean + noise * std
 
 
-def write_previews(
-    layout: Layout,
-    model: str,
-    network: IdentityNetwork,
-    codes: torch.Tensor,
-    data: IdentityData,
-    params: TrainIdentityParams,
-    seed: int,
-) -> None:
+def write_previews(trained: TrainedIdentity) -> None:
     """Renders of the first training reconstructions next to their scans, and of identities
     drawn from a Gaussian fitted to the training codes."""
+    layout, model, network, codes = trained.layout, trained.model, trained.network, trained.codes
+    data, params, seed = trained.data, trained.params, trained.seed
     if params.previews == 0:
         return
     pairs = []
@@ -416,30 +404,21 @@ def write_previews(
     save_png(layout.training_preview(model, "samples"), grid(renders, 4))
 
 
-def identity_training_metrics(
-    layout: Layout,
-    model: str,
-    network: IdentityNetwork,
-    codes: torch.Tensor,
-    data: IdentityData,
-    params: TrainIdentityParams,
-    seed: int,
-    result: TrainingResult,
-    distributed: Distributed,
-) -> dict:
+def identity_training_metrics(trained: TrainedIdentity, result: TrainingResult, distributed: Distributed) -> dict:
     """``metrics/train_identity(_npm).json``: the run (steps, processes, device, final loss
     terms, points per second of this session's steps) and the training reconstructions'
     figures (:func:`training_reconstruction_metrics`)."""
+    params = trained.params
     points_per_step = params.batch_subjects * (2 * (params.face_points + params.non_face_points) + params.space_points)
-    trained = result.steps - result.resumed_from
+    steps_run = result.steps - result.resumed_from
     metrics = {
-        "model": model,
-        "subjects": len(data.subjects),
+        "model": trained.model,
+        "subjects": len(trained.data.subjects),
         "steps": result.steps,
         "processes": distributed.world_size,
         "device": str(distributed.device),
         "final_loss": result.final_terms,
-        "points_per_second": points_per_step * trained / result.seconds if result.seconds else None,
+        "points_per_second": points_per_step * steps_run / result.seconds if steps_run and result.seconds else None,
     }
-    metrics.update(training_reconstruction_metrics(layout, model, network, codes, data, params, seed))
+    metrics.update(training_reconstruction_metrics(trained))
     return metrics

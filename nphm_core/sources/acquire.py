@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import shutil
 from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.atomic import write_npz
+from nphm_core.core.atomic import write_json, write_npz
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.morphable import MorphableModel, load_model_cached
@@ -52,6 +53,15 @@ def build_template_model(data: DataParams, root: Path, seed: int) -> MorphableMo
         albedo = paint_albedo(model.v_template, model.landmarks(model.v_template), model.vertex_regions, seed)
         model = dataclasses.replace(model, vertex_colors=albedo)
     return model
+
+
+def reset_ground_truth(layout: Layout, data: DataParams) -> None:
+    """Start the truth folder for ``data.source``: a user's folder has none, so any truth
+    left by an earlier simulated run is removed (metrics would read it as this data's)."""
+    has_truth = data.source != "folder"
+    if not has_truth:
+        shutil.rmtree(layout.ground_truth_dir(), ignore_errors=True)
+    write_json(layout.ground_truth_source(), {"source": data.source, "has_truth": has_truth})
 
 
 def simulated_scan_ids(data: DataParams) -> list[ScanId]:

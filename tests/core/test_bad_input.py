@@ -99,3 +99,11 @@ def test_failures_are_skipped_downstream_with_the_reason(folder_run):
     assert final["corrupt/neutral_open"].status == "skipped"
     assert final["corrupt/neutral_open"].reason.startswith("acquire: ")
     assert final["metres/neutral_open"].status == "failed"
+
+
+def test_a_folder_source_declares_its_ground_truth_folder_without_truth(folder_run):
+    """DVC declares data/ground_truth for every source: a folder of scans gets the folder,
+    saying it holds no truth, and nothing else in it."""
+    source = json.loads(folder_run.ground_truth_source().read_text())
+    assert source == {"source": "folder", "has_truth": False}
+    assert [p.name for p in folder_run.ground_truth_dir().iterdir()] == ["source.json"]

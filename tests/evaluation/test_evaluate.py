@@ -15,10 +15,11 @@ from nphm_core.core.runner import OK, ItemRecord, StageReport
 from nphm_core.core.scan_io import Scan, save_scan
 from nphm_core.evaluation.ablations import ablation_report, ablation_runs
 from nphm_core.evaluation.config import EvaluateParams
-from nphm_core.evaluation.evaluate import depth_input
+from nphm_core.evaluation.evaluate import Reconstruction, ScanTruth, compare, depth_input, metric_rng
 from nphm_core.evaluation.metrics import EVALUATION_KEYS, evaluate_metrics
 from nphm_core.evaluation.report import ordering_verdict
 from nphm_core.geometry.similarity import Similarity
+from nphm_core.geometry.surface_metrics import sample_surface
 
 SCAN = ScanId("000", "neutral_open")
 
@@ -72,6 +73,27 @@ def test_too_few_depth_points_fail_the_scan_with_the_file_named(tmp_path):
         ScanError, match=r"scan_canonical.ply: only \d+ valid depth points \(evaluate.min_points is 1000\)"
     ):
         depth_input(layout, SCAN, scan, EvaluateParams(), np.random.default_rng(0))
+
+
+def test_a_methods_metrics_do_not_depend_on_the_methods_scored_before_it():
+    """Each (scan, method) draws its metric samples from its own stream: scoring a method
+    after others gives the figures it gets alone; two methods get different samples."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    vertices, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    rng = np.random.default_rng(0)
+    truth = ScanTruth(sample_surface(vertices, faces, 3000, rng), vertices)
+    face_mask = vertices[:, 2] > 0.0
+    flame = Reconstruction(vertices * 1.01, faces, None, 0.0)
+    other = Reconstruction(vertices * 0.98, faces, None, 0.0)
+
+    def score(method: str, reconstruction: Reconstruction) -> dict:
+        return compare(reconstruction, truth, face_mask, 3000, metric_rng(0, SCAN, method))
+
+    alone = score("flame", flame)
+    score("nphm", other)
+    score("npm", other)
+    assert score("flame", flame) == alone
+    assert score("nphm", flame) != alone
 
 
 def _result(chamfer):

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.evaluation.fit_linear import (
     LANDMARK_COUNT,
-    LinearFitParams,
     PointObservation,
     fit_linear_model,
     landmark_positions,
@@ -118,10 +118,16 @@ def observed_side_error_mm(head: SyntheticHead, vertices: np.ndarray) -> float:
     return float(np.median(np.linalg.norm(vertices[front] - truth[front], axis=1)) * MM_PER_CANONICAL_UNIT)
 
 
-def fit(head: SyntheticHead, observation: PointObservation, **params):
+def fit(
+    head: SyntheticHead,
+    observation: PointObservation,
+    regularisation: float = 1e-3,
+    point_to_plane: bool = True,
+    **params,
+):
     return fit_linear_model(
         head.model, observation, head.all_vertices, head.landmark_corners, head.landmark_bary,
-        LinearFitParams(**params),
+        EvaluateFitParams(**params), regularisation, point_to_plane,
     )
 
 
@@ -189,8 +195,7 @@ def test_regularisation_shrinks_coefficients_with_scarce_data(head, rng):
     observation = dataclasses.replace(observation, landmarks=np.full((LANDMARK_COUNT, 3), np.nan))
     norms = []
     for regularisation in (1e-3, 1.0, 10.0, 1e3):
-        result = fit(head, observation, identity_regularisation=regularisation,
-                     expression_regularisation=regularisation)
+        result = fit(head, observation, regularisation=regularisation)
         assert np.isfinite(result.identity).all() and np.isfinite(result.expression).all()
         norms.append(np.linalg.norm(np.concatenate([result.identity, result.expression])))
     # Measured norms: 2.8, 1.16, 0.25, 0.003 (the truth's is 3.0).
@@ -219,7 +224,7 @@ def test_data_weight_does_not_depend_on_point_count(head, rng):
 MALFORMED_CASES = (
     "nan points", "points not (N, 3)", "normals shape", "nan normals", "67 landmarks", "half-NaN landmark",
     "vertex id out of range", "float vertex ids", "empty data vertices", "corners shape", "bary not summing to 1",
-    "zero iterations", "negative regularisation", "zero cutoff", "nothing within cutoff", "not a HeadPCA",
+    "negative regularisation", "nothing within cutoff", "not a HeadPCA",
 )
 
 
@@ -227,7 +232,7 @@ MALFORMED_CASES = (
 def test_malformed_inputs_raise_one_line_value_errors(head, rng, case):
     observation = frontal_observation(head, rng, count=200)
     model, ids, corners, bary = head.model, head.all_vertices, head.landmark_corners, head.landmark_bary
-    params = LinearFitParams()
+    params, regularisation = EvaluateFitParams(), 1e-3
     nan_rows = observation.points.copy()
     nan_rows[5, 1] = np.nan
     half_nan_landmarks = observation.landmarks.copy()
@@ -255,16 +260,18 @@ def test_malformed_inputs_raise_one_line_value_errors(head, rng, case):
         corners = corners[:10]
     elif case == "bary not summing to 1":
         bary = 2.0 * bary
-    elif case == "zero iterations":
-        params = LinearFitParams(iterations=0)
     elif case == "negative regularisation":
-        params = LinearFitParams(identity_regularisation=-1.0)
-    elif case == "zero cutoff":
-        params = LinearFitParams(cutoff_mm=0.0)
+        regularisation = -1.0
     elif case == "nothing within cutoff":
         observation = dataclasses.replace(observation, points=observation.points * 2.0)
     elif case == "not a HeadPCA":
         model = head.model.identity
     with pytest.raises(ValueError) as error:
-        fit_linear_model(model, observation, ids, corners, bary, params)
+        fit_linear_model(model, observation, ids, corners, bary, params, regularisation)
     assert "\n" not in str(error.value)
+
+
+def test_the_fit_settings_reject_zero_rounds_and_a_zero_cutoff():
+    for bad in ({"linear_iterations": 0}, {"cutoff_mm": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            EvaluateFitParams(**bad)

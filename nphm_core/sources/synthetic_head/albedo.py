@@ -25,7 +25,7 @@ from nphm_core.sources.synthetic_head.design import (
 )
 from nphm_core.sources.synthetic_head.identity_basis import kernel
 from nphm_core.sources.synthetic_head.sdf import sd_ellipsoid
-from nphm_core.sources.synthetic_head.surface import IRIS_ANGLE, PUPIL_ANGLE, on_mouth_slot
+from nphm_core.sources.synthetic_head.surface import IRIS_ANGLE, PUPIL_ANGLE, HeadParts, on_mouth_slot
 
 
 def _brow_band(x):
@@ -72,7 +72,7 @@ def _paint_eyeballs(polar, iris):
     return colours
 
 
-def paint_albedo(vertices, regions, parts, rng):
+def paint_albedo(vertices: np.ndarray, regions: np.ndarray, parts: HeadParts, rng: np.random.Generator) -> np.ndarray:
     """(V, 3) uint8 albedo of design-frame vertices: skin, brows, lips, lash lines,
     nostrils, mouth, eyes."""
     folded = mirror_x(vertices)

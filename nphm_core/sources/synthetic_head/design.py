@@ -9,26 +9,26 @@ import numpy as np
 # Small geometric helpers. Points are (N, 3) float64 arrays in metres.
 
 
-def row_norm(vectors):
+def row_norm(vectors: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->i", vectors, vectors))
 
 
-def smoothstep(t):
+def smoothstep(t: np.ndarray | float) -> np.ndarray:
     """Cubic step: 0 for t <= 0, 1 for t >= 1, smooth between."""
     t = np.clip(t, 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
 
-def sigmoid(t):
+def sigmoid(t: np.ndarray | float) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * t))
 
 
-def rotation_x(angle):
+def rotation_x(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def rotation_y(angle):
+def rotation_y(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
@@ -37,7 +37,7 @@ MIRROR = np.array([-1.0, 1.0, 1.0])
 """Multiply by this to mirror a point or vector across the symmetry plane x = 0."""
 
 
-def mirror_x(points):
+def mirror_x(points: np.ndarray) -> np.ndarray:
     """Fold space about the symmetry plane, so one left-side primitive makes a pair."""
     folded = points.copy()
     folded[:, 0] = np.abs(folded[:, 0])
@@ -86,7 +86,7 @@ EAR_FRAME = rotation_y(np.radians(28.0)) @ rotation_x(np.radians(-12.0))
 NECK_BOTTOM_Y = -0.170
 
 
-def bend_to_arch(points, centre=STOMION, radius=ARCH_RADIUS):
+def bend_to_arch(points: np.ndarray, centre: np.ndarray = STOMION, radius: float = ARCH_RADIUS) -> np.ndarray:
     """Straighten the dental arch: points on a circle of ``radius`` (top view) through
     ``centre`` map to the plane z = centre z, so straight lip primitives follow the arch."""
     bent = points.copy()
@@ -94,7 +94,7 @@ def bend_to_arch(points, centre=STOMION, radius=ARCH_RADIUS):
     return bent
 
 
-def fissure_lids(lateral):
+def fissure_lids(lateral: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eyelid margins of the left eye in frontal projection.
 
     Args:
@@ -109,7 +109,7 @@ def fissure_lids(lateral):
     return mid + _FISSURE_UPPER * bulge * (1.0 - 0.15 * t), mid - _FISSURE_LOWER * bulge * (1.0 + 0.2 * t)
 
 
-def slot_centre_and_gap(x):
+def slot_centre_and_gap(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N,) y of the mouth slot's mid line and (N,) its half height at x (metres)."""
     t = np.clip(x / MOUTH_HALF_WIDTH, -1.0, 1.0)
     return STOMION[1] - 0.0008 * t * t, _MOUTH_HALF_GAP * np.sqrt(1.0 - t * t)

@@ -13,7 +13,7 @@ from nphm_core.sources.synthetic_head.design import (
     smoothstep,
 )
 from nphm_core.sources.synthetic_head.identity_basis import kernel
-from nphm_core.sources.synthetic_head.surface import jaw_side_of
+from nphm_core.sources.synthetic_head.surface import HeadParts, jaw_side_of
 
 # Expression basis: ARKit-style names, weight 1 = the full expression.
 
@@ -52,7 +52,7 @@ def _lid_rotation(vertices, centre, closure, upper):
     return displacement
 
 
-def expression_fields(vertices, parts, jaw_weight):
+def expression_fields(vertices: np.ndarray, parts: HeadParts, jaw_weight: np.ndarray) -> dict[str, np.ndarray]:
     """{name: (V, 3) displacement at weight 1}, names sorted; eyeballs never move."""
     jaw_side = jaw_side_of(vertices)
     upper_side = 1.0 - jaw_side

@@ -6,17 +6,18 @@ import numpy as np
 import trimesh
 
 from nphm_core.sources.synthetic_head.design import EYE_CENTRE, mirror_x, smoothstep
+from nphm_core.sources.synthetic_head.surface import HeadParts
 
 # Displacement fields: (N, 3) design-frame points in, (N, 3) displacements (metres) out.
 
 
-def kernel(points, centre, support):
+def kernel(points: np.ndarray, centre: np.ndarray, support: np.ndarray) -> np.ndarray:
     """(N,) smooth compact weight: 1 at ``centre``, 0 outside the ellipsoid ``support``."""
     local = (points - centre) / support
     return np.clip(1.0 - np.einsum("ij,ij->i", local, local), 0.0, None) ** 3
 
 
-def side_sign(x):
+def side_sign(x: np.ndarray) -> np.ndarray:
     """(N,) smooth sign of x (+1 on the subject's left), for mirrored displacements."""
     return np.tanh(x / 0.003)
 
@@ -192,7 +193,9 @@ def _random_identity_fields(head_vertices, head_normals, rng, count):
     return fields
 
 
-def identity_basis(vertices, faces, parts, rng, num_shape):
+def identity_basis(
+    vertices: np.ndarray, faces: np.ndarray, parts: HeadParts, rng: np.random.Generator, num_shape: int
+) -> np.ndarray:
     """(V, 3, num_shape) float64 orthogonal identity components of decreasing variance.
 
     The designed and random fields (each at one standard deviation, more of them than

@@ -5,6 +5,7 @@ import numpy as np
 
 from nphm_core.core.morphable import Region
 from nphm_core.sources.synthetic_head.design import EYE_CENTRE, fissure_lids, slot_centre_and_gap
+from nphm_core.sources.synthetic_head.surface import HeadParts
 
 # iBUG-68 landmark embedding.
 
@@ -155,7 +156,7 @@ def _contour_vertices(vertices, regions, parts):
     return candidates[np.argmax(score, axis=1)]
 
 
-def landmark_embedding(vertices, faces, regions, parts):
+def landmark_embedding(vertices: np.ndarray, faces: np.ndarray, regions: np.ndarray, parts: HeadParts) -> tuple[np.ndarray, np.ndarray]:
     """iBUG-68 embedding on the head surface: (68,) int64 face ids, (68, 3) float64
     barycentric coordinates."""
     head_faces = np.flatnonzero(faces.max(axis=1) < parts.head.stop)

@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from nphm_core.core.morphable import Region
 from nphm_core.sources.synthetic_head.design import MIRROR, smoothstep
 from nphm_core.sources.synthetic_head.identity_basis import kernel, side_sign
-from nphm_core.sources.synthetic_head.surface import jaw_side_of
+from nphm_core.sources.synthetic_head.surface import HeadParts, jaw_side_of
 
 # Skinning: joints, regressor, weights.
 
@@ -21,7 +21,7 @@ the neck, the jaw joint between the temporomandibular joints (in front of and be
 ears). The eye joints are the eyeball centres."""
 
 
-def jaw_skinning_weight(vertices, parts):
+def jaw_skinning_weight(vertices: np.ndarray, parts: HeadParts) -> np.ndarray:
     """(V,) jaw skinning weight before the neck/global split (0 on the eyeballs)."""
     y, z = vertices[:, 1], vertices[:, 2]
     # Broad fall-offs behind the jaw joint and under the jaw: the skin there stretches
@@ -35,7 +35,7 @@ def jaw_skinning_weight(vertices, parts):
     return weight
 
 
-def skinning_weights(vertices, parts, jaw_weight):
+def skinning_weights(vertices: np.ndarray, parts: HeadParts, jaw_weight: np.ndarray) -> np.ndarray:
     """(V, 5) float64 weights, rows sum to one: eyeballs -> eye joints, lower lip, chin
     and jaw -> jaw, lower neck -> global, everything else -> neck."""
     global_share = smoothstep((-0.118 - vertices[:, 1]) / 0.035)
@@ -59,7 +59,7 @@ def _regressor_row(points, target):
     return weights / weights.sum()
 
 
-def joint_regressor(vertices, regions, parts):
+def joint_regressor(vertices: np.ndarray, regions: np.ndarray, parts: HeadParts) -> scipy.sparse.csr_matrix:
     """(5, V) csr regressor, rows sum to one (design-frame vertices in, joints out).
 
     Midline joints average mirror pairs of vertices, so they stay on the symmetry plane.
@@ -101,7 +101,7 @@ _JAW_FEATURE_SIN = (9 + 7, 9 + 5)
 about x: (2, 1) = +sin and (1, 2) = -sin (joint 2 -> features 9..17, row-major)."""
 
 
-def jaw_correctives(vertices, jaw_weight):
+def jaw_correctives(vertices: np.ndarray, jaw_weight: np.ndarray) -> np.ndarray:
     """(V, 3, 36) float64 posedirs: zero except a jaw-opening corrective.
 
     Opening the jaw by an angle a about x adds sin(a) times a field that pulls the

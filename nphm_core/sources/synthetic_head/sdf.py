@@ -39,7 +39,7 @@ from nphm_core.sources.synthetic_head.design import (
 # negative inside).
 
 
-def sd_ellipsoid(points, centre, radii, rotation=None):
+def sd_ellipsoid(points: np.ndarray, centre: np.ndarray, radii: np.ndarray, rotation: np.ndarray | None = None) -> np.ndarray:
     """Inigo Quilez's ellipsoid bound; ``rotation`` columns are the ellipsoid's axes."""
     local = points - centre
     if rotation is not None:
@@ -191,7 +191,7 @@ def _fissure_sd(points):
     return np.maximum.reduce([vertical, horizontal, radial, front])
 
 
-def mouth_slot_sd(points):
+def mouth_slot_sd(points: np.ndarray) -> np.ndarray:
     """Thin slot between the lips going back into an ellipsoidal oral cavity.
 
     The slot's ends slant inwards over the first 2 mm, so a frontal ray near a mouth
@@ -268,7 +268,7 @@ SDF_CLAMP = 0.02
 sign is. Clamping is what makes skipping primitives far from the points exact."""
 
 
-def head_sd(points, clamp=SDF_CLAMP):
+def head_sd(points: np.ndarray, clamp: float = SDF_CLAMP) -> np.ndarray:
     """(N,) signed distance to the head surface (without eyeballs), design frame, metres.
 
     Values are exact within +-``clamp`` of the surface and clamped beyond it; the sign is

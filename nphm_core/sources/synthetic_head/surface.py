@@ -231,7 +231,7 @@ def _eyeball_mesh(centre):
 
 
 @dataclasses.dataclass(frozen=True)
-class _Parts:
+class HeadParts:
     """Vertex ranges of the assembled mesh: the head surface, then the two eyeballs.
 
     ``eye_polar`` is (V,) float64: for eyeball vertices the angle from the gaze axis
@@ -248,7 +248,7 @@ class _Parts:
         return ((self.left_eye, EYEBALL_CENTRE), (self.right_eye, EYEBALL_CENTRE * MIRROR))
 
 
-def assemble_mesh():
+def assemble_mesh() -> tuple[np.ndarray, np.ndarray, HeadParts]:
     """Head surface and eyeballs: (V, 3) float64 design frame, (F, 3) int64, parts."""
     head_vertices, head_faces = _head_surface()
     left_vertices, eye_faces, left_polar = _eyeball_mesh(EYEBALL_CENTRE)
@@ -256,7 +256,7 @@ def assemble_mesh():
     head_count, eye_count = len(head_vertices), len(left_vertices)
     vertices = np.concatenate([head_vertices, left_vertices, right_vertices])
     faces = np.concatenate([head_faces, eye_faces + head_count, eye_faces + head_count + eye_count])
-    parts = _Parts(
+    parts = HeadParts(
         head=slice(0, head_count),
         left_eye=slice(head_count, head_count + eye_count),
         right_eye=slice(head_count + eye_count, head_count + 2 * eye_count),
@@ -270,7 +270,7 @@ def _neck_line(z):
     return -0.088 - 0.33 * z
 
 
-def on_mouth_slot(vertices):
+def on_mouth_slot(vertices: np.ndarray) -> np.ndarray:
     """(V,) bool: on the carved slot walls or the oral cavity (or inside them)."""
     return mouth_slot_sd(vertices) < 0.0008
 
@@ -280,7 +280,7 @@ def _mouth_interior(vertices):
     return on_mouth_slot(vertices) & (bend_to_arch(vertices)[:, 2] < STOMION[2] + MOUTH_INTERIOR_DEPTH)
 
 
-def region_of_vertices(vertices, parts):
+def region_of_vertices(vertices: np.ndarray, parts: HeadParts) -> np.ndarray:
     """(V,) uint8 :class:`Region` codes of design-frame vertices."""
     y, z = vertices[:, 1], vertices[:, 2]
     regions = np.full(len(vertices), Region.HEAD, dtype=np.uint8)
@@ -294,7 +294,7 @@ def region_of_vertices(vertices, parts):
     return regions
 
 
-def jaw_side_of(vertices):
+def jaw_side_of(vertices: np.ndarray) -> np.ndarray:
     """(V,) in [0, 1]: 1 on the lower-jaw side of the mouth, 0 on the upper side.
 
     Across the mouth slot the switch is sub-millimetre (the lips part cleanly); past the

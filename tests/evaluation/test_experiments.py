@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from stages.export_experiment import experiment_ref, export_experiment
+from nphm_core.evaluation.experiments import experiment_ref, export_experiment
 
 
 def git(root: Path, *args: str) -> str:
