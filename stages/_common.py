@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import logging
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from nphm_core.core.atomic import write_json
-from nphm_core.core.errors import ParamsError
+from nphm_core.core.errors import ParamsError, WriteError
 from nphm_core.core.layout import Layout
 from nphm_core.core.params import BaseParams, Section, describe_section, load_params_file, parse_section
 from nphm_core.core.pipeline import code_deps, code_fingerprint, params_keys
@@ -80,6 +82,24 @@ def start(
         raise SystemExit(2) from None
     code = code_fingerprint(PROJECT_ROOT, code_deps(PROJECT_ROOT / "dvc.yaml", f"stages.{stage}"))
     return StageContext(stage, Layout(args.root.resolve()), parsed.pop("base"), parsed, code, args.model if model_sections else "")
+
+
+def stage_main(main: Callable[[list[str] | None], None]) -> Callable[[list[str] | None], None]:
+    """Decorate a stage's ``main``: an artifact that cannot be written (disk full,
+    permission denied) ends the stage with one line naming the file and status 1; params
+    that cannot work with the data (a split leaving no training subject, a missing scan
+    folder, a device that is not there) with one line naming the key and status 2."""
+
+    @functools.wraps(main)
+    def run(argv: list[str] | None = None) -> None:
+        try:
+            main(argv)
+        except (WriteError, ParamsError) as error:
+            stage = Path(sys.modules[main.__module__].__file__ or "stage").stem  # __main__ under python -m
+            print(f"{stage}: {error}", file=sys.stderr)
+            raise SystemExit(2 if isinstance(error, ParamsError) else 1) from None
+
+    return run
 
 
 def torch_threads_per_worker(context: StageContext, items: int) -> int:

@@ -13,24 +13,25 @@ from nphm_core.sources.acquire import (
     simulated_scan_ids,
 )
 from nphm_core.sources.config import DataParams
-from stages._common import finish, start
+from stages._common import finish, stage_main, start
 
 SECTIONS = {"data": DataParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("acquire", __doc__, SECTIONS, argv)
     data, layout, seed = context.sections["data"], context.layout, context.base.seed
-    build_template_model(data, layout.root, seed).save(layout.template_model())
-    reset_ground_truth(layout, data)
     skipped: list[ItemRecord] = []
     if data.source == "folder":
-        items, skipped = folder_scan_ids(resolve_path(layout.root, data.root))
-        work = FolderAcquisition(layout, resolve_path(layout.root, data.root))
+        items, skipped, folders = folder_scan_ids(resolve_path(layout.root, data.root))
+        work = FolderAcquisition(layout, resolve_path(layout.root, data.root), folders)
     else:
         items = simulated_scan_ids(data)
         work = SimulatedAcquisition(layout, data, seed)
+    build_template_model(data, layout.root, seed).save(layout.template_model())
+    reset_ground_truth(layout, data)
     report = run_stage(
         "acquire", layout, work, fingerprint(data, seed, context.code), context.base.executor, items=items, skipped=skipped
     )

@@ -6,12 +6,13 @@ from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.registration.arap_refine import ArapRefineStep, refinement_items, registration_topology, write_topology
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.metrics import arap_refine_metrics
-from stages._common import finish, start, torch_threads_per_worker
+from stages._common import finish, stage_main, start, torch_threads_per_worker
 
 SECTIONS = {"arap_refine": ArapRefineParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("arap_refine", __doc__, SECTIONS, argv)
     params, layout = context.sections["arap_refine"], context.layout

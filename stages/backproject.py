@@ -6,12 +6,13 @@ from nphm_core.frontend.config import BackprojectParams
 from nphm_core.frontend.metrics import backproject_metrics
 from nphm_core.frontend.steps import BackprojectStep
 from nphm_core.sources.config import DataParams
-from stages._common import finish, start
+from stages._common import finish, stage_main, start
 
 SECTIONS = {"backproject": BackprojectParams, "data": DataParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("backproject", __doc__, SECTIONS, argv)
     params, units = context.sections["backproject"], context.sections["data"].scan_units

@@ -3,6 +3,8 @@ measure against the scans, write ``metrics/evaluate.json`` and ``reports/evaluat
 
 from __future__ import annotations
 
+import sys
+
 from nphm_core.core.runner import fingerprint, run_stage, scans_by_subject
 from nphm_core.core.split import SplitParams, split_subjects
 from nphm_core.evaluation.config import EvaluateParams
@@ -12,18 +14,26 @@ from nphm_core.evaluation.report import write_report
 from nphm_core.evaluation.tune_pca import read_regularisation
 from nphm_core.models.config import SampleSdfParams
 from nphm_core.registration.config import FlameFitParams
-from stages._common import finish, start, torch_threads_per_worker
+from stages._common import finish, stage_main, start, torch_threads_per_worker
 
 SECTIONS = {"evaluate": EvaluateParams, "split": SplitParams, "sample_sdf": SampleSdfParams, "flame_fit": FlameFitParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("evaluate", __doc__, SECTIONS, argv)
     layout, params = context.layout, context.sections["evaluate"]
     canonical = context.sections["sample_sdf"].canonical_expression
     registered = scans_by_subject(layout, "arap_refine")
     _, held_out = split_subjects(registered.subjects, context.sections["split"].held_out)
+    if not held_out:
+        print(
+            f"evaluate: no held-out subject (split.held_out is 0); nothing evaluated, "
+            f"{layout.evaluation_report()} and {layout.metrics('evaluate')} kept as they were",
+            file=sys.stderr,
+        )
+        raise SystemExit(1)
     items, skipped = registered.items(held_out)
     expressions = registered.expressions
     ordered = {s: tuple(sorted(e, key=lambda name: (name != canonical, name))) for s, e in expressions.items()}

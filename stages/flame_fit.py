@@ -5,12 +5,13 @@ from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.registration.config import FlameFitParams
 from nphm_core.registration.flame_fit import FlameFitStep, subject_items
 from nphm_core.registration.metrics import flame_fit_metrics
-from stages._common import finish, start, torch_threads_per_worker
+from stages._common import finish, stage_main, start, torch_threads_per_worker
 
 SECTIONS = {"flame_fit": FlameFitParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("flame_fit", __doc__, SECTIONS, argv)
     params, layout = context.sections["flame_fit"], context.layout

@@ -5,12 +5,13 @@ from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.metrics import landmark_metrics
 from nphm_core.frontend.steps import LandmarkStep
-from stages._common import finish, start
+from stages._common import finish, stage_main, start
 
 SECTIONS = {"landmarks": LandmarksParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("landmarks", __doc__, SECTIONS, argv)
     params = context.sections["landmarks"]

@@ -5,12 +5,13 @@ from nphm_core.core.render import RenderParams
 from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.core.stage_metrics import basic_metrics
 from nphm_core.frontend.steps import RenderStep
-from stages._common import finish, start
+from stages._common import finish, stage_main, start
 
 SECTIONS = {"render": RenderParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("render", __doc__, SECTIONS, argv)
     params = context.sections["render"]

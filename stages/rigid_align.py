@@ -6,12 +6,13 @@ from nphm_core.frontend.config import RigidAlignParams
 from nphm_core.frontend.metrics import rigid_align_metrics
 from nphm_core.frontend.steps import RigidAlignStep
 from nphm_core.sources.config import DataParams
-from stages._common import finish, start
+from stages._common import finish, stage_main, start
 
 SECTIONS = {"rigid_align": RigidAlignParams, "data": DataParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("rigid_align", __doc__, SECTIONS, argv)
     params, units = context.sections["rigid_align"], context.sections["data"].scan_units

@@ -6,12 +6,13 @@ from nphm_core.core.runner import fingerprint, run_stage, scans_by_subject
 from nphm_core.core.split import SplitParams, split_subjects
 from nphm_core.models.config import SampleSdfParams
 from nphm_core.models.sample_sdf import SampleSdfStep, sample_sdf_metrics
-from stages._common import finish, start
+from stages._common import finish, stage_main, start
 
 SECTIONS = {"sample_sdf": SampleSdfParams, "split": SplitParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("sample_sdf", __doc__, SECTIONS, argv)
     params, layout = context.sections["sample_sdf"], context.layout

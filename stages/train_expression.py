@@ -13,7 +13,7 @@ from nphm_core.core.runner import fingerprint
 from nphm_core.models.config import MODEL_SECTIONS, TrainExpressionParams
 from nphm_core.models.train_expression import expression_training_metrics, train_expression_model
 from nphm_core.models.train_identity import load_identity_model
-from stages._common import start
+from stages._common import stage_main, start
 from stages._training import training_session
 
 logger = logging.getLogger("train_expression")
@@ -23,6 +23,7 @@ SECTIONS = {"train_expression": TrainExpressionParams}
 """The params sections this stage validates (besides ``base`` and the ``--model`` one)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("train_expression", __doc__, SECTIONS, argv, model_sections=MODEL_SECTIONS)
     layout, params, model = context.layout, context.sections["train_expression"], context.model

@@ -19,7 +19,7 @@ from nphm_core.models.train_identity import (
     train_identity_model,
     write_previews,
 )
-from stages._common import start
+from stages._common import stage_main, start
 from stages._training import training_session
 
 logger = logging.getLogger("train_identity")
@@ -29,6 +29,7 @@ SECTIONS = {"train_identity": TrainIdentityParams}
 """The params sections this stage validates (besides ``base`` and the ``--model`` one)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("train_identity", __doc__, SECTIONS, argv, model_sections=MODEL_SECTIONS)
     layout, params, model = context.layout, context.sections["train_identity"], context.model

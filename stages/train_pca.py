@@ -6,12 +6,13 @@ from nphm_core.core.atomic import write_json
 from nphm_core.core.runner import read_report
 from nphm_core.models.config import ModelParams, TrainPcaParams
 from nphm_core.models.train_pca import fit_baselines
-from stages._common import start
+from stages._common import stage_main, start
 
 SECTIONS = {"train_pca": TrainPcaParams, "nphm": ModelParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("train_pca", __doc__, SECTIONS, argv)
     layout = context.layout

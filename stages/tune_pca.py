@@ -13,12 +13,13 @@ from nphm_core.evaluation.config import EvaluateParams, TunePcaParams
 from nphm_core.evaluation.tune_pca import TunePcaStep, choose_regularisation, split_validation
 from nphm_core.models.config import ModelParams, TrainPcaParams
 from nphm_core.models.train_pca import PCA_MODELS, fit_baselines
-from stages._common import finish, start, torch_threads_per_worker
+from stages._common import finish, stage_main, start, torch_threads_per_worker
 
 SECTIONS = {"tune_pca": TunePcaParams, "train_pca": TrainPcaParams, "nphm": ModelParams, "evaluate": EvaluateParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
+@stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("tune_pca", __doc__, SECTIONS, argv)
     layout, params = context.layout, context.sections["tune_pca"]

@@ -7,8 +7,11 @@ file system).
 from __future__ import annotations
 
 import contextlib
+import contextvars
+import errno
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,25 +19,86 @@ from typing import Any
 
 import numpy as np
 
+from nphm_core.core.errors import WriteError
+
+_WRITTEN: contextvars.ContextVar[list[Path] | None] = contextvars.ContextVar("written", default=None)
+
+
+@contextlib.contextmanager
+def recording_writes() -> Iterator[list[Path]]:
+    """Collect the path of every artifact the atomic writes inside the block produce (the
+    runner records them as an item's outputs, and reuses the item only while they last)."""
+    written: list[Path] = []
+    token = _WRITTEN.set(written)
+    try:
+        yield written
+    finally:
+        _WRITTEN.reset(token)
+
 
 @contextlib.contextmanager
 def atomic_path(path: Path | str) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; rename it onto ``path`` on success.
 
     The temporary name keeps the suffix so that writers that pick a format from the
-    extension (trimesh, OpenCV, numpy) still do the right thing.
+    extension (trimesh, OpenCV, numpy) still do the right thing. The file gets the mode a
+    plain ``open`` would give (0666 less the umask), so the other users of a shared file
+    system can read the artifacts.
+
+    Raises:
+        WriteError: the folder or file cannot be written (one line naming ``path``: disk
+            full, permission denied, ...).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
-    os.close(fd)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+        os.fchmod(fd, _file_mode())
+        os.close(fd)
+    except OSError as error:
+        raise WriteError(_write_failure(path, error)) from None
     tmp = Path(tmp_name)
     try:
         yield tmp
         os.replace(tmp, path)
+        collector = _WRITTEN.get()
+        if collector is not None:
+            collector.append(path)
+    except WriteError:
+        raise
+    except (OSError, RuntimeError) as error:
+        # Writers report a full disk in their own ways (torch: RuntimeError); name the file.
+        if isinstance(error, RuntimeError) and not _disk_full(path.parent):
+            raise
+        raise WriteError(_write_failure(path, error)) from None
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def _file_mode() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def _disk_full(folder: Path) -> bool:
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return shutil.disk_usage(folder).free < 1 << 20
+
+
+def _write_failure(path: Path, error: BaseException) -> str:
+    code = getattr(error, "errno", None)
+    if code == errno.ENOSPC or _disk_full(path.parent):
+        why = "disk full"
+    elif code in (errno.EACCES, errno.EPERM):
+        why = "permission denied"
+    elif code == errno.EROFS:
+        why = "read-only file system"
+    else:
+        why = " ".join((getattr(error, "strerror", None) or str(error)).split())
+    return f"{path}: cannot write ({why})"
 
 
 def write_json(path: Path | str, data: Any) -> None:

@@ -11,3 +11,8 @@ class ScanError(Exception):
 
 class ParamsError(ValueError):
     """A ``params.yaml`` section that does not validate; the message names the key."""
+
+
+class WriteError(OSError):
+    """An artifact could not be written; the message names the file and says why (disk
+    full, permission denied, ...) in one line."""

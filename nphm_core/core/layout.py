@@ -13,12 +13,21 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import unicodedata
 from pathlib import Path
 
 STAGES = ("acquire", "render", "landmarks", "backproject", "rigid_align", "flame_fit", "arap_refine")
 """Per-scan stages in pipeline order; ``stages.inspect`` walks them (later stages add themselves)."""
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def safe_name(name: str) -> str:
+    """An id part for a folder name the layout cannot hold as it is: accents dropped
+    (``Zoë`` -> ``Zoe``), every other character outside letters, digits, ``_ - .`` -> ``_``,
+    a leading one of ``_ - .`` removed; ``""`` when nothing is left."""
+    ascii_name = unicodedata.normalize("NFKD", name).encode("ascii", "ignore").decode()
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", ascii_name).lstrip("_.-")
 
 
 @dataclasses.dataclass(frozen=True, order=True)

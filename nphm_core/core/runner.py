@@ -14,6 +14,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import os
 import time
 import traceback
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -22,8 +23,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.errors import ScanError
+from nphm_core.core.atomic import recording_writes, write_json
+from nphm_core.core.errors import ScanError, WriteError
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.params import ExecutorParams, Section
 
@@ -45,6 +46,8 @@ class ItemRecord:
         seconds: wall time of the work function.
         values: key numbers the work function returned (JSON types).
         fingerprint: what the result depends on; a rerun with the same one reuses it.
+        outputs: the artifacts the work wrote (path relative to the project root -> size in
+            bytes); a rerun reuses the item only while every one of them is there, whole.
     """
 
     item: str
@@ -53,6 +56,7 @@ class ItemRecord:
     seconds: float = 0.0
     values: dict[str, Any] = dataclasses.field(default_factory=dict)
     fingerprint: str = ""
+    outputs: dict[str, int] = dataclasses.field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -152,7 +156,8 @@ class SubjectScans:
 
 def scans_by_subject(layout: Layout, stage: str) -> SubjectScans:
     records = read_report(layout, stage).records
-    subjects = sorted({SubjectId(record.item_id.subject) for record in records})
+    # A failed item's name may be a placeholder (``subject/-``): take only its subject.
+    subjects = sorted({SubjectId(record.item.split("/")[0]) for record in records})
     expressions: dict[str, list[str]] = {}
     upstream: dict[str, list[str]] = {}
     for record in records:
@@ -164,15 +169,31 @@ def scans_by_subject(layout: Layout, stage: str) -> SubjectScans:
 
 def _run_one(work: Callable[[Any], dict | None], item: Any, item_fingerprint: str) -> ItemRecord:
     start = time.perf_counter()
-    try:
-        values = work(item) or {}
-        status, reason = OK, ""
-    except ScanError as error:
-        values, status, reason = {}, FAILED, _one_line(str(error))
-    except Exception as error:  # noqa: BLE001 - one bad item must not stop thousands; logged with traceback
-        logger.debug("item %s failed:\n%s", item, traceback.format_exc())
-        values, status, reason = {}, FAILED, _one_line(f"{type(error).__name__}: {error}")
-    return ItemRecord(str(item), status, reason, time.perf_counter() - start, values, item_fingerprint)
+    with recording_writes() as written:
+        try:
+            values = work(item) or {}
+            status, reason = OK, ""
+        except (ScanError, WriteError) as error:
+            values, status, reason = {}, FAILED, _one_line(str(error))
+        except Exception as error:  # noqa: BLE001 - one bad item must not stop thousands; logged with traceback
+            logger.debug("item %s failed:\n%s", item, traceback.format_exc())
+            values, status, reason = {}, FAILED, _one_line(f"{type(error).__name__}: {error}")
+    outputs = {str(path): path.stat().st_size for path in dict.fromkeys(written) if path.exists()}
+    return ItemRecord(str(item), status, reason, time.perf_counter() - start, values, item_fingerprint, outputs)
+
+
+def _relative_outputs(layout: Layout, record: ItemRecord) -> ItemRecord:
+    outputs = {os.path.relpath(path, layout.root): size for path, size in record.outputs.items()}
+    return dataclasses.replace(record, outputs=outputs)
+
+
+def _missing_output(layout: Layout, record: ItemRecord) -> str | None:
+    """The first recorded output of ``record`` that is gone or has another size, or None."""
+    for relative, size in record.outputs.items():
+        path = layout.root / relative
+        if not path.is_file() or path.stat().st_size != size:
+            return relative
+    return None
 
 
 def _one_line(text: str) -> str:
@@ -220,7 +241,11 @@ def run_stage(
     todo: list[tuple[ScanId, str]] = []
     for item, item_fingerprint in wanted.items():
         previous = read_record(record_path(item))
-        if previous is not None and previous.ok and previous.fingerprint == item_fingerprint:
+        reusable = previous is not None and previous.ok and previous.fingerprint == item_fingerprint
+        missing = _missing_output(layout, previous) if reusable else None
+        if missing is not None:
+            logger.info("%s: %s: output %s is gone or changed; computing the item again", stage, item, missing)
+        if reusable and missing is None:
             done[str(item)] = previous
         else:
             todo.append((item, item_fingerprint))
@@ -228,6 +253,7 @@ def run_stage(
         logger.info("%s: reusing %d finished items, running %d", stage, len(done), len(todo))
 
     def finish(record: ItemRecord, item: ScanId) -> None:
+        record = _relative_outputs(layout, record)
         write_json(record_path(item), dataclasses.asdict(record))
         if not record.ok:
             logger.warning("%s: %s failed: %s", stage, record.item, record.reason)

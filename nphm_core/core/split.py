@@ -6,6 +6,7 @@ from collections.abc import Iterable
 
 from pydantic import Field
 
+from nphm_core.core.errors import ParamsError
 from nphm_core.core.layout import SubjectId
 from nphm_core.core.params import Section
 
@@ -16,11 +17,14 @@ def split_subjects(subjects: Iterable[SubjectId], held_out: int) -> tuple[list[S
     Sorting makes the split independent of the order in which stages list subjects.
 
     Raises:
-        ValueError: no subject would be left for training.
+        ParamsError: no subject would be left for training (one line naming the key).
     """
     ordered = sorted(set(subjects))
     if held_out >= len(ordered):
-        raise ValueError(f"split.held_out is {held_out} but there are only {len(ordered)} subjects")
+        raise ParamsError(
+            f"params: split.held_out: {held_out} held out, but there are only {len(ordered)} subjects "
+            "(at least one must be left for training)"
+        )
     cut = len(ordered) - held_out
     return ordered[:cut], ordered[cut:]
 

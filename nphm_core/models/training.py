@@ -35,6 +35,7 @@ import torch
 import torch.distributed as dist
 
 from nphm_core.core.atomic import atomic_path
+from nphm_core.core.errors import ParamsError
 from nphm_core.models.config import OptimiserParams
 
 logger = logging.getLogger(__name__)
@@ -78,7 +79,7 @@ class Distributed:
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     """``auto`` is CUDA (one device per local rank) when present, else the CPU."""
     if name == "cuda" and not torch.cuda.is_available():
-        raise TrainingError("base.device is cuda but no CUDA device is available")
+        raise ParamsError("params: base.device: cuda, but no CUDA device is available (use auto or cpu)")
     if name in ("auto", "cuda") and torch.cuda.is_available():
         return torch.device("cuda", local_rank % torch.cuda.device_count())
     return torch.device("cpu")

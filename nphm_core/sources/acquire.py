@@ -11,6 +11,7 @@ canonical frame. Simulated sources also write ground truth, apart from the scans
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 import shutil
 from pathlib import Path
@@ -18,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from nphm_core.core.atomic import write_json, write_npz
-from nphm_core.core.errors import ScanError
-from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.errors import ParamsError, ScanError
+from nphm_core.core.layout import Layout, ScanId, safe_name
 from nphm_core.core.morphable import MorphableModel, load_model_cached
 from nphm_core.core.runner import FAILED, ItemRecord
 from nphm_core.core.scan_io import load_scan, save_scan
@@ -67,26 +68,59 @@ def reset_ground_truth(layout: Layout, data: DataParams) -> None:
 def simulated_scan_ids(data: DataParams) -> list[ScanId]:
     unknown = [name for name in data.expressions if name not in EXPRESSIONS]
     if unknown:
-        raise ValueError(f"params: data.expressions: unknown {unknown}; known: {', '.join(EXPRESSIONS)}")
+        raise ParamsError(f"params: data.expressions: unknown {unknown}; known: {', '.join(EXPRESSIONS)}")
     return [ScanId(f"{subject:03d}", name) for subject in range(data.subjects) for name in data.expressions]
 
 
-def folder_scan_ids(root: Path) -> tuple[list[ScanId], list[ItemRecord]]:
-    """Every ``<subject>/<expression>`` folder under ``root``, and failure records for
-    subjects that have no expression folder at all.
+def folder_scan_ids(root: Path) -> tuple[dict[ScanId, str], list[ItemRecord], dict[str, str]]:
+    """Every ``<subject>/<expression>`` folder under ``root``, failure records for subjects
+    that have no expression folder at all, and the folder of each scan id.
 
-    An expression folder without a scan file is listed: its failure is reported with the
-    other scans' when it is acquired.
+    A folder name the layout cannot hold (spaces, accents, ...) gets a safe id
+    (:func:`~nphm_core.core.layout.safe_name`; ``Zoë Smith/neutral open`` ->
+    ``Zoe_Smith/neutral_open``) and keeps its name in the map; a name with no safe id, or
+    one whose safe id another folder already has, fails with the reason. An expression
+    folder without a scan file is listed: its failure is reported with the other scans'
+    when it is acquired.
+
+    Returns:
+        items: scan id -> a hash of its folder's files (:func:`folder_content`), so a scan
+            replaced under the same name is acquired again.
+        failed: records of the folders that cannot be acquired.
+        folders: ``str(scan id)`` -> the folder's path relative to ``root``.
     """
     if not root.is_dir():
-        raise FileNotFoundError(f"data.root: {root} is not a folder")
-    scans, empty = [], []
+        raise ParamsError(f"params: data.root: {root} is not a folder (expected <subject>/<expression>/scan.ply under it)")
+    items, failed, folders = {}, [], {}
     for subject in sorted(path for path in root.iterdir() if path.is_dir()):
         expressions = sorted(path for path in subject.iterdir() if path.is_dir())
+        subject_id = safe_name(subject.name)
         if not expressions:
-            empty.append(ItemRecord(f"{subject.name}/-", FAILED, f"{subject}: no expression folders (expected <subject>/<expression>/scan.ply)"))
-        scans += [ScanId(subject.name, expression.name) for expression in expressions]
-    return scans, empty
+            failed.append(ItemRecord(f"{subject_id or 'unnamed'}/-", FAILED, f"{subject}: no expression folders (expected <subject>/<expression>/scan.ply)"))
+        for expression in expressions:
+            relative = f"{subject.name}/{expression.name}"
+            expression_id = safe_name(expression.name)
+            if not subject_id or not expression_id:
+                failed.append(ItemRecord(f"{subject_id or 'unnamed'}/{expression_id or 'unnamed'}", FAILED, f"{root / relative}: no usable id in this folder name; rename it with letters or digits"))
+                continue
+            scan_id = ScanId(subject_id, expression_id)
+            if str(scan_id) in folders:
+                failed.append(ItemRecord(f"{scan_id}", FAILED, f"{root / relative}: its id {scan_id} is already {root / folders[str(scan_id)]}'s; rename one of them"))
+                continue
+            items[scan_id] = folder_content(root / relative)
+            folders[str(scan_id)] = relative
+    return items, failed, folders
+
+
+def folder_content(folder: Path) -> str:
+    """Hash of the names, sizes and bytes of the files in one expression folder (the scan
+    and any material or texture beside it)."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in folder.iterdir() if p.is_file()):
+        digest.update(f"{path.name}:{path.stat().st_size}:".encode())
+        with open(path, "rb") as handle:
+            digest.update(hashlib.file_digest(handle, "sha256").digest())
+    return digest.hexdigest()[:16]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,9 +151,10 @@ class FolderAcquisition:
 
     layout: Layout
     scans_root: Path
+    folders: dict[str, str]  # str(scan id) -> its folder under scans_root (names kept as they are)
 
     def __call__(self, scan_id: ScanId) -> dict:
-        folder = self.scans_root / scan_id.subject / scan_id.expression
+        folder = self.scans_root / self.folders[str(scan_id)]
         candidates = [folder / f"scan{suffix}" for suffix in SCAN_SUFFIXES]
         found = [path for path in candidates if path.exists()]
         if not found:

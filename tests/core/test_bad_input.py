@@ -11,6 +11,7 @@ import yaml
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.runner import read_report
 from nphm_core.core.scan_io import Scan, save_scan
+from nphm_core.sources.acquire import folder_scan_ids
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan
@@ -41,6 +42,7 @@ def folder_run(tmp_path_factory):
         return path
 
     save_scan(folder("good", "neutral_open") / "scan.ply", head)
+    save_scan(folder("Zoë Smith", "neutral open") / "scan.ply", head)  # a name the layout maps to a safe id
     save_scan(folder("metres", "neutral_open") / "scan.ply", Scan(head.vertices / 1000.0, head.faces, head.vertex_colors))
     (folder("corrupt", "neutral_open") / "scan.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n\x00\x13garbage")
     (folder("empty", "neutral_open") / "scan.ply").write_bytes(b"")
@@ -69,7 +71,7 @@ def _reasons(layout: Layout, stage: str) -> dict[str, str]:
 
 
 def test_the_good_scan_goes_all_the_way(folder_run):
-    assert read_report(folder_run, "rigid_align").ok_items == ["good/neutral_open"]
+    assert read_report(folder_run, "rigid_align").ok_items == ["Zoe_Smith/neutral_open", "good/neutral_open"]
     transform = json.loads(folder_run.transform(ScanId("good", "neutral_open")).read_text())
     assert transform["s"] == pytest.approx(0.004, rel=0.1)
 
@@ -107,3 +109,31 @@ def test_a_folder_source_declares_its_ground_truth_folder_without_truth(folder_r
     source = json.loads(folder_run.ground_truth_source().read_text())
     assert source == {"source": "folder", "has_truth": False}
     assert [p.name for p in folder_run.ground_truth_dir().iterdir()] == ["source.json"]
+
+
+def test_folder_names_the_layout_cannot_hold_get_safe_ids(tmp_path):
+    """Spaces and accents map to a safe id that keeps the folder; a name with nothing
+    usable, or one that collides with another's id, fails alone with the reason."""
+    scans = tmp_path / "scans"
+    for relative in ("Zoë Smith/neutral open", "Zoe Smith/neutral_open", "???/smile", "ok/smile"):
+        (scans / relative).mkdir(parents=True)
+    items, failed, folders = folder_scan_ids(scans)
+    assert folders == {"Zoe_Smith/neutral_open": "Zoe Smith/neutral_open", "ok/smile": "ok/smile"}
+    assert sorted(str(s) for s in items) == sorted(folders)
+    reasons = {record.item: record.reason for record in failed}
+    assert "Zoë Smith/neutral open: its id Zoe_Smith/neutral_open is already" in reasons["Zoe_Smith/neutral_open"]
+    assert "no usable id" in reasons["unnamed/smile"] and "???/smile" in reasons["unnamed/smile"]
+
+
+def test_a_scan_replaced_under_the_same_name_is_acquired_again(tmp_path):
+    """The folder's content, not its name, is what an acquired scan is reused for."""
+    folder = tmp_path / "scans" / "a" / "neutral_open"
+    folder.mkdir(parents=True)
+    (folder / "scan.ply").write_bytes(b"first scan")
+    before, _, _ = folder_scan_ids(tmp_path / "scans")
+    (folder / "scan.ply").write_bytes(b"other scan")
+    after, _, _ = folder_scan_ids(tmp_path / "scans")
+    scan = ScanId("a", "neutral_open")
+    assert before[scan] != after[scan]
+    (folder / "scan.ply").write_bytes(b"first scan")
+    assert folder_scan_ids(tmp_path / "scans")[0][scan] == before[scan]

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 
+from nphm_core.core.atomic import write_json
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.params import ExecutorParams
@@ -54,6 +55,33 @@ def test_rerun_reuses_finished_items_and_retries_failed_ones(tmp_path):
     assert _calls(calls) == 8  # only the two failed scans ran again
     run_stage("toy", layout, Square(calls), "other params", ExecutorParams(workers=1), items=ITEMS)
     assert _calls(calls) == 14  # a new fingerprint invalidates everything
+
+
+@dataclasses.dataclass(frozen=True)
+class WriteArtifact:
+    """Writes one artifact per scan (atomically) and counts its calls."""
+
+    layout: Layout
+    calls_dir: Path
+
+    def __call__(self, scan: ScanId) -> dict:
+        (self.calls_dir / f"{scan.subject}.{len(list(self.calls_dir.glob(scan.subject + '.*')))}").touch()
+        write_json(self.layout.scan_dir("toy", scan) / "out.json", {"subject": scan.subject})
+        return {}
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_an_item_whose_output_is_gone_or_changed_is_computed_again(tmp_path, workers):
+    layout, calls = Layout(tmp_path), tmp_path / "calls"
+    calls.mkdir()
+    work, executor = WriteArtifact(layout, calls), ExecutorParams(workers=workers)
+    report = run_stage("toy", layout, work, "fp", executor, items=ITEMS[:3])
+    assert report.records[0].outputs == {"data/toy/000/neutral_open/out.json": 23}  # path -> bytes
+    (layout.scan_dir("toy", ITEMS[0]) / "out.json").unlink()
+    (layout.scan_dir("toy", ITEMS[1]) / "out.json").write_text("{}")
+    run_stage("toy", layout, work, "fp", executor, items=ITEMS[:3])
+    assert sorted(p.name for p in calls.iterdir()) == ["000.0", "000.1", "001.0", "001.1", "002.0"]
+    assert (layout.scan_dir("toy", ITEMS[0]) / "out.json").exists()
 
 
 def test_a_killed_run_keeps_finished_records(tmp_path):

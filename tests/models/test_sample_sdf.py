@@ -56,5 +56,5 @@ def test_split_holds_out_the_last_subjects_in_sorted_order():
     subjects = [SubjectId(s) for s in ("b", "a", "d", "c")]
     train, held = split_subjects(subjects, 1)
     assert [s.subject for s in train] == ["a", "b", "c"] and [s.subject for s in held] == ["d"]
-    with pytest.raises(ValueError, match="split.held_out is 4"):
+    with pytest.raises(ValueError, match="split.held_out: 4 held out, but there are only 4 subjects"):
         split_subjects(subjects, 4)
