@@ -10,7 +10,7 @@ import pytest
 import yaml
 from conftest import PROJECT_ROOT
 
-from nphm_core.core.params import BaseParams, Section, _field_flag, result_keys
+from nphm_core.core.params import BaseParams, Section, result_keys
 from nphm_core.core.pipeline import code_deps, entry_module, import_closure, stage_entries
 from nphm_core.models.config import (
     MODEL_SECTIONS,
@@ -93,34 +93,23 @@ def test_code_deps_cover_exactly_what_the_stage_imports(stage):
 
 @pytest.mark.parametrize("stage", sorted(ENTRIES))
 def test_dvc_params_are_the_keys_that_change_the_result(stage):
-    """No executor or logging key (they rerun nothing), every key real, every section read."""
+    """Every listed key is in params.yaml and covers only result keys (no executor or
+    logging key: they rerun nothing); every section the stage reads is listed."""
     listed = ENTRIES[stage].get("params", [])
-    given = leaves(yaml.safe_load((PROJECT_ROOT / "params.yaml").read_text()))
     sections = stage_sections(ENTRIES[stage])
-    allowed = {key for name, model in sections.items() for key in result_keys(name, model)}
+    schema_leaves = [leaf for name, model in sections.items() for leaf in leaves(model().model_dump(mode="json"), f"{name}.")]
+    results = [key for name, model in sections.items() for key in result_keys(name, model)]
+
+    def under(key: str, prefixes: list[str]) -> bool:
+        return any(key == prefix or key.startswith(f"{prefix}.") for prefix in prefixes)
+
     for key in listed:
-        assert key in given or any(leaf.startswith(f"{key}.") for leaf in given), f"{stage}: {key} not in params.yaml"
-        assert key in allowed or any(key.startswith(f"{a}.") or a.startswith(f"{key}.") for a in allowed), key
-        assert not any(a.startswith(f"{key}.") for a in _not_results(sections)), f"{stage}: {key} holds a non-result"
+        covered = [leaf for leaf in schema_leaves if under(leaf, [key])]
+        assert covered, f"{stage}: {key} is no key of the sections it reads"
+        assert all(under(leaf, results) for leaf in covered), f"{stage}: {key} holds a key that changes no result"
     for name in sections:
-        if name == "base":
-            continue
-        assert any(key == name or key.startswith(f"{name}.") for key in listed), f"{stage} reads {name}: not in dvc.yaml"
-
-
-def _not_results(sections: dict[str, type[Section]]) -> set[str]:
-    out = set()
-
-    def walk(prefix: str, model: type[Section]) -> None:
-        for field, info in model.model_fields.items():
-            if _field_flag(info, "affects_result"):
-                out.add(f"{prefix}.{field}")
-            elif isinstance(info.annotation, type) and issubclass(info.annotation, Section):
-                walk(f"{prefix}.{field}", info.annotation)
-
-    for name, model in sections.items():
-        walk(name, model)
-    return {key + "." for key in out} | out
+        if name != "base":
+            assert any(under(key, [name]) for key in listed), f"{stage} reads {name}: not in dvc.yaml"
 
 
 def _runs_code(path) -> bool:

@@ -154,17 +154,20 @@ def scan_truth(layout: Layout, scan_id: ScanId, scan: Scan, count: int, rng: np.
     return ScanTruth(sample_surface(scan.vertices, scan.faces, count, rng), load_scan(layout.registration(scan_id)).vertices)
 
 
-def metric_rng(seed: int, scan_id: ScanId, method: str) -> np.random.Generator:
-    """The random stream of one method's metric samples on one scan: its own, so a method's
-    figures do not depend on which methods were fitted before it."""
-    return np.random.default_rng([seed, zlib.crc32(f"{scan_id}/{method}".encode())])
-
-
 def compare(
-    reconstruction: Reconstruction, truth: ScanTruth, face_mask: np.ndarray, count: int, rng: np.random.Generator
+    reconstruction: Reconstruction,
+    truth: ScanTruth,
+    face_mask: np.ndarray,
+    count: int,
+    seed: int,
+    scan_id: ScanId,
+    method: str,
 ) -> dict[str, dict[str, float]]:
-    """{"head": metrics, "face": metrics} of a reconstruction against the scan; ``rng``
-    draws the reconstruction's surface samples (:func:`metric_rng`)."""
+    """{"head": metrics, "face": metrics} of ``method``'s reconstruction of ``scan_id``
+    against the scan. Its surface samples come from a stream of its own, seeded by
+    (``seed``, scan, method), so a method's figures do not depend on which methods were
+    scored before it."""
+    rng = np.random.default_rng([seed, zlib.crc32(f"{scan_id}/{method}".encode())])
     return surface_comparison(
         reconstruction.vertices,
         reconstruction.faces,
@@ -265,8 +268,9 @@ class EvaluateStep:
                 layout.evaluation_mesh(scan_id, method),
                 Scan(vertices=reconstruction.vertices, faces=reconstruction.faces),
             )
-            samples = metric_rng(self.seed, scan_id, method)
-            metrics = compare(reconstruction, truths[scan_id], topology["face_mask"], params.metric_points, samples)
+            metrics = compare(
+                reconstruction, truths[scan_id], topology["face_mask"], params.metric_points, self.seed, scan_id, method
+            )
             results[str(scan_id)][method] = {**metrics, "seconds_per_fit": reconstruction.seconds}
 
         for method in params.methods:

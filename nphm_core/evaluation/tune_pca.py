@@ -30,7 +30,6 @@ from nphm_core.evaluation.evaluate import (
     compare,
     depth_input,
     linear_reconstruction,
-    metric_rng,
     registration_topology,
     scan_truth,
 )
@@ -89,8 +88,8 @@ class TunePcaStep:
             for name, model in models.items():
                 for weight in self.grid:
                     fitted = linear_reconstruction(model, observed, topology, self.evaluate.fit, weight)
-                    samples = metric_rng(self.seed, scan_id, f"{name}@{weight:g}")
-                    metrics = compare(fitted, truth, topology["face_mask"], self.metric_points, samples)
+                    method = f"{name}@{weight:g}"
+                    metrics = compare(fitted, truth, topology["face_mask"], self.metric_points, self.seed, scan_id, method)
                     chamfer[name][str(weight)].append(metrics["face"]["chamfer_l1_mm"])
         if len(unusable) == len(self.expressions[subject.subject]):
             raise ScanError(f"{subject.subject}: no scan gave a usable depth input ({next(iter(unusable.values()))})")

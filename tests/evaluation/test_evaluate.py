@@ -15,7 +15,7 @@ from nphm_core.core.runner import OK, ItemRecord, StageReport
 from nphm_core.core.scan_io import Scan, save_scan
 from nphm_core.evaluation.ablations import ablation_report, ablation_runs
 from nphm_core.evaluation.config import EvaluateParams
-from nphm_core.evaluation.evaluate import Reconstruction, ScanTruth, compare, depth_input, metric_rng
+from nphm_core.evaluation.evaluate import Reconstruction, ScanTruth, compare, depth_input
 from nphm_core.evaluation.metrics import EVALUATION_KEYS, evaluate_metrics
 from nphm_core.evaluation.report import ordering_verdict
 from nphm_core.geometry.similarity import Similarity
@@ -87,7 +87,7 @@ def test_a_methods_metrics_do_not_depend_on_the_methods_scored_before_it():
     other = Reconstruction(vertices * 0.98, faces, None, 0.0)
 
     def score(method: str, reconstruction: Reconstruction) -> dict:
-        return compare(reconstruction, truth, face_mask, 3000, metric_rng(0, SCAN, method))
+        return compare(reconstruction, truth, face_mask, 3000, 0, SCAN, method)
 
     alone = score("flame", flame)
     score("nphm", other)
