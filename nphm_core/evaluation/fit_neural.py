@@ -163,8 +163,9 @@ def fit_expression(
         points: (N, 3) float observed (posed) points, canonical frame, NPHM units, on the
             device and with the dtype of the networks.
         initial_code: (d_ex,) start of the fit (usually zero), same device.
-        params: steps, learning rate and its halvings, expression regularisation weight,
-            Newton iterations per step.
+        params: the ``evaluate.fit`` section: steps, learning rate and its halvings,
+            expression regularisation weight, Newton iterations and points per step.
+        seed: seed of the random point subsets (``params.batch_points``).
 
     Returns:
         The fitted code, the data term per step and the wall time.
