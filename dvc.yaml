@@ -10,6 +10,9 @@ stages:
       - nphm_core/core
       - nphm_core/geometry
       - nphm_core/sources
+      # The folder source's scans (a folder that always exists: `scans/` holds only a
+      # README until a user puts scans there or points data.root elsewhere).
+      - ${data.root}
     params:
       - base.seed
       - data
@@ -50,9 +53,11 @@ stages:
       - nphm_core/core
       - nphm_core/frontend
       - nphm_core/geometry
+      - data/acquire
       - data/render
     params:
       - landmarks
+      - render
     outs:
       - data/landmarks:
           persist: true
@@ -95,14 +100,13 @@ stages:
       - nphm_core/core
       - nphm_core/frontend
       - nphm_core/geometry
-      - nphm_core/sources/config.py
       - data/acquire
       - data/render
+      - data/landmarks
       - data/backproject
       - data/ground_truth
     params:
       - rigid_align
-      - data.scan_units
     outs:
       - data/rigid_align:
           persist: true
@@ -173,6 +177,7 @@ stages:
       - nphm_core/core
       - nphm_core/geometry
       - nphm_core/models
+      - data/acquire
       - data/rigid_align
       - data/arap_refine
     params:

@@ -13,7 +13,7 @@ data:
   expressions: [neutral_open, smile, brow_raise]
   ict_path: ../shared/data/ict-facekit/ict_facekit_light.npz
   root: scans
-  scan_units: mm
+  scan_units: mm             # um | mm | cm | m | auto (estimated per scan from its landmarks)
   scanner:
     vertices: 60000
     detail_mm: 0.1
@@ -39,6 +39,8 @@ render:
 landmarks:
   detector: mediapipe        # mediapipe | dlib
   min_confidence: 0.5
+  retry: true                # no confident face on the colour render: colourless views, 6 directions x 4 turns
+  confident: 0.75
 
 backproject:
   max_incidence_deg: 80.0
@@ -90,7 +92,7 @@ split:
   held_out: 2                # the last N subjects: never seen by training (evaluation fits them)
 
 sample_sdf:
-  canonical_expression: neutral_open
+  canonical_expression: neutral_open   # a name, or a position: 0 = each subject's first expression folder
   face_points: 100000
   non_face_points: 25000
   face_distance_mm: 10.0

@@ -13,6 +13,7 @@ from nphm_core.evaluation.metrics import evaluate_metrics
 from nphm_core.evaluation.report import write_report
 from nphm_core.evaluation.tune_pca import read_regularisation
 from nphm_core.models.config import SampleSdfParams
+from nphm_core.models.sample_sdf import canonical_expressions
 from nphm_core.registration.config import FlameFitParams
 from stages._common import finish, stage_main, start, torch_threads_per_worker
 
@@ -24,7 +25,7 @@ SECTIONS = {"evaluate": EvaluateParams, "split": SplitParams, "sample_sdf": Samp
 def main(argv: list[str] | None = None) -> None:
     context = start("evaluate", __doc__, SECTIONS, argv)
     layout, params = context.layout, context.sections["evaluate"]
-    canonical = context.sections["sample_sdf"].canonical_expression
+    canonical_value = context.sections["sample_sdf"].canonical_expression
     registered = scans_by_subject(layout, "arap_refine")
     _, held_out = split_subjects(registered.subjects, context.sections["split"].held_out)
     if not held_out:
@@ -35,8 +36,12 @@ def main(argv: list[str] | None = None) -> None:
         )
         raise SystemExit(1)
     items, skipped = registered.items(held_out)
-    expressions = registered.expressions
-    ordered = {s: tuple(sorted(e, key=lambda name: (name != canonical, name))) for s, e in expressions.items()}
+    canonical, unresolved = canonical_expressions(layout, canonical_value, items, registered.expressions)
+    items = {subject: value for subject, value in items.items() if subject.subject in canonical}
+    ordered = {
+        s: tuple(sorted(e, key=lambda name, s=s: (name != canonical.get(s), name)))
+        for s, e in registered.expressions.items()
+    }
     regularisation = read_regularisation(layout)
     step = EvaluateStep(
         layout,
@@ -51,17 +56,17 @@ def main(argv: list[str] | None = None) -> None:
     stage_fingerprint = fingerprint(
         params,
         context.sections["flame_fit"],
-        canonical,
+        canonical_value,
         context.base.seed,
         context.code,
         model_artifacts_fingerprint(layout, params.methods),
     )
     report = run_stage(
         "evaluate", layout, step, stage_fingerprint, context.base.executor,
-        items=items, skipped=skipped, record_path=lambda subject: layout.subject_record("evaluate", subject),
+        items=items, skipped=skipped + unresolved, record_path=lambda subject: layout.subject_record("evaluate", subject),
     )  # fmt: skip
-    metrics = evaluate_metrics(report, canonical, params.methods)
-    write_report(layout, metrics, report, params.methods, canonical, [s.subject for s in held_out], regularisation)
+    metrics = evaluate_metrics(report, params.methods)
+    write_report(layout, metrics, report, params.methods, [s.subject for s in held_out], regularisation)
     finish(context, report, metrics)
 
 

@@ -1,5 +1,6 @@
 """Inspect one scan: what every stage produced for it (paths, sizes, key numbers, failures),
-and one contact-sheet PNG of the stage previews.
+the registration's quality from the scan alone, and one contact-sheet PNG of the stage
+previews (the registration previews are heat maps of the distance to the scan, in mm).
 
     python -m stages.inspect 000/neutral_open
 """
@@ -11,6 +12,9 @@ from pathlib import Path
 
 from nphm_core.core.inspect import format_summary, summarise, write_contact_sheet
 from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.params import load_params_file, parse_section
+from nphm_core.registration.config import ArapRefineParams
+from nphm_core.registration.metrics import scan_quality
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -25,6 +29,12 @@ def main(argv: list[str] | None = None) -> None:
     layout = Layout(args.root.resolve())
     summaries = summarise(layout, scan)
     print(format_summary(scan, summaries, layout.root))
+    params = layout.root / "params.yaml"
+    subdivisions = parse_section(load_params_file(params) if params.exists() else {}, "arap_refine", ArapRefineParams).subdivisions
+    for stage, figures in scan_quality(layout, scan, subdivisions).items():
+        print(f"  {stage}, from the scan alone (the heat map in its preview, mm):")
+        for key, value in figures.items():
+            print(f"      {key}: {value:.4g}")
     sheet = write_contact_sheet(layout, scan, summaries)
     print(f"contact sheet: {sheet}" if sheet else "no previews yet", file=sys.stdout)
 

@@ -1,23 +1,24 @@
 """Stage ``landmarks``: 2D face landmarks on each render (MediaPipe or dlib), as iBUG-68."""
 from __future__ import annotations
 
+from nphm_core.core.render import RenderParams
 from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.metrics import landmark_metrics
 from nphm_core.frontend.steps import LandmarkStep
 from stages._common import finish, stage_main, start
 
-SECTIONS = {"landmarks": LandmarksParams}
+SECTIONS = {"landmarks": LandmarksParams, "render": RenderParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
 @stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("landmarks", __doc__, SECTIONS, argv)
-    params = context.sections["landmarks"]
+    params, render = context.sections["landmarks"], context.sections["render"]
     report = run_stage(
-        "landmarks", context.layout, LandmarkStep(context.layout, params.detector, params.min_confidence),
-        fingerprint(params, context.code), context.base.executor, upstream="render",
+        "landmarks", context.layout, LandmarkStep(context.layout, params, render),
+        fingerprint(params, render, context.code), context.base.executor, upstream="render",
     )
     finish(context, report, landmark_metrics(report))
 

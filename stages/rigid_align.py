@@ -5,20 +5,19 @@ from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.frontend.config import RigidAlignParams
 from nphm_core.frontend.metrics import rigid_align_metrics
 from nphm_core.frontend.steps import RigidAlignStep
-from nphm_core.sources.config import DataParams
 from stages._common import finish, stage_main, start
 
-SECTIONS = {"rigid_align": RigidAlignParams, "data": DataParams}
+SECTIONS = {"rigid_align": RigidAlignParams}
 """The params sections this stage validates (besides ``base``)."""
 
 
 @stage_main
 def main(argv: list[str] | None = None) -> None:
     context = start("rigid_align", __doc__, SECTIONS, argv)
-    params, units = context.sections["rigid_align"], context.sections["data"].scan_units
+    params = context.sections["rigid_align"]
     report = run_stage(
-        "rigid_align", context.layout, RigidAlignStep(context.layout, params, units),
-        fingerprint(params, units, context.code), context.base.executor, upstream="backproject",
+        "rigid_align", context.layout, RigidAlignStep(context.layout, params),
+        fingerprint(params, context.code), context.base.executor, upstream="backproject",
     )
     finish(context, report, rigid_align_metrics(context.layout, report))
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from nphm_core.core.runner import fingerprint, run_stage, scans_by_subject
 from nphm_core.core.split import SplitParams, split_subjects
 from nphm_core.models.config import SampleSdfParams
-from nphm_core.models.sample_sdf import SampleSdfStep, sample_sdf_metrics
+from nphm_core.models.sample_sdf import SampleSdfStep, canonical_expressions, sample_sdf_metrics
 from stages._common import finish, stage_main, start
 
 SECTIONS = {"sample_sdf": SampleSdfParams, "split": SplitParams}
@@ -19,8 +19,10 @@ def main(argv: list[str] | None = None) -> None:
     registered = scans_by_subject(layout, "arap_refine")
     training, _ = split_subjects(registered.subjects, context.sections["split"].held_out)
     items, skipped = registered.items(training)
-    expressions = registered.expressions
-    step = SampleSdfStep(layout, params, context.base.seed, {s: tuple(sorted(e)) for s, e in expressions.items()})
+    canonical, unresolved = canonical_expressions(layout, params.canonical_expression, items, registered.expressions)
+    items = {subject: value for subject, value in items.items() if subject.subject in canonical}
+    expressions = {s: tuple(sorted(e)) for s, e in registered.expressions.items()}
+    step = SampleSdfStep(layout, params, context.base.seed, expressions, canonical)
     report = run_stage(
         "sample_sdf",
         layout,
@@ -28,7 +30,7 @@ def main(argv: list[str] | None = None) -> None:
         fingerprint(params, context.base.seed, context.code),
         context.base.executor,
         items=items,
-        skipped=skipped,
+        skipped=skipped + unresolved,
         record_path=lambda subject: layout.subject_record("sample_sdf", subject),
     )
     finish(context, report, sample_sdf_metrics(report))

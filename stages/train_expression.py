@@ -27,7 +27,7 @@ SECTIONS = {"train_expression": TrainExpressionParams}
 def main(argv: list[str] | None = None) -> None:
     context = start("train_expression", __doc__, SECTIONS, argv, model_sections=MODEL_SECTIONS)
     layout, params, model = context.layout, context.sections["train_expression"], context.model
-    with training_session("train_expression", context) as distributed:
+    with training_session("train_expression", context, layout.training_dir("expression", model)) as distributed:
         identity = load_identity_model(layout, model, distributed.device)
         run = fingerprint(
             params.result_dump(run_identity=True), context.sections["model"].expression, context.base.seed, context.code, identity.fingerprint

@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> None:
     run = fingerprint(
         params.result_dump(run_identity=True), context.sections["model"].identity, context.base.seed, context.code, [r.fingerprint for r in records]
     )
-    with training_session("train_identity", context) as distributed:
+    with training_session("train_identity", context, layout.training_dir("identity", model)) as distributed:
         network, codes, data, result = train_identity_model(
             layout,
             model,

@@ -19,6 +19,7 @@ def main(argv: list[str] | None = None) -> None:
     subjects = [record.item_id for record in read_report(layout, "sample_sdf").records if record.ok]
     if not subjects:
         raise SystemExit("train_pca: no sampled training subject; see data/sample_sdf/report.json")
+    layout.stage_dir("train_pca").mkdir(parents=True, exist_ok=True)  # declared even when no baseline fits
     summary = fit_baselines(layout, subjects, context.sections["train_pca"], context.sections["nphm"].identity)
     write_json(layout.metrics("train_pca"), summary)
 

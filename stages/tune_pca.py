@@ -29,12 +29,13 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as error:
         print(f"tune_pca: {error}", file=sys.stderr)
         raise SystemExit(2) from None
-    fit_baselines(
+    refitted = fit_baselines(
         layout, refit, context.sections["train_pca"], context.sections["nphm"].identity, layout.validation_pca_model
     )
-    models = hashlib.sha256(b"".join(layout.validation_pca_model(name).read_bytes() for name in PCA_MODELS))
+    available = tuple(name for name in PCA_MODELS if "error" not in refitted[name])
+    models = hashlib.sha256(b"".join(layout.validation_pca_model(name).read_bytes() for name in available))
     registered = scans_by_subject(layout, "arap_refine")
-    items, skipped = registered.items(validation)
+    items, skipped = registered.items(validation) if available else ({}, [])
     grid = tuple(params.regularisation_grid)
     step = TunePcaStep(
         layout,
@@ -43,6 +44,7 @@ def main(argv: list[str] | None = None) -> None:
         params.metric_points,
         context.base.seed,
         {subject: tuple(sorted(expressions)) for subject, expressions in registered.expressions.items()},
+        available,
         torch_threads_per_worker(context, len(items)),
     )
     evaluate_inputs = select(context.sections["evaluate"], context.declared("evaluate"))  # the keys dvc.yaml lists
@@ -53,7 +55,7 @@ def main(argv: list[str] | None = None) -> None:
         record_path=lambda subject: layout.subject_record("tune_pca", subject),
     )  # fmt: skip
     try:
-        chosen = choose_regularisation(report, grid)
+        chosen = choose_regularisation(report, grid, refitted)
     except ValueError as error:
         print(f"tune_pca: {error} ({layout.report('tune_pca')})", file=sys.stderr)
         raise SystemExit(1) from None

@@ -1,5 +1,6 @@
-"""End to end: every stage on a tiny synthetic set through `dvc repro`, and what reruns when
-params, code or the schedule change."""
+"""End to end through `dvc repro`: registration of a tiny synthetic set against its ground
+truth and what reruns when params or code change; every stage, evaluation included, on a
+tiny folder of scans with no ground truth (the way users bring their own)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from conftest import PROJECT_ROOT
+
+from nphm_core.core.scan_io import save_scan
+from nphm_core.sources.acquire import build_template_model
+from nphm_core.sources.config import DataParams, ScannerParams
+from nphm_core.sources.expressions import expression_parameters
+from nphm_core.sources.scanner import SubjectStyle, simulate_scan
 
 pytestmark = pytest.mark.slow
 
@@ -22,7 +30,7 @@ STAGES = ["acquire", "render", "landmarks", "backproject", "rigid_align", "flame
 def _project_copy(tmp_path: Path, overrides: dict) -> Path:
     root = tmp_path / "project"
     root.mkdir()
-    for name in ("nphm_core", "stages"):
+    for name in ("nphm_core", "stages", "scans"):
         shutil.copytree(PROJECT_ROOT / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
     for name in ("dvc.yaml", ".dvcignore"):
         shutil.copy(PROJECT_ROOT / name, root / name)
@@ -126,11 +134,81 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     ran = _ran(partial)
     assert ran == ["rigid_align", "flame_fit", "arap_refine"], ran
 
+    # Forced to run again, acquire reuses every scan: none is simulated again.
+    forced = _run(root, "repro", "--force", "--single-item", "acquire")
+    assert forced.returncode == 0, forced.stderr[-2000:]
+    assert "reusing 8 finished items, running 0" in forced.stdout + forced.stderr
+
+
+def _write_scan_folder(folder: Path, subjects: int, expressions: list[str]) -> None:
+    """Scans from the synthetic head through the simulated scanner, laid out as the NPHM
+    release does (``<subject>/<000..>/scan.ply``), with no ground truth anywhere."""
+    model = build_template_model(DataParams(), PROJECT_ROOT, seed=0)
+    scanner = ScannerParams(vertices=20000)
+    for subject in range(subjects):
+        subject_rng = np.random.default_rng([7, subject])
+        shape = subject_rng.normal(0.0, 1.0, model.num_shape)
+        style = SubjectStyle.random(subject_rng)
+        for position, name in enumerate(expressions):
+            rng = np.random.default_rng([7, subject, position])
+            expression, pose = expression_parameters(model, name, rng.uniform(0.8, 1.1))
+            scan, _ = simulate_scan(model, model.vertex_colors, shape, expression, pose, style, scanner, rng)
+            save_scan(folder / f"person_{subject}" / f"{position:03d}" / "scan.ply", scan)
+    (folder / "no_scans_yet").mkdir()  # a subject folder without expression folders
+
+
+def _nulls(values, path: str = "") -> list[str]:
+    """The dotted keys of ``values`` (nested dicts) whose value is None."""
+    if isinstance(values, dict):
+        return [null for key, value in values.items() for null in _nulls(value, f"{path}.{key}")]
+    return [path] if values is None else []
+
+
+FOLDER = {
+    **TINY,
+    "data.source": "folder",
+    "data.scan_units": "auto",
+    "sample_sdf.canonical_expression": 0,
+}
+
+
+def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tmp_path):
+    scans = tmp_path / "my scans"
+    _write_scan_folder(scans, 4, ["neutral_open", "smile"])
+    root = _project_copy(tmp_path, {**FOLDER, "data.root": str(scans)})
+    assert _run(root, "init", "--no-scm", "-q").returncode == 0
+    result = _run(root, "repro", "evaluate")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert json.loads((root / "data/ground_truth/source.json").read_text()) == {"source": "folder", "has_truth": False}
+
+    # Every figure comes from the data alone: none is null for want of truth, none claims truth.
+    for stage in (*STAGES, *TRAINING, "tune_pca", "evaluate"):
+        metrics = json.loads((root / "metrics" / f"{stage}.json").read_text())
+        assert _nulls(metrics) == [], (stage, _nulls(metrics))
+        assert not {"correspondence_error_mm_median", "rotation_error_deg_median"} & set(metrics), stage
+    assert json.loads((root / "metrics/acquire.json").read_text())["scans"] == 9  # and the empty subject
+    landmarks = json.loads((root / "metrics/landmarks.json").read_text())
+    assert landmarks["detected"] == 8 and landmarks["skipped"] == 1  # the empty subject's placeholder
+    assert landmarks["detection_rate"] == 1.0 and landmarks["confidence_median"] > 0.75
+    assert json.loads((root / "metrics/backproject.json").read_text())["units"] == {"mm": 8}  # estimated
+    rigid = json.loads((root / "metrics/rigid_align.json").read_text())
+    assert rigid["residual_mm_median"] < 5.0 and rigid["inliers_min"] >= 8
+    flame = json.loads((root / "metrics/flame_fit.json").read_text())
+    arap = json.loads((root / "metrics/arap_refine.json").read_text())
+    assert flame["landmark_residual_mm_median"] < 5.0
+    assert arap["scan_to_registration_mm_median"] < flame["scan_to_model_mm_median"] < 2.0
+    assert 0.0 <= arap["face_beyond_1mm_share"] < 0.3
+    manifest = json.loads((root / "data/sample_sdf/person_0/samples.json").read_text())
+    assert manifest["canonical_expression"] == "000"  # position 0 among the subject's folders
+    inspected = subprocess.run(
+        [sys.executable, "-m", "stages.inspect", "person_0/001"], cwd=root, capture_output=True, text=True, timeout=300
+    )
+    assert inspected.returncode == 0, inspected.stderr[-2000:]
+    assert "arap_refine, from the scan alone" in inspected.stdout and "face_beyond_1mm_share" in inspected.stdout
+
     # The model stages: supervision, baselines, both neural models, through torchrun.
-    trained = _run(root, "repro", "train_expression", "train_expression_npm")
-    assert trained.returncode == 0, trained.stderr[-3000:]
     for stage in TRAINING:
-        assert f"Running stage '{stage}'" in trained.stdout
+        assert f"Running stage '{stage}'" in result.stdout
     identity = json.loads((root / "metrics/train_identity.json").read_text())
     assert identity["steps"] == 6 and set(identity["final_loss"]) >= {"surface", "eikonal", "anchors", "total"}
     assert identity["nphm"]["head"]["chamfer_l1_mm"] > 0 and identity["global_pca"]["head"]["chamfer_l1_mm"] > 0
@@ -143,38 +221,38 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     plots = _run(root, "plots", "show", "--json")
     assert plots.returncode == 0 and "train_identity" in plots.stdout
 
-    # Evaluation on the held-out subject: every method fitted, the metrics' exact shape.
-    evaluated = _run(root, "repro", "evaluate")
-    assert evaluated.returncode == 0, evaluated.stderr[-3000:]
-    # The PCA fits' ridge weight was chosen on the last training subject, not the held-out one.
-    assert "Running stage 'tune_pca'" in evaluated.stdout
+    # Evaluation on the held-out subject: every method fitted, the metrics' exact shape. The
+    # PCA fits' ridge weight was chosen on the last training subject, not the held-out one.
     tuned = json.loads((root / "metrics/tune_pca.json").read_text())
-    assert tuned["validation_subjects"] == ["002"] and tuned["refit_subjects"] == 2
+    assert tuned["validation_subjects"] == ["person_2"] and tuned["refit_subjects"] == 2
     for name in ("global_pca", "local_pca"):
         assert tuned[name]["regularisation"] in (0.1, 10.0) and tuned[name]["scans"] == 2
         assert all(value > 0 for value in tuned[name]["face_chamfer_l1_mm"].values())
     evaluation = json.loads((root / "metrics/evaluate.json").read_text())
     methods = {"nphm", "npm", "global_pca", "local_pca", "flame"}
     keys = {"chamfer_l1_mm", "normal_consistency", "fscore_1.5mm", "fscore_1mm", "fscore_5mm", "seconds_per_fit"}
-    assert set(evaluation) == {"identity", "expression", "head"} and set(evaluation["head"]) == {
-        "identity",
-        "expression",
-    }
+    assert set(evaluation) == {"identity", "expression", "head"}
+    assert set(evaluation["head"]) == {"identity", "expression"}
     for table in (evaluation["identity"], evaluation["expression"], *evaluation["head"].values()):
         assert set(table) == methods and all(set(row) == keys for row in table.values())
-        assert all(row["chamfer_l1_mm"] is not None and row["chamfer_l1_mm"] > 0 for row in table.values()), table
+        assert all(row["chamfer_l1_mm"] > 0 for row in table.values()), table
     report = (root / "reports/evaluation.md").read_text()
-    assert "paper Table 2" in report and "NPHM better than NPM" in report
+    assert "paper Table 2" in report and "NPHM better than NPM" in report and "person_3" in report
     assert (root / "reports/evaluation.png").exists()
 
-    # A docstring edited in the evaluation code: only the stages that run it are out of
-    # date, and no scan is acquired again even when acquire is forced to run.
+    # A docstring edited in the evaluation code: only the stages that run it are out of date.
     evaluation_code = root / "nphm_core/evaluation/metrics.py"
     evaluation_code.write_text(evaluation_code.read_text().replace('"""', '"""Edited. ', 1))
     assert _changed_stages(root) == {"tune_pca", "evaluate"}
-    forced = _run(root, "repro", "--force", "--single-item", "acquire")
-    assert forced.returncode == 0, forced.stderr[-2000:]
-    assert "reusing 8 finished items, running 0" in forced.stdout + forced.stderr
+
+    # One scan replaced in the user's folder: DVC sees the folder change; acquire takes that
+    # scan again and reuses the other seven.
+    replaced = scans / "person_1" / "001" / "scan.ply"
+    replaced.write_bytes((scans / "person_1" / "000" / "scan.ply").read_bytes())
+    assert "acquire" in _changed_stages(root, "acquire")
+    again = _run(root, "repro", "--single-item", "acquire")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "reusing 7 finished items, running 1" in again.stdout + again.stderr
 
     # More training steps continue from the last checkpoint instead of starting over.
     _set_params(root, {"train_identity.optimiser.steps": 8})

@@ -54,7 +54,7 @@ def sphere_project(root: Path, radii=RADII) -> tuple[Layout, list[SubjectId]]:
             save_scan(layout.registration(ScanId(subject.subject, expression)), Scan(vertices=vertices, faces=faces))
         save_scan(layout.aligned_scan(ScanId(subject.subject, EXPRESSIONS[0])), Scan(vertices=neutral, faces=faces))
     params = SampleSdfParams(face_points=2000, non_face_points=1000, pairs_per_scan=1000, face_distance_mm=20.0)
-    step = SampleSdfStep(layout, params, 0, {s.subject: EXPRESSIONS for s in subjects})
+    step = SampleSdfStep(layout, params, 0, {s.subject: EXPRESSIONS for s in subjects}, {s.subject: EXPRESSIONS[0] for s in subjects})
     for subject in subjects:
         step(subject)
     return layout, subjects

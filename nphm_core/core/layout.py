@@ -142,6 +142,11 @@ class Layout:
     def landmarks_2d(self, scan: ScanId) -> Path:
         return self.scan_dir("landmarks", scan) / "landmarks2d.json"
 
+    def retried_view(self, scan: ScanId, part: str) -> Path:
+        """The view the landmarks were found on when it is not the render stage's
+        (``part``: ``rgb.png``, ``depth.npy`` or ``camera.json``, as in ``data/render``)."""
+        return self.scan_dir("landmarks", scan) / f"view_{part}"
+
     def landmarks_3d(self, scan: ScanId) -> Path:
         return self.scan_dir("backproject", scan) / "landmarks3d.json"
 

@@ -46,8 +46,9 @@ class ItemRecord:
         seconds: wall time of the work function.
         values: key numbers the work function returned (JSON types).
         fingerprint: what the result depends on; a rerun with the same one reuses it.
-        outputs: the artifacts the work wrote (path relative to the project root -> size in
-            bytes); a rerun reuses the item only while every one of them is there, whole.
+        outputs: the artifacts the work wrote (path relative to the project root ->
+            :class:`Output`); a rerun reuses the item only while every one of them is there
+            with its recorded content, and the items downstream count their content.
     """
 
     item: str
@@ -56,7 +57,7 @@ class ItemRecord:
     seconds: float = 0.0
     values: dict[str, Any] = dataclasses.field(default_factory=dict)
     fingerprint: str = ""
-    outputs: dict[str, int] = dataclasses.field(default_factory=dict)
+    outputs: dict[str, dict] = dataclasses.field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -66,6 +67,23 @@ class ItemRecord:
     def item_id(self) -> ScanId | SubjectId:
         """The item as an id: ``subject/expression`` or ``subject``."""
         return ScanId.parse(self.item) if "/" in self.item else SubjectId(self.item)
+
+
+def describe_output(path: Path) -> dict:
+    """What a record keeps of one artifact: ``bytes``, ``mtime_ns`` and ``sha256`` (hex, 16)."""
+    stat = path.stat()
+    return {"bytes": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": file_digest(path)}
+
+
+def file_digest(path: Path) -> str:
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()[:16]
+
+
+def result_fingerprint(record: ItemRecord) -> str:
+    """An item's result as the items downstream see it: what it was computed from and the
+    content of every artifact it wrote."""
+    return fingerprint(record.fingerprint, sorted((path, output["sha256"]) for path, output in record.outputs.items()))
 
 
 @dataclasses.dataclass
@@ -121,7 +139,7 @@ def upstream_items(layout: Layout, upstream: str) -> tuple[dict[ScanId, str], li
     ready, skipped = {}, []
     for record in report.records:
         if record.ok:
-            ready[ScanId.parse(record.item)] = record.fingerprint
+            ready[ScanId.parse(record.item)] = result_fingerprint(record)
         else:
             # The stage that failed it stays named, however far downstream the skip goes.
             reason = record.reason if record.status == SKIPPED else f"{upstream}: {record.reason}"
@@ -163,7 +181,7 @@ def scans_by_subject(layout: Layout, stage: str) -> SubjectScans:
     for record in records:
         if record.ok:
             expressions.setdefault(record.item_id.subject, []).append(record.item_id.expression)
-            upstream.setdefault(record.item_id.subject, []).append(record.fingerprint)
+            upstream.setdefault(record.item_id.subject, []).append(result_fingerprint(record))
     return SubjectScans(stage, subjects, expressions, {s: fingerprint(sorted(f)) for s, f in upstream.items()})
 
 
@@ -178,20 +196,30 @@ def _run_one(work: Callable[[Any], dict | None], item: Any, item_fingerprint: st
         except Exception as error:  # noqa: BLE001 - one bad item must not stop thousands; logged with traceback
             logger.debug("item %s failed:\n%s", item, traceback.format_exc())
             values, status, reason = {}, FAILED, _one_line(f"{type(error).__name__}: {error}")
-    outputs = {str(path): path.stat().st_size for path in dict.fromkeys(written) if path.exists()}
+    outputs = {str(path): describe_output(path) for path in dict.fromkeys(written) if path.exists()}
     return ItemRecord(str(item), status, reason, time.perf_counter() - start, values, item_fingerprint, outputs)
 
 
 def _relative_outputs(layout: Layout, record: ItemRecord) -> ItemRecord:
-    outputs = {os.path.relpath(path, layout.root): size for path, size in record.outputs.items()}
+    outputs = {os.path.relpath(path, layout.root): output for path, output in record.outputs.items()}
     return dataclasses.replace(record, outputs=outputs)
 
 
 def _missing_output(layout: Layout, record: ItemRecord) -> str | None:
-    """The first recorded output of ``record`` that is gone or has another size, or None."""
-    for relative, size in record.outputs.items():
+    """The first recorded output of ``record`` that is gone or has other content, or None.
+
+    Size first, then the modification time: only a file touched since it was written is
+    read again to compare its hash (as DVC does), so a rerun over thousands of untouched
+    items reads none of them.
+    """
+    for relative, output in record.outputs.items():
         path = layout.root / relative
-        if not path.is_file() or path.stat().st_size != size:
+        if not isinstance(output, dict) or not path.is_file():
+            return relative
+        stat = path.stat()
+        if stat.st_size != output["bytes"]:
+            return relative
+        if stat.st_mtime_ns != output["mtime_ns"] and file_digest(path) != output["sha256"]:
             return relative
     return None
 

@@ -183,13 +183,14 @@ def compare(
 @dataclasses.dataclass(frozen=True)
 class EvaluateStep:
     """Picklable per-subject work of the ``evaluate`` stage; ``expressions`` maps each
-    held-out subject to its registered expressions (the canonical one first),
+    held-out subject to its registered expressions (the canonical one first), ``canonical``
+    to the name of its canonical expression,
     ``linear_regularisation`` each PCA model to its ridge weight (chosen by ``tune_pca``)."""
 
     layout: Layout
     params: EvaluateParams
     flame_params: FlameFitParams
-    canonical_expression: str
+    canonical: dict[str, str]
     seed: int
     expressions: dict[str, tuple[str, ...]]
     linear_regularisation: dict[str, float]
@@ -199,7 +200,7 @@ class EvaluateStep:
         """Identity from the canonical scan, then an expression code per scan."""
         identity, expression = _neural_models(self.layout.root, model)
         fit_params = self.params.fit
-        canonical = next(scan_id for scan_id in scans if scan_id.expression == self.canonical_expression)
+        canonical = next(scan_id for scan_id in scans if scan_id.expression == self.canonical[scan_id.subject])
         started = time.perf_counter()
         points = torch.as_tensor(scans[canonical].points, dtype=torch.float32)
         code = fit_identity(identity.network, points, identity.codes.mean(dim=0), fit_params, self.seed).code
@@ -276,8 +277,9 @@ class EvaluateStep:
         for method in params.methods:
             try:
                 if method in NEURAL:
-                    if not any(s.expression == self.canonical_expression for s in inputs):
-                        raise ScanError(f"no usable {self.canonical_expression} scan to fit the identity to")
+                    canonical = self.canonical[subject.subject]
+                    if not any(s.expression == canonical for s in inputs):
+                        raise ScanError(f"no usable {canonical} scan to fit the identity to")
                     fitted = self._neural(method, inputs)
                 else:
                     fitted = {}
@@ -299,7 +301,7 @@ class EvaluateStep:
             for method, value in by_method.items():
                 if "error" in value:
                     logger.warning("%s %s: %s", scan_id, method, value["error"])
-        return {"scans": results}
+        return {"scans": results, "canonical_expression": self.canonical[subject.subject]}
 
 
 def _one_line(error: BaseException) -> str:

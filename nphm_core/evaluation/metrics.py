@@ -10,25 +10,26 @@ from nphm_core.core.runner import StageReport
 EVALUATION_KEYS = ("chamfer_l1_mm", "normal_consistency", "fscore_1.5mm", "fscore_1mm", "fscore_5mm", "seconds_per_fit")
 
 
-def evaluation_rows(report: StageReport, canonical_expression: str) -> dict[str, dict[str, list[dict]]]:
+def evaluation_rows(report: StageReport) -> dict[str, dict[str, list[dict]]]:
     """{"identity" | "expression": {method: [per-scan result dicts]}} from the evaluate
-    report; failed fits are kept (they carry ``error``)."""
+    report (a subject's canonical scan is its identity task); failed fits are kept (they
+    carry ``error``)."""
     rows: dict[str, dict[str, list[dict]]] = {"identity": {}, "expression": {}}
     for record in report.records:
         if not record.ok:
             continue
         for scan, by_method in record.values["scans"].items():
-            task = "identity" if ScanId.parse(scan).expression == canonical_expression else "expression"
+            task = "identity" if ScanId.parse(scan).expression == record.values["canonical_expression"] else "expression"
             for method, result in by_method.items():
                 rows[task].setdefault(method, []).append({"scan": scan, **result})
     return rows
 
 
-def evaluate_metrics(report: StageReport, canonical_expression: str, methods: list[str]) -> dict:
+def evaluate_metrics(report: StageReport, methods: list[str]) -> dict:
     """``metrics/evaluate.json``: per task and method, the mean over held-out scans of the
     face-region figures, and under ``head`` the same for the whole head; a method with no
     successful fit in a task has None values."""
-    rows = evaluation_rows(report, canonical_expression)
+    rows = evaluation_rows(report)
 
     def mean(task: str, method: str, region: str) -> dict:
         fitted = [row for row in rows[task].get(method, []) if "error" not in row]

@@ -75,18 +75,15 @@ def ordering_verdict(metrics: dict) -> list[str]:
     return lines
 
 
-def write_figure(
-    layout: Layout, report: StageReport, methods: list[str], canonical_expression: str, rows: int = 4
-) -> None:
+def write_figure(layout: Layout, report: StageReport, methods: list[str], rows: int = 4) -> None:
     """One row per held-out scan (neutral and one expression per subject, up to ``rows``):
     input points, each method's reconstruction, the scan."""
     shown: list[ScanId] = []
     for record in report.records:
         if record.ok:
             scans = sorted(ScanId.parse(s) for s in record.values["scans"])
-            shown += [s for s in scans if s.expression == canonical_expression][:1] + [
-                s for s in scans if s.expression != canonical_expression
-            ][:1]
+            canonical = record.values["canonical_expression"]
+            shown += [s for s in scans if s.expression == canonical][:1] + [s for s in scans if s.expression != canonical][:1]
     images = []
     for scan_id in shown[:rows]:
         scan = load_scan(layout.aligned_scan(scan_id))
@@ -117,13 +114,12 @@ def write_report(
     metrics: dict,
     report: StageReport,
     methods: list[str],
-    canonical_expression: str,
     held_out: list[str],
     linear_regularisation: dict[str, float],
 ) -> None:
     """``reports/evaluation.md`` and its figure; ``linear_regularisation``: the PCA fits'
     ridge weight per model, as chosen by ``tune_pca``."""
-    rows = evaluation_rows(report, canonical_expression)
+    rows = evaluation_rows(report)
     failures = [
         (task, method, row["scan"], row["error"])
         for task, by_method in rows.items()
@@ -199,4 +195,4 @@ def write_report(
         "",
     ]
     write_bytes(layout.evaluation_report(), "\n".join(lines).encode())
-    write_figure(layout, report, methods, canonical_expression)
+    write_figure(layout, report, methods)

@@ -66,15 +66,16 @@ class TunePcaStep:
     metric_points: int
     seed: int
     expressions: dict[str, tuple[str, ...]]
+    models: tuple[str, ...] = PCA_MODELS  # the baselines the refit could make
     torch_threads: int = 1
 
     def __call__(self, subject: SubjectId) -> dict:
         torch.set_num_threads(self.torch_threads)
         layout = self.layout
         topology = registration_topology(layout)
-        models = {name: HeadPCA.load(layout.validation_pca_model(name)) for name in PCA_MODELS}
+        models = {name: HeadPCA.load(layout.validation_pca_model(name)) for name in self.models}
         rng = np.random.default_rng([self.seed, int.from_bytes(subject.subject.encode(), "little") % 2**32])
-        chamfer: dict[str, dict[str, list[float]]] = {name: {str(w): [] for w in self.grid} for name in PCA_MODELS}
+        chamfer: dict[str, dict[str, list[float]]] = {name: {str(w): [] for w in self.grid} for name in self.models}
         unusable: dict[str, str] = {}
         for expression in self.expressions[subject.subject]:
             scan_id = ScanId(subject.subject, expression)
@@ -96,21 +97,28 @@ class TunePcaStep:
         return {"face_chamfer_l1_mm": chamfer, "unusable_scans": unusable}
 
 
-def choose_regularisation(report: StageReport, grid: tuple[float, ...]) -> dict[str, dict]:
+def choose_regularisation(report: StageReport, grid: tuple[float, ...], refit: dict) -> dict[str, dict]:
     """Per model, the weight of lowest mean face L1-Chamfer over every validation scan.
+
+    Args:
+        report: the validation fits.
+        grid: the weights tried.
+        refit: :func:`~nphm_core.models.train_pca.fit_baselines`' summary of the refit: a
+            model it could not make keeps its ``{"error": reason}``.
 
     Returns:
         ``{model: {"regularisation": chosen weight, "face_chamfer_l1_mm": {weight: mean},
-        "scans": n}}``; ties go to the larger weight (the more conservative fit).
+        "scans": n}}`` or ``{model: {"error": reason}}``; ties go to the larger weight (the
+        more conservative fit).
 
     Raises:
-        ValueError: no validation subject succeeded.
+        ValueError: a model was refitted but no validation subject succeeded.
     """
+    chosen = {name: {"error": f"refit on the other training subjects: {refit[name]['error']}"} for name in PCA_MODELS if "error" in refit[name]}
     done = [record for record in report.records if record.ok]
-    if not done:
+    if not done and len(chosen) < len(PCA_MODELS):
         raise ValueError("no validation subject was fitted; see the tune_pca report")
-    chosen = {}
-    for name in PCA_MODELS:
+    for name in (name for name in PCA_MODELS if name not in chosen):
         per_weight = {
             weight: [value for record in done for value in record.values["face_chamfer_l1_mm"][name][str(weight)]]
             for weight in grid
@@ -132,7 +140,7 @@ def read_regularisation(layout: Layout) -> dict[str, float]:
     path = layout.pca_regularisation()
     try:
         chosen = json.loads(path.read_text())
-        return {name: float(chosen[name]["regularisation"]) for name in PCA_MODELS if name in chosen}
+        return {name: float(chosen[name]["regularisation"]) for name in PCA_MODELS if "regularisation" in chosen.get(name, {})}
     except (OSError, ValueError, KeyError, TypeError) as error:
         logger.warning("%s: no chosen ridge weights (%s)", path, error)
         return {}

@@ -6,12 +6,18 @@ import dataclasses
 import numpy as np
 
 from nphm_core.core.errors import ScanError
+from nphm_core.core.morphable import LANDMARKS_USED
 from nphm_core.core.render import Camera
 from nphm_core.frontend.config import BackprojectParams
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 
-MM_PER_UNIT = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+MM_PER_UNIT = {"um": 0.001, "mm": 1.0, "cm": 10.0, "m": 1000.0}
+"""Millimetres per unit of each ``data.scan_units`` a scan can be in."""
+
+UNIT_TOLERANCE = 2.5
+"""A scan's size may differ from the template face's by this factor either way (heads
+vary by well under 1.5x); the units are 10x apart, so at most one is within it."""
 
 
 OK, MISSED, SILHOUETTE, GRAZING, NOT_DETECTED = "ok", "missed", "silhouette", "grazing", "not_detected"
@@ -39,7 +45,7 @@ def backproject(
     depth: np.ndarray,
     pixels: np.ndarray,
     params: BackprojectParams,
-    mm_per_unit: float,
+    mm_per_unit: float | None,
 ) -> LiftedLandmarks:
     """First surface hit of the ray through each landmark pixel.
 
@@ -56,7 +62,8 @@ def backproject(
         depth: (H, W) the render's depth map, scan units, 0 where empty.
         pixels: (68, 2) landmark pixel positions; NaN rows were not detected.
         params: thresholds.
-        mm_per_unit: millimetres per scan unit.
+        mm_per_unit: millimetres per scan unit; None when the units are not known yet
+            (``auto``): no depth-jump test, only the empty-pixel one.
     """
     status = np.full(len(pixels), OK, dtype=object)
     points = np.full((len(pixels), 3), np.nan)
@@ -70,7 +77,8 @@ def backproject(
     cosine = np.abs((hits.normal * rays).sum(axis=1)) / np.linalg.norm(rays, axis=1)
     grazing = hits.hit & (cosine < np.cos(np.deg2rad(params.max_incidence_deg)))
     hit_depth = np.where(hits.hit, hits.t, 0.0)
-    edge = hits.hit & _near_depth_jump(depth, pixels[index], hit_depth, params.edge_window_px, params.max_depth_jump_mm / mm_per_unit)
+    max_jump = np.inf if mm_per_unit is None else params.max_depth_jump_mm / mm_per_unit
+    edge = hits.hit & _near_depth_jump(depth, pixels[index], hit_depth, params.edge_window_px, max_jump)
 
     status[index[missed]] = MISSED
     status[index[grazing]] = GRAZING
@@ -96,6 +104,38 @@ def _near_depth_jump(depth: np.ndarray, pixels: np.ndarray, hit_depth: np.ndarra
     return empty | (hit_depth - nearest > max_jump)
 
 
+def landmark_spread(points: np.ndarray) -> float:
+    """RMS distance of (N, 3) points to their centroid (any units)."""
+    return float(np.sqrt(((points - points.mean(axis=0)) ** 2).sum(axis=1).mean()))
+
+
+def estimate_units(lifted: np.ndarray, canonical: np.ndarray, source: str) -> tuple[str, float]:
+    """The scan's units from the size of its landmarks against the template face's.
+
+    Args:
+        lifted: (68, 3) back-projected landmarks, scanner frame and units, NaN where dropped.
+        canonical: (68, 3) the template's landmarks, canonical frame (NPHM units).
+        source: the file named in an error.
+
+    Returns:
+        The unit of :data:`MM_PER_UNIT` nearest the estimate, and the estimate (mm per unit).
+
+    Raises:
+        ScanError: too few landmarks to measure, or no unit within :data:`UNIT_TOLERANCE`.
+    """
+    used = LANDMARKS_USED[np.isfinite(lifted[LANDMARKS_USED]).all(axis=1)]
+    if len(used) < 8:
+        raise ScanError(f"{source}: only {len(used)} landmarks on the scan, too few to estimate its units (data.scan_units: auto)")
+    estimate = landmark_spread(canonical[used]) * MM_PER_CANONICAL_UNIT / landmark_spread(lifted[used])
+    unit = min(MM_PER_UNIT, key=lambda name: abs(np.log(MM_PER_UNIT[name] / estimate)))
+    if abs(np.log(MM_PER_UNIT[unit] / estimate)) > np.log(UNIT_TOLERANCE):
+        raise ScanError(
+            f"{source}: the face measures {estimate:.3g} mm per scan unit, which is none of "
+            f"{', '.join(MM_PER_UNIT)}; set data.scan_units"
+        )
+    return unit, float(estimate)
+
+
 def check_units(scale_to_canonical: float, declared: str, source: str) -> None:
     """ScanError when a landmark fit's scale says the scan is not in the declared units.
 
@@ -110,7 +150,7 @@ def check_units(scale_to_canonical: float, declared: str, source: str) -> None:
     implied_mm_per_unit = scale_to_canonical * MM_PER_CANONICAL_UNIT
     guess = min(MM_PER_UNIT, key=lambda unit: abs(np.log(MM_PER_UNIT[unit] / implied_mm_per_unit)))
     ratio = implied_mm_per_unit / MM_PER_UNIT[declared]
-    if not 1 / 2.5 < ratio < 2.5:
+    if not 1 / UNIT_TOLERANCE < ratio < UNIT_TOLERANCE:
         raise ScanError(
             f"{source}: the landmarks span {1 / ratio:.3g}x the size of a face in {declared}, so the scan looks like "
             f"it is in {guess}, not {declared} as data.scan_units says"

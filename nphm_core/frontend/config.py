@@ -12,6 +12,14 @@ from nphm_core.core.params import Section
 class LandmarksParams(Section):
     detector: Literal["mediapipe", "dlib"] = Field("mediapipe", description="2D landmark detector.")
     min_confidence: float = Field(0.5, ge=0.0, le=1.0, description="Minimum face detection confidence.")
+    retry: bool = Field(
+        True,
+        description="When the frontal colour render shows no confident face, try colourless shaded views "
+        "from the six axis directions, each at four quarter turns, and keep the most confident.",
+    )
+    confident: float = Field(
+        0.75, ge=0.0, le=1.0, description="Keep the frontal colour detection without retrying at this confidence or more."
+    )
 
 
 class BackprojectParams(Section):

@@ -1,30 +1,60 @@
-"""Metrics of the front-half stages: detection, back-projected landmarks, rigid alignment."""
+"""Metrics of the front-half stages: detection, back-projected landmarks, rigid alignment.
+
+Every figure a scan's own data gives is there for every source; figures against ground
+truth are added where the source has it (the simulated scanners), never in their place.
+"""
 
 from __future__ import annotations
+
+from collections import Counter
 
 import numpy as np
 
 from nphm_core.core.layout import Layout
 from nphm_core.core.morphable import LANDMARKS_USED
-from nphm_core.core.runner import StageReport
+from nphm_core.core.runner import SKIPPED, StageReport
 from nphm_core.core.stage_metrics import TRUTH_UNITS_MM, ok_scans, percentile, read_truth
+from nphm_core.frontend.backproject import MM_PER_UNIT
 from nphm_core.frontend.steps import read_lifted, read_transform
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 
 
 def landmark_metrics(report: StageReport) -> dict:
+    """Detection rate (over the scans that reached the detector: ``skipped`` ones failed
+    upstream), the detector's confidence, and how many faces needed a retried view
+    (colourless, or another facing: see :mod:`nphm_core.frontend.landmarks.views`)."""
     scans = len(report.records)
-    detected = len(report.ok_items)
+    skipped = sum(record.status == SKIPPED for record in report.records)
+    found = [record.values for record in report.records if record.ok]
+    confidence = [values["confidence"] for values in found]
+    views = Counter(f"{values['facing']} {'colour' if values['colours'] else 'grey'}" for values in found)
     return {
         "scans": scans,
-        "detected": detected,
-        "detection_rate": detected / scans if scans else None,
+        "skipped": skipped,
+        "detected": len(found),
+        "detection_rate": len(found) / (scans - skipped) if scans > skipped else None,
+        "confidence_median": percentile(confidence, 50),
+        "confidence_min": min(confidence, default=None),
+        "retried_views": sum(count for view, count in views.items() if view != "+z colour"),
+        "views": dict(sorted(views.items())),
         "seconds_per_scan": report.seconds_per_item(),
     }
 
 
 def backproject_metrics(layout: Layout, report: StageReport) -> dict:
-    """Distance of back-projected landmarks (48 used ids, where kept) to the true ones, mm."""
+    """Landmarks kept on the scan and why the others were dropped, the units chosen for each
+    scan; where ground truth exists, the distance of the back-projected landmarks (48 used
+    ids, where kept) to the true ones, mm."""
+    found = [record.values for record in report.records if record.ok]
+    dropped: Counter = Counter()
+    for values in found:
+        dropped.update(values["dropped"])
+    metrics = {
+        "landmarks_kept_median": percentile([values["used_valid"] for values in found], 50),
+        "landmarks_used": len(LANDMARKS_USED),
+        "dropped": dict(sorted(dropped.items())),
+        "units": dict(sorted(Counter(values["units"] for values in found).items())),
+    }
     errors: list[float] = []
     for scan_id in ok_scans(report):
         truth = read_truth(layout, scan_id)
@@ -32,13 +62,11 @@ def backproject_metrics(layout: Layout, report: StageReport) -> dict:
             continue
         points, units = read_lifted(layout, scan_id)
         used = LANDMARKS_USED[np.isfinite(points[LANDMARKS_USED]).all(axis=1)]
-        distance = np.linalg.norm(points[used] - truth["landmarks"][used], axis=1) * TRUTH_UNITS_MM
+        distance = np.linalg.norm(points[used] * MM_PER_UNIT[units] - truth["landmarks"][used] * TRUTH_UNITS_MM, axis=1)
         errors.extend(distance.tolist())
-    return {
-        "landmark_error_mm_median": percentile(errors, 50),
-        "landmark_error_mm_p95": percentile(errors, 95),
-        "seconds_per_scan": report.seconds_per_item(),
-    }
+    if errors:
+        metrics.update(landmark_error_mm_median=percentile(errors, 50), landmark_error_mm_p95=percentile(errors, 95))
+    return {**metrics, "seconds_per_scan": report.seconds_per_item()}
 
 
 def rigid_errors(
@@ -59,6 +87,17 @@ def rigid_errors(
 
 
 def rigid_align_metrics(layout: Layout, report: StageReport) -> dict:
+    """The similarity's landmark residual (canonical frame, mm; median over scans of each
+    scan's inlier median) and inlier count; where ground truth exists, the rotation,
+    translation and scale errors of the similarity."""
+    found = [record.values for record in report.records if record.ok]
+    inliers = [values["inliers"] for values in found]
+    metrics = {
+        "residual_mm_median": percentile([values["residual_mm_median"] for values in found], 50),
+        "residual_mm_worst_scan": max((values["residual_mm_median"] for values in found), default=None),
+        "inliers_median": percentile(inliers, 50),
+        "inliers_min": min(inliers, default=None),
+    }
     rotation, translation, scale = [], [], []
     for scan_id in ok_scans(report):
         truth = read_truth(layout, scan_id)
@@ -70,9 +109,10 @@ def rigid_align_metrics(layout: Layout, report: StageReport) -> dict:
         rotation.append(errors[0])
         translation.append(errors[1])
         scale.append(errors[2])
-    return {
-        "rotation_error_deg_median": percentile(rotation, 50),
-        "translation_error_mm_median": percentile(translation, 50),
-        "scale_error_pct_median": percentile(scale, 50),
-        "seconds_per_scan": report.seconds_per_item(),
-    }
+    if rotation:
+        metrics.update(
+            rotation_error_deg_median=percentile(rotation, 50),
+            translation_error_mm_median=percentile(translation, 50),
+            scale_error_pct_median=percentile(scale, 50),
+        )
+    return {**metrics, "seconds_per_scan": report.seconds_per_item()}

@@ -17,11 +17,11 @@ from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.morphable import LANDMARKS_USED, load_model_cached
 from nphm_core.core.previews import depth_to_rgb, draw_points, save_png, side_by_side
-from nphm_core.core.render import Camera, RenderParams, frontal_camera, render_scan
+from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, render_scan
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
-from nphm_core.frontend.backproject import MM_PER_UNIT, LiftedLandmarks, backproject, check_units
-from nphm_core.frontend.config import BackprojectParams, LandmarkGroupWeights, RigidAlignParams
-from nphm_core.frontend.landmarks.detectors import detect_landmarks
+from nphm_core.frontend.backproject import MM_PER_UNIT, backproject, check_units, estimate_units
+from nphm_core.frontend.config import BackprojectParams, LandmarkGroupWeights, LandmarksParams, RigidAlignParams
+from nphm_core.frontend.landmarks.views import find_face
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.similarity import Similarity, robust_umeyama
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
@@ -57,23 +57,70 @@ class RenderStep:
 @dataclasses.dataclass(frozen=True)
 class LandmarkStep:
     layout: Layout
-    detector: str
-    min_confidence: float
+    params: LandmarksParams
+    render: RenderParams
 
     def __call__(self, scan_id: ScanId) -> dict:
-        rgb = read_rgb(self.layout.render_rgb(scan_id))
+        first = (
+            Render(read_rgb(self.layout.render_rgb(scan_id)), np.load(self.layout.render_depth(scan_id))),
+            Camera.load(self.layout.camera(scan_id)),
+        )
+        params = self.params
         try:
-            detection = detect_landmarks(rgb, self.detector, self.min_confidence)
+            face = find_face(
+                load_scan(self.layout.scan_mesh(scan_id)), first, self.render, params.detector,
+                params.min_confidence, params.confident, params.retry,
+            )
         except ScanError as error:
-            raise ScanError(f"{self.layout.render_rgb(scan_id)}: {error}") from None
+            raise ScanError(f"{self.layout.scan_mesh(scan_id)}: {error}") from None
+        retried = face.facing != "+z" or not face.colours
+        if retried:
+            save_png(self.layout.retried_view(scan_id, "rgb.png"), face.render.rgb)
+            with atomic_path(self.layout.retried_view(scan_id, "depth.npy")) as tmp:
+                np.save(tmp, face.render.depth)
+            face.camera.save(self.layout.retried_view(scan_id, "camera.json"))
+        else:
+            for part in VIEW_PARTS:
+                self.layout.retried_view(scan_id, part).unlink(missing_ok=True)
+        detection = face.detection
         write_json(
             self.layout.landmarks_2d(scan_id),
-            {"detector": detection.detector, "ibug68_px": detection.ibug68, "raw_px": detection.raw},
+            {
+                "detector": detection.detector,
+                "confidence": detection.confidence,
+                "view": {**face.describe(), "retried": retried},
+                "ibug68_px": detection.ibug68,
+                "raw_px": detection.raw,
+            },
         )
-        preview = draw_points(rgb, detection.ibug68[LANDMARKS_USED], (0, 255, 0))
+        preview = draw_points(face.render.rgb, detection.ibug68[LANDMARKS_USED], (0, 255, 0))
         preview = draw_points(preview, detection.ibug68[:17], (255, 200, 0))
         save_png(self.layout.preview("landmarks", scan_id), preview)
-        return {"detector": detection.detector}
+        return {"detector": detection.detector, "confidence": detection.confidence, **face.describe()}
+
+
+VIEW_PARTS = ("rgb.png", "depth.npy", "camera.json")
+
+
+@dataclasses.dataclass
+class LandmarkView:
+    """The view the landmarks were found on: rgb (H, W, 3) uint8, depth (H, W) float32 scan
+    units (0 where empty), its camera (scanner frame), and whether it shows the scan's colours."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    camera: Camera
+    colours: bool
+
+
+def read_view(layout: Layout, scan_id: ScanId) -> LandmarkView:
+    """The render stage's view, or the landmarks stage's retried one when it found the face there."""
+    view = json.loads(layout.landmarks_2d(scan_id).read_text()).get("view", {})
+    if view.get("retried"):
+        paths = [layout.retried_view(scan_id, part) for part in VIEW_PARTS]
+    else:
+        paths = [layout.render_rgb(scan_id), layout.render_depth(scan_id), layout.camera(scan_id)]
+    return LandmarkView(read_rgb(paths[0]), np.load(paths[1]), Camera.load(paths[2]), bool(view.get("colours", True)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,27 +131,34 @@ class BackprojectStep:
 
     def __call__(self, scan_id: ScanId) -> dict:
         scan = load_scan(self.layout.scan_mesh(scan_id))
-        camera = Camera.load(self.layout.camera(scan_id))
-        depth = np.load(self.layout.render_depth(scan_id))
+        view = read_view(self.layout, scan_id)
         pixels = np.asarray(json.loads(self.layout.landmarks_2d(scan_id).read_text())["ibug68_px"], dtype=np.float64)
-        lifted = backproject(MeshRaycaster(scan.vertices, scan.faces), camera, depth, pixels, self.params, MM_PER_UNIT[self.scan_units])
+        raycaster = MeshRaycaster(scan.vertices, scan.faces)
+        units, estimate = self.scan_units, None
+        if units == "auto":
+            units, estimate = estimate_units(backproject(raycaster, view.camera, view.depth, pixels, self.params, None).points, canonical_landmarks(self.layout), str(self.layout.scan_mesh(scan_id)))
+        lifted = backproject(raycaster, view.camera, view.depth, pixels, self.params, MM_PER_UNIT[units])
         write_json(
             self.layout.landmarks_3d(scan_id),
-            {"units": self.scan_units, "points": np.where(np.isnan(lifted.points), None, lifted.points).tolist(), "status": lifted.status},
+            {
+                "units": units,
+                "declared_units": self.scan_units,
+                "mm_per_unit_estimate": estimate,
+                "points": np.where(np.isnan(lifted.points), None, lifted.points).tolist(),
+                "status": lifted.status,
+            },
         )
-        self._preview(scan_id, camera, lifted)
+        pixels_kept, _ = view.camera.project(np.nan_to_num(lifted.points[lifted.valid]))
+        save_png(self.layout.preview("backproject", scan_id), draw_points(view.rgb, pixels_kept, (0, 255, 0)))
         counts = lifted.counts()
         used = lifted.valid[LANDMARKS_USED]
-        return {"used_valid": int(used.sum()), "dropped": {k: v for k, v in counts.items() if k != "ok"}}
-
-    def _preview(self, scan_id: ScanId, camera: Camera, lifted: LiftedLandmarks) -> None:
-        rgb = read_rgb(self.layout.render_rgb(scan_id))
-        pixels, _ = camera.project(np.nan_to_num(lifted.points[lifted.valid]))
-        save_png(self.layout.preview("backproject", scan_id), draw_points(rgb, pixels, (0, 255, 0)))
+        values = {"used_valid": int(used.sum()), "dropped": {k: v for k, v in counts.items() if k != "ok"}, "units": units}
+        return values if estimate is None else {**values, "mm_per_unit_estimate": estimate}
 
 
-def read_lifted(layout: Layout, scan_id: ScanId) -> tuple[np.ndarray, np.ndarray]:
-    """(68, 3) back-projected landmarks (NaN where dropped) and their units."""
+def read_lifted(layout: Layout, scan_id: ScanId) -> tuple[np.ndarray, str]:
+    """(68, 3) back-projected landmarks (NaN where dropped) and their units (the declared
+    ``data.scan_units``, or the one estimated for ``auto``)."""
     data = json.loads(layout.landmarks_3d(scan_id).read_text())
     points = np.array([[np.nan] * 3 if p is None else p for p in data["points"]], dtype=np.float64)
     return points, data["units"]
@@ -127,11 +181,10 @@ def landmark_weights(groups: LandmarkGroupWeights) -> np.ndarray:
 class RigidAlignStep:
     layout: Layout
     params: RigidAlignParams
-    scan_units: str
 
     def __call__(self, scan_id: ScanId) -> dict:
         target = canonical_landmarks(self.layout)
-        points, _ = read_lifted(self.layout, scan_id)
+        points, units = read_lifted(self.layout, scan_id)
         used = LANDMARKS_USED[np.isfinite(points[LANDMARKS_USED]).all(axis=1)]
         if len(used) < self.params.min_inliers:
             raise ScanError(f"{self.layout.landmarks_3d(scan_id)}: only {len(used)} usable landmarks (need {self.params.min_inliers})")
@@ -143,7 +196,7 @@ class RigidAlignStep:
         except ValueError as error:
             raise ScanError(f"{self.layout.landmarks_3d(scan_id)}: {error}") from None
         transform = fit.transform
-        check_units(transform.scale, self.scan_units, str(self.layout.scan_mesh(scan_id)))
+        check_units(transform.scale, units, str(self.layout.scan_mesh(scan_id)))
         scan = load_scan(self.layout.scan_mesh(scan_id))
         aligned = Scan(vertices=transform.apply(scan.vertices), faces=scan.faces, vertex_colors=scan.vertex_colors)
         save_scan(self.layout.aligned_scan(scan_id), aligned)
@@ -164,8 +217,8 @@ class RigidAlignStep:
     def _preview(self, scan_id: ScanId, transform: Similarity, lifted: np.ndarray, target: np.ndarray) -> None:
         """The frontal render with the canonical mean-face landmarks mapped back onto the
         scan (green) beside the scan's own landmarks (red): they coincide when aligned."""
-        camera = Camera.load(self.layout.camera(scan_id))
-        rgb = read_rgb(self.layout.render_rgb(scan_id))
+        view = read_view(self.layout, scan_id)
+        camera, rgb = view.camera, view.rgb
         template_on_scan = (target - transform.translation) @ transform.rotation / transform.scale
         image = draw_points(rgb, camera.project(template_on_scan)[0], (0, 255, 0))
         image = draw_points(image, camera.project(lifted)[0], (255, 0, 0), radius=2)

@@ -11,9 +11,20 @@ from nphm_core.core.params import NOT_A_RESULT, OUTSIDE_RUN, Section
 class SampleSdfParams(Section):
     """Identity and expression supervision sampled per training subject."""
 
-    canonical_expression: str = Field(
-        "neutral_open", description="Expression whose scan defines the identity (paper: open-mouth neutral)."
+    canonical_expression: str | int = Field(
+        "neutral_open",
+        description="Expression whose scan defines the identity (paper: open-mouth neutral): its name, or its "
+        "position among each subject's expression folders in sorted order (0: the first; 000 in the NPHM release).",
     )
+
+    @pydantic.field_validator("canonical_expression")
+    @classmethod
+    def _position_or_name(cls, value: str | int) -> str | int:
+        if isinstance(value, int) and value < 0:
+            raise ValueError("a position counts from 0")
+        if isinstance(value, str) and not value:
+            raise ValueError("an empty name")
+        return value
     face_points: int = Field(
         100000,
         ge=100,

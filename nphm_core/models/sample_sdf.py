@@ -27,7 +27,7 @@ from nphm_core.core.atomic import write_json, write_npy
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.morphable import barycentric_points
-from nphm_core.core.runner import StageReport
+from nphm_core.core.runner import SKIPPED, ItemRecord, StageReport, read_report
 from nphm_core.core.scan_io import load_scan
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.sampling import sample_barycentric
@@ -70,33 +70,72 @@ def expression_pairs(
     return np.concatenate(ends, axis=1)[rng.permutation(count)].astype(np.float32)
 
 
+def canonical_expressions(
+    layout: Layout, value: str | int, items: dict[SubjectId, str], registered: dict[str, list[str]]
+) -> tuple[dict[str, str], list[ItemRecord]]:
+    """The canonical expression's name for each subject of ``items``, and skip records
+    for the subjects that have none.
+
+    Args:
+        layout: where the acquire report lists each subject's expression folders.
+        value: ``sample_sdf.canonical_expression``: a name, or a position among the
+            subject's acquired expressions in sorted order (failed scans keep their place,
+            so ``0`` is the folder ``000`` of an NPHM-release subject even when it failed).
+        items: the subjects about to run.
+        registered: subject -> its registered expressions.
+    """
+    acquired: dict[str, list[str]] = {}
+    for record in read_report(layout, "acquire").records:
+        subject, _, expression = record.item.partition("/")
+        if expression and expression != "-":
+            acquired.setdefault(subject, []).append(expression)
+    names, skipped = {}, []
+    for subject in items:
+        expressions = sorted(acquired.get(subject.subject, registered.get(subject.subject, [])))
+        if isinstance(value, int):
+            name = expressions[value] if value < len(expressions) else None
+            wanted = f"position {value} (its expressions: {', '.join(expressions) or 'none'})"
+        else:
+            name = value if value in expressions else None
+            wanted = f"{value!r} (its expressions: {', '.join(expressions) or 'none'})"
+        if name is None:
+            reason = f"subject {subject}: no canonical expression {wanted}; see sample_sdf.canonical_expression"
+        elif name not in registered.get(subject.subject, []):
+            reason = f"subject {subject}: its canonical scan {subject}/{name} was not registered (see data/arap_refine/report.json)"
+        else:
+            names[subject.subject] = name
+            continue
+        skipped.append(ItemRecord(subject.subject, SKIPPED, reason=reason))
+    return names, skipped
+
+
 @dataclasses.dataclass(frozen=True)
 class SampleSdfStep:
     """Picklable per-subject work of the ``sample_sdf`` stage.
 
-    ``expressions`` maps each subject to its registered expressions (the canonical one
-    among them).
+    ``expressions`` maps each subject to its registered expressions, ``canonical`` to the
+    name of its canonical one (:func:`canonical_expressions`).
     """
 
     layout: Layout
     params: SampleSdfParams
     seed: int
     expressions: dict[str, tuple[str, ...]]
+    canonical: dict[str, str]
 
     def __call__(self, subject: SubjectId) -> dict:
         params, layout = self.params, self.layout
         rng = np.random.default_rng([self.seed, int.from_bytes(subject.subject.encode(), "little") % 2**32])
-        canonical = ScanId(subject.subject, params.canonical_expression)
+        canonical_name = self.canonical[subject.subject]
+        canonical = ScanId(subject.subject, canonical_name)
         expressions = self.expressions[subject.subject]
-        if params.canonical_expression not in expressions:
-            raise ScanError(f"{subject}: no registered canonical scan ({params.canonical_expression})")
         topology = np.load(layout.registration_topology())
         faces, face_mask = topology["faces"], topology["face_mask"]
         face_faces = face_mask[faces].all(axis=1)
         registrations = {
             name: load_scan(layout.registration(ScanId(subject.subject, name))).vertices for name in expressions
         }
-        neutral = registrations[params.canonical_expression]
+        neutral = registrations[canonical_name]
 
         scan = load_scan(layout.aligned_scan(canonical))
         centroids = scan.vertices[scan.faces].mean(axis=1)
@@ -126,7 +165,7 @@ class SampleSdfStep:
         write_json(
             layout.sample_manifest(subject),
             {
-                "canonical_expression": params.canonical_expression,
+                "canonical_expression": canonical_name,
                 "expressions": list(expressions),
                 "surface_points": counts,
                 "pairs_per_scan": params.pairs_per_scan,

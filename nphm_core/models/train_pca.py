@@ -51,30 +51,54 @@ def fit_baselines(
     anchor_params: IdentityModelParams,
     model_path: Callable[[str], Path] | None = None,
 ) -> dict:
-    """Fit both baselines to ``subjects`` and save them (default: ``layout.pca_model``);
-    returns their component counts."""
+    """Fit both baselines to ``subjects`` and save them (default: ``layout.pca_model``).
+
+    A baseline the data cannot make (fewer than two expression scans, say) fails alone:
+    its file is removed, so nothing stale stands in for it, and its entry says why.
+
+    Returns:
+        Per model its component counts, or ``{"error": reason}``; the subject and scan counts.
+    """
     model_path = model_path or layout.pca_model
-    neutral, posed, owner = training_registrations(layout, subjects)
+    try:
+        neutral, posed, owner = training_registrations(layout, subjects)
+    except ValueError as error:
+        return _failed(model_path, {name: str(error) for name in PCA_MODELS}) | {"subjects": len(subjects)}
     deltas = expression_deltas(neutral, posed, owner)
-    global_model = HeadPCA(fit_pca(neutral, params.identity_components), fit_pca(deltas, params.expression_components))
     anchors = training_anchors(layout, neutral, anchor_params)
     template = neutral.mean(axis=0)
-    positions = template[anchors.vertex_ids]
     regional = dict(
-        anchor_positions=positions,
+        anchor_positions=template[anchors.vertex_ids],
         template_vertices=template,
         components_per_region=params.local_components,
         blend_scale=anchor_params.blend_scale,
         global_distance_sq=anchor_params.global_distance_sq,
         coverage=params.coverage,
     )
-    local_model = HeadPCA(fit_local_pca(neutral, **regional), fit_local_pca(deltas, **regional))
-    summary = {}
-    for name, model in zip(PCA_MODELS, (global_model, local_model)):
+    builders = {
+        "global_pca": lambda: HeadPCA(fit_pca(neutral, params.identity_components), fit_pca(deltas, params.expression_components)),
+        "local_pca": lambda: HeadPCA(fit_local_pca(neutral, **regional), fit_local_pca(deltas, **regional)),
+    }
+    summary, failures = {}, {}
+    for name, build in builders.items():
+        try:
+            model = build()
+        except ValueError as error:
+            failures[name] = f"{error} ({len(subjects)} subjects, {len(posed)} expression scans)"
+            continue
         model.save(model_path(name))
         summary[name] = {
             "identity_components": model.identity.components,
             "expression_components": model.expression.components,
         }
+    summary.update(_failed(model_path, failures))
     summary.update(subjects=len(subjects), expression_scans=len(posed), regions=anchors.count)
     return summary
+
+
+def _failed(model_path: Callable[[str], Path], reasons: dict[str, str]) -> dict:
+    """Remove each failed baseline's file (a stale one must not stand in) and say why."""
+    for name, reason in reasons.items():
+        model_path(name).unlink(missing_ok=True)
+        logger.warning("%s: not fitted: %s", name, reason)
+    return {name: {"error": reason} for name, reason in reasons.items()}

@@ -32,10 +32,10 @@ from nphm_core.core.morphable import (
     template_model,
 )
 from nphm_core.core.previews import colour_bar, distance_colours, save_png, side_by_side
-from nphm_core.core.render import Camera, RenderParams, frontal_camera, render_scan
+from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.core.runner import ItemRecord, fingerprint, upstream_items
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
-from nphm_core.frontend.steps import read_lifted, read_rgb, read_transform
+from nphm_core.frontend.steps import read_lifted, read_transform, read_view
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
@@ -224,20 +224,23 @@ def scan_target(layout: Layout, scan_id: ScanId, scan: Scan, count: int, rng: np
 
 
 def write_hair_mask(layout: Layout, scan_id: ScanId, canonical_vertices: np.ndarray, max_distance: float) -> float:
-    """Segment hair and non-skin on the frontal render, carry it onto the scan's vertices
+    """Segment hair and non-skin on the landmarks' view, carry it onto the scan's vertices
     (given in the canonical frame) and save it; returns the masked fraction of vertices.
-    Needs MediaPipe's 478 points."""
+    Needs MediaPipe's 478 points. A view without the scan's colours (the landmarks were
+    found on a colourless retry: the colours are missing or false) masks nothing.
+    """
     points = np.asarray(json.loads(layout.landmarks_2d(scan_id).read_text())["raw_px"], dtype=np.float64)
     if len(points) < 468:
         raise ScanError(f"{layout.landmarks_2d(scan_id)}: the colour hair mask needs MediaPipe's face mesh (landmarks.detector: mediapipe)")
-    rgb = read_rgb(layout.render_rgb(scan_id))
-    depth = np.load(layout.render_depth(scan_id))
-    camera = Camera.load(layout.camera(scan_id))
-    mask = hair_mask_2d(rgb, depth, points, max_distance)
-    transform = read_transform(layout, scan_id)
-    raw = (canonical_vertices - transform.translation) @ transform.rotation / transform.scale
-    mm_per_unit = transform.scale * MM_PER_CANONICAL_UNIT
-    under = vertices_under_mask(raw, camera, depth, mask, tolerance=HAIR_DEPTH_TOLERANCE_MM / mm_per_unit)
+    view = read_view(layout, scan_id)
+    if not view.colours:
+        under = np.zeros(len(canonical_vertices), dtype=bool)
+    else:
+        mask = hair_mask_2d(view.rgb, view.depth, points, max_distance)
+        transform = read_transform(layout, scan_id)
+        raw = (canonical_vertices - transform.translation) @ transform.rotation / transform.scale
+        mm_per_unit = transform.scale * MM_PER_CANONICAL_UNIT
+        under = vertices_under_mask(raw, view.camera, view.depth, mask, tolerance=HAIR_DEPTH_TOLERANCE_MM / mm_per_unit)
     with atomic_path(layout.hair_mask(scan_id)) as tmp:
         np.save(tmp, under)
     return float(under.mean())

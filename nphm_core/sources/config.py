@@ -46,7 +46,9 @@ class DataParams(Section):
         description="ICT-FaceKit: the compact npz or a kit folder (FaceXModel layout); relative to the project root.",
     )
     root: str = Field("scans", description="Folder source: <root>/<subject>/<expression>/scan.ply|obj.")
-    scan_units: Literal["mm", "cm", "m"] = Field(
-        "mm", description="Units of the raw scans (synthetic and ict write mm)."
+    scan_units: Literal["um", "mm", "cm", "m", "auto"] = Field(
+        "mm",
+        description="Units of the raw scans (synthetic and ict write mm); auto: estimated per scan from the "
+        "size of its landmarks against the template face, and recorded in data/backproject.",
     )
     scanner: ScannerParams = Field(default_factory=ScannerParams, description="Simulated scanner.")

@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -8,7 +9,15 @@ from nphm_core.core.atomic import write_json
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.params import ExecutorParams
-from nphm_core.core.runner import FAILED, OK, SKIPPED, fingerprint, read_report, run_stage
+from nphm_core.core.runner import (
+    FAILED,
+    OK,
+    SKIPPED,
+    file_digest,
+    fingerprint,
+    read_report,
+    run_stage,
+)
 
 ITEMS = [ScanId(f"{i:03d}", "neutral_open") for i in range(6)]
 
@@ -76,11 +85,16 @@ def test_an_item_whose_output_is_gone_or_changed_is_computed_again(tmp_path, wor
     calls.mkdir()
     work, executor = WriteArtifact(layout, calls), ExecutorParams(workers=workers)
     report = run_stage("toy", layout, work, "fp", executor, items=ITEMS[:3])
-    assert report.records[0].outputs == {"data/toy/000/neutral_open/out.json": 23}  # path -> bytes
+    output = report.records[0].outputs["data/toy/000/neutral_open/out.json"]
+    assert output["bytes"] == 23 and output["sha256"] == file_digest(layout.scan_dir("toy", ITEMS[0]) / "out.json")
     (layout.scan_dir("toy", ITEMS[0]) / "out.json").unlink()
     (layout.scan_dir("toy", ITEMS[1]) / "out.json").write_text("{}")
-    run_stage("toy", layout, work, "fp", executor, items=ITEMS[:3])
-    assert sorted(p.name for p in calls.iterdir()) == ["000.0", "000.1", "001.0", "001.1", "002.0"]
+    (layout.scan_dir("toy", ITEMS[2]) / "out.json").write_text('{"subject": "00X"}\n')  # same size, other bytes
+    touched = layout.scan_dir("toy", ITEMS[3]) / "out.json"
+    run_stage("toy", layout, work, "fp", executor, items=ITEMS[:4])
+    os.utime(touched)  # touched, content unchanged: reused after comparing the hash
+    run_stage("toy", layout, work, "fp", executor, items=ITEMS[:4])
+    assert sorted(p.name for p in calls.iterdir()) == ["000.0", "000.1", "001.0", "001.1", "002.0", "002.1", "003.0"]
     assert (layout.scan_dir("toy", ITEMS[0]) / "out.json").exists()
 
 
@@ -116,6 +130,36 @@ def test_upstream_change_invalidates_downstream_reuse(tmp_path):
     run_stage("toy", layout, Square(calls), "fp-new", ExecutorParams(workers=1), items=ITEMS[:2])
     run_stage("next", layout, Square(calls), "fp2", ExecutorParams(workers=1), upstream="toy")
     assert _calls(calls) == before + 4
+
+
+@dataclasses.dataclass(frozen=True)
+class WriteText:
+    """Writes ``text`` as each scan's artifact (work whose result depends on no params)."""
+
+    layout: Layout
+    text: str
+
+    def __call__(self, scan: ScanId) -> dict:
+        write_json(self.layout.scan_dir("toy", scan) / "out.json", {"text": self.text})
+        return {}
+
+
+def test_downstream_counts_the_content_of_what_upstream_wrote(tmp_path):
+    """An upstream artifact recomputed to other content reruns the items that read it,
+    though the upstream fingerprint is the same; the same content reruns nothing."""
+    layout, calls = Layout(tmp_path), tmp_path / "calls"
+    calls.mkdir()
+    run_stage("toy", layout, WriteText(layout, "a"), "fp", ExecutorParams(workers=1), items=ITEMS[:2])
+    run_stage("next", layout, Square(calls), "fp2", ExecutorParams(workers=1), upstream="toy")
+    assert _calls(calls) == 2
+    (layout.scan_dir("toy", ITEMS[0]) / "out.json").unlink()
+    run_stage("toy", layout, WriteText(layout, "a"), "fp", ExecutorParams(workers=1), items=ITEMS[:2])
+    run_stage("next", layout, Square(calls), "fp2", ExecutorParams(workers=1), upstream="toy")
+    assert _calls(calls) == 2  # recomputed to the same bytes: nothing downstream reruns
+    (layout.scan_dir("toy", ITEMS[0]) / "out.json").unlink()
+    run_stage("toy", layout, WriteText(layout, "b"), "fp", ExecutorParams(workers=1), items=ITEMS[:2])
+    run_stage("next", layout, Square(calls), "fp2", ExecutorParams(workers=1), upstream="toy")
+    assert _calls(calls) == 3  # other bytes under the same fingerprint: that item reruns
 
 
 def test_dask_cluster_runs_items(tmp_path):

@@ -120,10 +120,11 @@ def test_metrics_have_the_issue_shape_and_failed_fits_leave_the_rest_filled():
                 "npm": {"error": "npm: checkpoint missing"},
                 "global_pca": _result(4.0),
             },
-        }
+        },
+        "canonical_expression": "neutral_open",
     }
     report = StageReport("evaluate", [ItemRecord("000", OK, values=values)])
-    metrics = evaluate_metrics(report, "neutral_open", ["nphm", "npm", "global_pca"])
+    metrics = evaluate_metrics(report, ["nphm", "npm", "global_pca"])
     assert set(metrics) == {"identity", "expression", "head"}
     assert all(set(row) == set(EVALUATION_KEYS) for row in metrics["identity"].values())
     assert metrics["identity"]["nphm"]["chamfer_l1_mm"] == 1.0 and metrics["expression"]["nphm"]["chamfer_l1_mm"] == 2.0

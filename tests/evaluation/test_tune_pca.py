@@ -13,6 +13,7 @@ from nphm_core.evaluation.config import TunePcaParams
 from nphm_core.evaluation.tune_pca import choose_regularisation, read_regularisation, split_validation
 
 GRID = (0.1, 1.0, 10.0)
+REFITTED = {"global_pca": {"identity_components": 3}, "local_pca": {"identity_components": 3}}
 
 
 def record(subject: str, global_pca: dict, local_pca: dict, status: str = OK) -> ItemRecord:
@@ -35,7 +36,7 @@ def test_the_weight_of_lowest_mean_chamfer_over_every_validation_scan_wins():
             record("006", {}, {}, status=FAILED),
         ],
     )
-    chosen = choose_regularisation(report, GRID)
+    chosen = choose_regularisation(report, GRID, REFITTED)
     assert chosen["global_pca"]["regularisation"] == 1.0
     assert chosen["global_pca"]["face_chamfer_l1_mm"] == pytest.approx({"0.1": 3.0, "1.0": 2.0, "10.0": 2.4666666})
     assert chosen["global_pca"]["scans"] == 3
@@ -44,7 +45,26 @@ def test_the_weight_of_lowest_mean_chamfer_over_every_validation_scan_wins():
 
 def test_no_fitted_validation_subject_is_an_error():
     with pytest.raises(ValueError, match="no validation subject"):
-        choose_regularisation(StageReport("tune_pca", [record("004", {}, {}, status=FAILED)]), GRID)
+        choose_regularisation(StageReport("tune_pca", [record("004", {}, {}, status=FAILED)]), GRID, REFITTED)
+
+
+def test_a_baseline_the_refit_could_not_make_fails_alone_with_its_reason(tmp_path):
+    """One expression scan left to refit on: both PCA baselines fail with the reason, the
+    chosen-weights file says so, and the evaluation reads no weight for them."""
+    refitted = {"global_pca": {"error": "a PCA needs at least 2 samples, got 1"}, "local_pca": {"error": "too few"}}
+    chosen = choose_regularisation(StageReport("tune_pca", []), GRID, refitted)
+    assert chosen == {
+        "global_pca": {"error": "refit on the other training subjects: a PCA needs at least 2 samples, got 1"},
+        "local_pca": {"error": "refit on the other training subjects: too few"},
+    }
+    one_failed = {**REFITTED, "local_pca": {"error": "too few"}}
+    report = StageReport("tune_pca", [record("004", {"0.1": [2.0], "1.0": [1.0], "10.0": [3.0]}, {})])
+    chosen = choose_regularisation(report, GRID, one_failed)
+    assert chosen["global_pca"]["regularisation"] == 1.0 and "error" in chosen["local_pca"]
+    layout = Layout(tmp_path)
+    layout.pca_regularisation().parent.mkdir(parents=True)
+    layout.pca_regularisation().write_text(json.dumps(chosen))
+    assert read_regularisation(layout) == {"global_pca": 1.0}
 
 
 def test_validation_subjects_are_the_last_training_subjects_and_leave_two_to_refit():

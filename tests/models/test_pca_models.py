@@ -3,11 +3,15 @@ from __future__ import annotations
 
 import logging
 import math
+import types
 
 import numpy as np
 import pytest
 import trimesh
+from toy_training import sphere_project
 
+from nphm_core.models import train_pca
+from nphm_core.models.config import IdentityModelParams, TrainPcaParams
 from nphm_core.models.pca_models import (
     HeadPCA,
     LinearShapeModel,
@@ -16,6 +20,7 @@ from nphm_core.models.pca_models import (
     fit_local_pca,
     fit_pca,
 )
+from nphm_core.models.train_pca import fit_baselines
 
 REGION_MODES = 3
 """Independent deformation modes per anchor region in the synthetic data."""
@@ -285,3 +290,20 @@ def test_load_of_missing_or_corrupt_file_names_the_file(rng, tmp_path):
         assert str(path) in message and problem in message and "\n" not in message
     with pytest.raises(ValueError, match="identity_mean"):
         HeadPCA.load(missing_key)
+
+
+def test_baselines_the_data_cannot_make_fail_with_the_reason_and_leave_no_stale_file(tmp_path, monkeypatch):
+    """One training subject: no PCA of one identity; each baseline's entry says why, and a
+    file an earlier run left is removed rather than passed off as this run's."""
+    layout, subjects = sphere_project(tmp_path)
+    # The toy spheres have no template model to place anchors from: four fixed vertices.
+    monkeypatch.setattr(train_pca, "training_anchors", lambda *_: types.SimpleNamespace(vertex_ids=np.arange(0, 400, 100), count=4))
+    params = TrainPcaParams(identity_components=2, expression_components=2, local_components=2)
+    anchors = IdentityModelParams(anchors=4, symmetric=False)
+    fitted = fit_baselines(layout, subjects, params, anchors)
+    assert {"identity_components", "expression_components"} <= set(fitted["global_pca"])
+    assert layout.pca_model("local_pca").exists()
+    alone = fit_baselines(layout, subjects[:1], params, anchors)
+    for name in ("global_pca", "local_pca"):
+        assert "at least 2 samples" in alone[name]["error"] and "1 subjects, 1 expression scans" in alone[name]["error"]
+        assert not layout.pca_model(name).exists()

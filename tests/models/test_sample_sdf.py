@@ -10,9 +10,11 @@ import pytest
 import trimesh
 from toy_training import sphere_project
 
-from nphm_core.core.layout import SubjectId
+from nphm_core.core.atomic import write_json
+from nphm_core.core.layout import Layout, SubjectId
+from nphm_core.core.runner import FAILED, OK
 from nphm_core.core.split import split_subjects
-from nphm_core.models.sample_sdf import SubjectSamples, expression_pairs
+from nphm_core.models.sample_sdf import SubjectSamples, canonical_expressions, expression_pairs
 
 
 def test_pairs_carry_points_by_barycentrics_and_offset_along_normals():
@@ -58,3 +60,22 @@ def test_split_holds_out_the_last_subjects_in_sorted_order():
     assert [s.subject for s in train] == ["a", "b", "c"] and [s.subject for s in held] == ["d"]
     with pytest.raises(ValueError, match="split.held_out: 4 held out, but there are only 4 subjects"):
         split_subjects(subjects, 4)
+
+
+def test_the_canonical_expression_is_found_by_name_or_by_position(tmp_path):
+    """NPHM-release subjects number their expressions: position 0 is folder 000, even when
+    that scan failed; a subject without it is skipped with its name and the name sought."""
+    layout = Layout(tmp_path)
+    acquired = [("p1/000", OK), ("p1/001", OK), ("p2/000", FAILED), ("p2/001", OK), ("p3/-", FAILED)]
+    write_json(layout.report("acquire"), {"items": [{"item": item, "status": status} for item, status in acquired]})
+    registered = {"p1": ["000", "001"], "p2": ["001"]}
+    items = {SubjectId("p1"): "f1", SubjectId("p2"): "f2"}
+    names, skipped = canonical_expressions(layout, 0, items, registered)
+    assert names == {"p1": "000"}
+    assert [r.item for r in skipped] == ["p2"] and "p2/000 was not registered" in skipped[0].reason
+    names, skipped = canonical_expressions(layout, "001", items, registered)
+    assert names == {"p1": "001", "p2": "001"} and skipped == []
+    names, skipped = canonical_expressions(layout, "neutral_open", items, registered)
+    assert names == {} and "subject p1: no canonical expression 'neutral_open' (its expressions: 000, 001)" in skipped[0].reason
+    _, skipped = canonical_expressions(layout, 5, items, registered)
+    assert "no canonical expression position 5" in skipped[0].reason

@@ -13,6 +13,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from nphm_core.core.morphable import MorphableModel, linear_blend_skinning, load_model
+from nphm_core.registration.export import flame_payload
 from nphm_core.registration.flame_layer import FlameLayer, batch_rodrigues
 
 NUM_VERTICES, NUM_JOINTS, NUM_SHAPE, NUM_EXPRESSION = 40, 5, 6, 4
@@ -134,18 +135,7 @@ def test_truncated_layer_uses_the_leading_components(rng):
 
 def _flame_2020_like_dict(model: MorphableModel, shapedirs) -> dict:
     """What FLAME 2020's generic_model.pkl holds (no landmark embedding, no component count)."""
-    return {
-        "v_template": model.v_template,
-        "f": model.faces.astype(np.uint32),
-        "shapedirs": shapedirs,
-        "posedirs": model.posedirs,
-        "J_regressor": scipy.sparse.csc_matrix(model.j_regressor),
-        "weights": model.weights,
-        "kintree_table": np.stack([np.where(PARENTS < 0, 4294967295, PARENTS), np.arange(NUM_JOINTS)]),
-        "J": model.j_regressor @ model.v_template,
-        "bs_style": "lbs",
-        "bs_type": "lrotmin",
-    }
+    return flame_payload(model, shapedirs)
 
 
 @pytest.fixture

@@ -20,11 +20,14 @@ from nphm_core.frontend.landmarks.ibug import mediapipe_to_ibug68
 
 @dataclasses.dataclass
 class Detection:
-    """ibug68: (68, 2) float64 pixel positions (x right, y down); raw: the detector's own points."""
+    """ibug68: (68, 2) float64 pixel positions (x right, y down); raw: the detector's own
+    points; confidence: how sure the detector is that a face is there (MediaPipe: its face
+    detector's score in 0..1; dlib: its HOG score, mapped to about 0..1 by adding 0.5)."""
 
     ibug68: np.ndarray
     raw: np.ndarray
     detector: str
+    confidence: float
 
 
 @functools.lru_cache(maxsize=4)
@@ -34,6 +37,13 @@ def _mediapipe_face_mesh(min_confidence: float):
     return mp.solutions.face_mesh.FaceMesh(
         static_image_mode=True, max_num_faces=1, refine_landmarks=True, min_detection_confidence=min_confidence
     )
+
+
+@functools.lru_cache(maxsize=4)
+def _mediapipe_face_detection(min_confidence: float):
+    import mediapipe as mp
+
+    return mp.solutions.face_detection.FaceDetection(model_selection=0, min_detection_confidence=min_confidence)
 
 
 DLIB_PREDICTOR_FILE = "models/shape_predictor_68_face_landmarks.dat"
@@ -53,12 +63,17 @@ def _dlib_models():
 
 
 def detect_mediapipe(rgb: np.ndarray, min_confidence: float) -> Detection:
-    result = _mediapipe_face_mesh(min_confidence).process(np.ascontiguousarray(rgb))
+    image = np.ascontiguousarray(rgb)
+    result = _mediapipe_face_mesh(min_confidence).process(image)
     if not result.multi_face_landmarks:
         raise ScanError("no face found by mediapipe")
+    # The face mesh gives no score of its own; its face detector's score says how face-like
+    # the view is (it drops on profiles, backs of heads and upside-down faces).
+    faces = _mediapipe_face_detection(0.05).process(image).detections or []
+    confidence = max((float(face.score[0]) for face in faces), default=0.0)
     height, width = rgb.shape[:2]
     points = np.array([[p.x * width - 0.5, p.y * height - 0.5] for p in result.multi_face_landmarks[0].landmark])
-    return Detection(mediapipe_to_ibug68(points), points, "mediapipe")
+    return Detection(mediapipe_to_ibug68(points), points, "mediapipe", confidence)
 
 
 def detect_dlib(rgb: np.ndarray, min_confidence: float) -> Detection:
@@ -68,10 +83,10 @@ def detect_dlib(rgb: np.ndarray, min_confidence: float) -> Detection:
     candidates = [(score, box) for score, box in zip(scores, boxes) if score >= min_confidence - 0.5]
     if not candidates:
         raise ScanError("no face found by dlib")
-    _, box = max(candidates, key=lambda pair: pair[0] * pair[1].area())
+    score, box = max(candidates, key=lambda pair: pair[0] * pair[1].area())
     shape = predictor(np.ascontiguousarray(rgb), box)
     points = np.array([[shape.part(i).x, shape.part(i).y] for i in range(68)], dtype=np.float64)
-    return Detection(points, points, "dlib")
+    return Detection(points, points, "dlib", float(np.clip(score + 0.5, 0.0, 1.0)))
 
 
 DETECTORS = {"mediapipe": detect_mediapipe, "dlib": detect_dlib}

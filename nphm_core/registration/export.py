@@ -1,0 +1,130 @@
+"""Registrations back in the field's layouts: an NPHM-release tree and FLAME files that
+standard FLAME loaders read.
+
+The NPHM release (as its reference code reads it) holds, per scan,
+``<subject>/<expression>/{scan.ply, flame.ply, registration.ply, s.npy, R.npy, t.npy}``
+with every mesh in NPHM space and ``x_nphm = s * x_raw @ R.T + t`` (row vectors), which is
+rigid_align's similarity. :func:`export_release` writes that tree from the pipeline's
+artifacts. :func:`export_flame` writes the template model as ``FLAME_NEUTRAL.pkl`` with
+``shapedirs`` laid out as FLAME 2020/2023's (300 identity columns, then 100 expression
+columns; the model's own components first in each block, zeros after) and the static
+landmark embedding as ``flame_static_embedding.pkl`` (``lmk_face_idx``, ``lmk_b_coords``
+of the 51 inner iBUG landmarks), the files ``smplx``'s FLAME reads from its model folder.
+"""
+
+from __future__ import annotations
+
+import logging
+import pickle
+import shutil
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse
+
+from nphm_core.core.atomic import atomic_path, write_json, write_npy
+from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.morphable import IBUG68_INNER, MorphableModel
+from nphm_core.core.runner import read_report
+from nphm_core.frontend.steps import read_transform
+
+logger = logging.getLogger(__name__)
+
+FLAME_SHAPE_COLUMNS = 300
+FLAME_EXPRESSION_COLUMNS = 100
+"""FLAME 2020/2023's ``shapedirs`` blocks: loaders take expression columns from 300 on."""
+
+
+def copy_file(source: Path, target: Path) -> None:
+    """Copy ``source`` onto ``target`` atomically (a killed export leaves no half file)."""
+    with atomic_path(target) as tmp:
+        shutil.copyfile(source, tmp)
+
+
+def export_release(layout: Layout, out: Path, numbered: bool = False) -> dict[str, str]:
+    """Write every registered scan as the NPHM release lays it out.
+
+    Args:
+        layout: the pipeline's artifacts (``arap_refine`` done).
+        out: the tree's root.
+        numbered: name folders ``000``, ``001``, ... in sorted order (as the reference
+            code's data manager expects); the map from number to id goes to ``ids.json``.
+
+    Returns:
+        ``"<subject>/<expression>"`` folder of each exported scan -> its scan id.
+    """
+    scans = sorted(ScanId.parse(record.item) for record in read_report(layout, "arap_refine").records if record.ok)
+    subjects = sorted({scan.subject for scan in scans})
+    exported: dict[str, str] = {}
+    for scan in scans:
+        subject, expression = scan.subject, scan.expression
+        if numbered:
+            own = sorted(s.expression for s in scans if s.subject == scan.subject)
+            subject, expression = f"{subjects.index(subject):03d}", f"{own.index(expression):03d}"
+        folder = out / subject / expression
+        copy_file(layout.aligned_scan(scan), folder / "scan.ply")
+        copy_file(layout.flame_mesh(scan), folder / "flame.ply")
+        copy_file(layout.registration(scan), folder / "registration.ply")
+        transform = read_transform(layout, scan)
+        write_npy(folder / "s.npy", np.asarray(transform.scale, dtype=np.float64))
+        write_npy(folder / "R.npy", np.asarray(transform.rotation, dtype=np.float64))
+        write_npy(folder / "t.npy", np.asarray(transform.translation, dtype=np.float64))
+        exported[f"{subject}/{expression}"] = str(scan)
+    write_json(
+        out / "ids.json",
+        {
+            "maps": "folder -> this pipeline's scan id",
+            "frame": "meshes in NPHM space; x_nphm = s * x_raw @ R.T + t (row vectors)",
+            "scans": exported,
+        },
+    )
+    logger.info("exported %d registered scans to %s", len(exported), out)
+    return exported
+
+
+def flame_payload(model: MorphableModel, shapedirs: np.ndarray) -> dict:
+    """The arrays of a FLAME model file, as FLAME 2020/2023 name and type them.
+
+    Args:
+        model: the model (FLAME frame, metres).
+        shapedirs: (V, 3, K) the blendshapes to store, in the layout the file is for.
+    """
+    parents = model.kintree_parents.astype(np.int64)
+    return {
+        "v_template": model.v_template,
+        "f": model.faces.astype(np.uint32),
+        "shapedirs": shapedirs,
+        "posedirs": model.posedirs,
+        "J_regressor": scipy.sparse.csc_matrix(model.j_regressor),
+        "weights": model.weights,
+        # FLAME files mark the root with the largest uint32 as its parent.
+        "kintree_table": np.stack([np.where(parents < 0, np.iinfo(np.uint32).max, parents), np.arange(len(parents))]).astype(np.int64),
+        "J": model.j_regressor @ model.v_template,
+        "bs_style": "lbs",
+        "bs_type": "lrotmin",
+    }
+
+
+def export_flame(model: MorphableModel, folder: Path) -> None:
+    """``FLAME_NEUTRAL.pkl`` and ``flame_static_embedding.pkl`` in ``folder`` (see the module docstring).
+
+    Raises:
+        ValueError: the model has more identity or expression components than FLAME's blocks hold.
+    """
+    if model.num_shape > FLAME_SHAPE_COLUMNS or model.num_expression > FLAME_EXPRESSION_COLUMNS:
+        raise ValueError(
+            f"{model.num_shape} identity and {model.num_expression} expression components do not fit "
+            f"FLAME's {FLAME_SHAPE_COLUMNS} + {FLAME_EXPRESSION_COLUMNS}"
+        )
+    shapedirs = np.zeros((model.num_vertices, 3, FLAME_SHAPE_COLUMNS + FLAME_EXPRESSION_COLUMNS))
+    shapedirs[:, :, : model.num_shape] = model.shapedirs[:, :, : model.num_shape]
+    shapedirs[:, :, FLAME_SHAPE_COLUMNS : FLAME_SHAPE_COLUMNS + model.num_expression] = model.shapedirs[:, :, model.num_shape :]
+    flame = flame_payload(model, shapedirs)
+    embedding = {
+        "lmk_face_idx": model.landmark_faces[IBUG68_INNER].astype(np.int64),
+        "lmk_b_coords": model.landmark_bary[IBUG68_INNER].astype(np.float64),
+    }
+    for name, payload in (("FLAME_NEUTRAL.pkl", flame), ("flame_static_embedding.pkl", embedding)):
+        with atomic_path(folder / name) as tmp:
+            with open(tmp, "wb") as handle:
+                pickle.dump(payload, handle, protocol=4)
