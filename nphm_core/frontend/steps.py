@@ -7,6 +7,7 @@ picklable dataclasses so the runner can ship them to worker processes or Dask.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 
 import cv2
@@ -68,7 +69,7 @@ class LandmarkStep:
         params = self.params
         try:
             face = find_face(
-                load_scan(self.layout.scan_mesh(scan_id)), first, self.render, params.detector,
+                functools.partial(load_scan, self.layout.scan_mesh(scan_id)), first, self.render, params.detector,
                 params.min_confidence, params.confident, params.retry,
             )
         except ScanError as error:

@@ -14,6 +14,7 @@ detector, a colourless face about 0.85.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 
@@ -106,7 +107,7 @@ def detect_turned(rgb: np.ndarray, detector: str, min_confidence: float) -> tupl
 
 
 def find_face(
-    scan: Scan,
+    load: Callable[[], Scan],
     first: tuple[Render, Camera],
     params: RenderParams,
     detector: str,
@@ -117,7 +118,8 @@ def find_face(
     """The detection on the render stage's view, or on the best retried view.
 
     Args:
-        scan: the raw scan (scanner frame and units).
+        load: gives the raw scan (scanner frame and units); called only for a retry, so
+            a confident first view never reads a large scan.
         first: the render stage's image and camera (frontal, the scan's colours).
         params: the render stage's image size and framing, for the retried views.
         detector: ``mediapipe`` or ``dlib``.
@@ -140,6 +142,7 @@ def find_face(
         return found[0]
     if not retry:
         raise ScanError(f"no face found by {detector} (landmarks.retry is off)")
+    scan = load()
     colourless = Scan(vertices=scan.vertices, faces=scan.faces)
     raycaster = MeshRaycaster(scan.vertices, scan.faces)
     tried, best_unsure = 1, 0.0
