@@ -13,7 +13,7 @@ every bad scan beside good ones; the rest need their own fixtures):
 | a scan's content replaced under the same name | acquired again, alone | here; through DVC: ``test_pipeline_dvc`` |
 | an output deleted or truncated | that item computed again | here; ``core/test_runner`` |
 | a split leaving no training subject, a missing ``data.root``, unknown expressions, ``cuda`` without a GPU | params, status 2 | ``test_stage_cli`` |
-| an unwritable folder, a full disk (also under a checkpoint write) | one line naming the file, status 1 | ``test_stage_cli``, ``core/test_atomic`` |
+| a full disk under a stage, under a checkpoint write; an unwritable folder | one line naming the file, status 1, the other items kept | here (render); ``models/test_training``; ``core/test_runner``, ``core/test_atomic``, ``test_stage_cli`` |
 | ``held_out: 0`` | status 1, the last report kept | ``test_stage_cli`` |
 | a PCA refit with too few scans | that baseline fails with the reason, the rest goes on | ``models/test_pca_models``, ``evaluation/test_tune_pca`` |
 | ``torchrun`` killed; two runs on one checkpoint | the trainer ends with it; the second run stops, status 1 | ``core/test_process`` |
@@ -22,7 +22,9 @@ every bad scan beside good ones; the rest need their own fixtures):
 """
 from __future__ import annotations
 
+import errno
 import json
+import os
 import shutil
 
 import numpy as np
@@ -155,6 +157,35 @@ def test_a_deleted_output_or_a_replaced_scan_is_computed_again_alone(clean_run, 
     save_scan(source, moved)
     acquire.main(argv)
     assert np.allclose(load_scan(layout.scan_mesh(scan)).vertices, moved.vertices)
+
+
+def test_a_full_disk_under_a_stage_is_one_line_and_status_1_and_the_rerun_finishes(clean_run, tmp_path, monkeypatch, capsys):
+    """The depth map cannot be written (ENOSPC): render records the item, writes its report,
+    ends with status 1 naming the file; with space again the rerun gives the same outputs."""
+    root = tmp_path / "full"
+    shutil.copytree(clean_run.root, root)
+    layout = Layout(root)
+    scan = ScanId("good", "neutral_open")
+    before = _outputs(layout, scan)
+    layout.render_depth(scan).unlink()
+    real_replace = os.replace
+
+    def no_space_for_depth(source, target):
+        if str(target).endswith("depth.npy"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_replace(source, target)
+
+    monkeypatch.setattr(os, "replace", no_space_for_depth)
+    argv = ["--params", str(root / "params.yaml"), "--root", str(root)]
+    with pytest.raises(SystemExit) as stopped:
+        render.main(argv)
+    monkeypatch.setattr(os, "replace", real_replace)
+    message = capsys.readouterr().err.strip().splitlines()[-1]
+    assert stopped.value.code == 1
+    assert message.startswith("render: 1 of 1 items could not be written, the first: ")
+    assert f"{layout.render_depth(scan)}: cannot write (disk full)" in message
+    render.main(argv)
+    assert read_report(layout, "render").records[0].ok and _outputs(layout, scan) == before
 
 
 @pytest.mark.parametrize(

@@ -34,6 +34,11 @@ OK = "ok"
 FAILED = "failed"
 SKIPPED = "skipped"
 
+CANNOT_WRITE = "cannot_write"
+"""Set in the values of an item that failed because an artifact could not be written (disk
+full, permission): a fault of the machine, not of the item, so the stage does not end as
+done (:func:`run_stage` raises once every other item has run)."""
+
 
 @dataclasses.dataclass
 class ItemRecord:
@@ -191,8 +196,10 @@ def _run_one(work: Callable[[Any], dict | None], item: Any, item_fingerprint: st
         try:
             values = work(item) or {}
             status, reason = OK, ""
-        except (ScanError, WriteError) as error:
+        except ScanError as error:
             values, status, reason = {}, FAILED, _one_line(str(error))
+        except WriteError as error:
+            values, status, reason = {CANNOT_WRITE: True}, FAILED, _one_line(str(error))
         except Exception as error:  # noqa: BLE001 - one bad item must not stop thousands; logged with traceback
             logger.debug("item %s failed:\n%s", item, traceback.format_exc())
             values, status, reason = {}, FAILED, _one_line(f"{type(error).__name__}: {error}")
@@ -254,6 +261,10 @@ def run_stage(
             item a fingerprint of its inputs, combined with ``stage_fingerprint``.
         skipped: records of items that failed before reaching this stage.
         record_path: where an item's record lives (default: the per-scan record).
+
+    Raises:
+        WriteError: some item's artifact could not be written (after every item has run
+            and the report is written; the rerun retries only those).
     """
     record_path = record_path or (lambda item: layout.record(stage, item))
     if isinstance(items, Mapping):
@@ -291,6 +302,12 @@ def run_stage(
     ordered = [done[str(item)] for item in wanted] + skipped
     report = StageReport(stage, sorted(ordered, key=lambda record: record.item))
     write_json(layout.report(stage), report.to_json())
+    unwritten = [record for record in report.records if not record.ok and record.values.get(CANNOT_WRITE)]
+    if unwritten:
+        raise WriteError(
+            f"{len(unwritten)} of {len(report.records)} items could not be written, the first: {unwritten[0].reason} "
+            f"(the other items are kept; free space or fix permissions and rerun)"
+        )
     return report
 
 

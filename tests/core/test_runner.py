@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from nphm_core.core.atomic import write_json
-from nphm_core.core.errors import ScanError
+from nphm_core.core.errors import ScanError, WriteError
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.params import ExecutorParams
 from nphm_core.core.runner import (
@@ -177,3 +177,27 @@ def test_dask_cluster_runs_items(tmp_path):
 def test_fingerprint_is_stable_and_sensitive():
     assert fingerprint({"a": 1, "b": [1, 2]}) == fingerprint({"b": [1, 2], "a": 1})
     assert fingerprint({"a": 1}) != fingerprint({"a": 2})
+
+
+@dataclasses.dataclass(frozen=True)
+class FullDiskOn:
+    """Writes like WriteText, but the disk is full for one subject."""
+
+    layout: Layout
+    subject: str
+
+    def __call__(self, scan: ScanId) -> dict:
+        if scan.subject == self.subject:
+            raise WriteError(f"{self.layout.scan_dir('toy', scan) / 'out.json'}: cannot write (disk full)")
+        write_json(self.layout.scan_dir("toy", scan) / "out.json", {"subject": scan.subject})
+        return {}
+
+
+def test_an_item_that_cannot_be_written_fails_the_stage_after_the_others_are_done(tmp_path):
+    layout = Layout(tmp_path)
+    with pytest.raises(WriteError, match=r"^1 of 3 items could not be written, the first: .*001/neutral_open/out.json: cannot write \(disk full\)"):
+        run_stage("toy", layout, FullDiskOn(layout, "001"), "fp", ExecutorParams(workers=1), items=ITEMS[:3])
+    report = read_report(layout, "toy")
+    assert [record.ok for record in report.records] == [True, False, True]
+    rerun = run_stage("toy", layout, FullDiskOn(layout, "none"), "fp", ExecutorParams(workers=1), items=ITEMS[:3])
+    assert all(record.ok for record in rerun.records)

@@ -14,6 +14,8 @@ import torch
 from conftest import PROJECT_ROOT
 from toy_training import identity_trainer, sphere_project
 
+from nphm_core.core import atomic
+from nphm_core.core.errors import WriteError
 from nphm_core.models.sample_sdf import SubjectSamples
 from nphm_core.models.train_identity import IDENTITY_TERMS, load_identity_data
 from nphm_core.models.training import TrainingError
@@ -99,6 +101,26 @@ def test_a_nan_loss_stops_with_the_step_and_term_and_keeps_the_checkpoint(sphere
     ):
         trainer.run(poisoned)
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["step"] == 4
+
+
+def test_a_checkpoint_that_cannot_be_written_on_a_full_disk_names_the_file(spheres, tmp_path, monkeypatch):
+    """torch reports a full disk as ``RuntimeError: [enforce fail at inline_container.cc]``:
+    the run ends with a WriteError naming the checkpoint and saying so; the last one stays."""
+    layout, subjects = spheres
+    trainer, objective, _ = identity_trainer(layout, subjects, tmp_path, steps=10)
+    real_save = torch.save
+
+    def full_after_first(state, path, *args, **kwargs):
+        if state["step"] > 4:
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 409600 vs 297952")
+        real_save(state, path, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", full_after_first)
+    monkeypatch.setattr(atomic, "_disk_full", lambda folder: True)
+    with pytest.raises(WriteError, match=r"checkpoint\.pt: cannot write \(disk full\)$"):
+        trainer.run(objective)
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["step"] == 4
+    assert not list(tmp_path.glob(".checkpoint.*"))  # no temporary left behind
 
 
 def test_missing_or_corrupt_sample_chunks_name_the_file(spheres, tmp_path):
