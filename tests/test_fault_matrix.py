@@ -139,20 +139,24 @@ def test_the_good_scan_is_byte_identical_to_a_run_without_the_faults(folder_run,
     assert [name for name in clean if faulty[name] != clean[name]] == []
 
 
+def _copy_without_depth(clean_run: Layout, root) -> tuple[Layout, ScanId, dict[str, bytes], list[str]]:
+    """A copy of the clean project with the good scan's depth map deleted: its layout, the
+    scan, its outputs before the deletion and the stage arguments."""
+    shutil.copytree(clean_run.root, root)
+    layout, scan = Layout(root), ScanId("good", "neutral_open")
+    before = _outputs(layout, scan)
+    layout.render_depth(scan).unlink()
+    return layout, scan, before, ["--params", str(root / "params.yaml"), "--root", str(root)]
+
+
 def test_a_deleted_output_or_a_replaced_scan_is_computed_again_alone(clean_run, tmp_path):
     """Rerun after deleting one render output, and after replacing the scan file under the
     same name: only what changed is computed; the result equals the first one."""
-    root = tmp_path / "rerun"
-    shutil.copytree(clean_run.root, root)
-    layout = Layout(root)
-    scan = ScanId("good", "neutral_open")
-    before = _outputs(layout, scan)
-    layout.render_depth(scan).unlink()
-    argv = ["--params", str(root / "params.yaml"), "--root", str(root)]
+    layout, scan, before, argv = _copy_without_depth(clean_run, tmp_path / "rerun")
     render.main(argv)
     record = read_report(layout, "render").records[0]
     assert record.ok and _outputs(layout, scan) == before
-    source = root / "scans" / "good" / "neutral_open" / "scan.ply"
+    source = layout.root / "scans" / "good" / "neutral_open" / "scan.ply"
     moved = Scan(load_scan(source).vertices + 5.0, load_scan(source).faces, load_scan(source).vertex_colors)
     save_scan(source, moved)
     acquire.main(argv)
@@ -162,12 +166,7 @@ def test_a_deleted_output_or_a_replaced_scan_is_computed_again_alone(clean_run, 
 def test_a_full_disk_under_a_stage_is_one_line_and_status_1_and_the_rerun_finishes(clean_run, tmp_path, monkeypatch, capsys):
     """The depth map cannot be written (ENOSPC): render records the item, writes its report,
     ends with status 1 naming the file; with space again the rerun gives the same outputs."""
-    root = tmp_path / "full"
-    shutil.copytree(clean_run.root, root)
-    layout = Layout(root)
-    scan = ScanId("good", "neutral_open")
-    before = _outputs(layout, scan)
-    layout.render_depth(scan).unlink()
+    layout, scan, before, argv = _copy_without_depth(clean_run, tmp_path / "full")
     real_replace = os.replace
 
     def no_space_for_depth(source, target):
@@ -176,7 +175,6 @@ def test_a_full_disk_under_a_stage_is_one_line_and_status_1_and_the_rerun_finish
         real_replace(source, target)
 
     monkeypatch.setattr(os, "replace", no_space_for_depth)
-    argv = ["--params", str(root / "params.yaml"), "--root", str(root)]
     with pytest.raises(SystemExit) as stopped:
         render.main(argv)
     monkeypatch.setattr(os, "replace", real_replace)
