@@ -5,10 +5,11 @@ import ast
 
 from conftest import PROJECT_ROOT
 
-LAYERS = ("geometry", "core", "sources", "frontend", "registration", "models", "evaluation")
+LAYERS = ("geometry", "core", "sources", "frontend", "registration", "models", "evaluation", "api")
 """Bottom to top: pure geometry ops; the house (layout, params, runner, formats, previews);
 scan sources; the front half (render, landmarks, back-projection, rigid alignment);
-registration (FLAME-format fit, hair, ARAP); the models and their training; evaluation."""
+registration (FLAME-format fit, hair, ARAP); the models and their training; evaluation;
+the public API that uses a trained model."""
 
 
 def imported_modules(path) -> set[str]:

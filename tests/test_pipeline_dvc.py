@@ -95,9 +95,21 @@ TRAINING = [
 ]
 
 
+def _git(root: Path, *args: str) -> None:
+    subprocess.run(["git", *args], cwd=root, env=GIT_IDENTITY, check=True, capture_output=True, timeout=120)
+
+
+GIT_IDENTITY = {
+    **os.environ,
+    "GIT_AUTHOR_NAME": "test", "GIT_AUTHOR_EMAIL": "test@example.com",
+    "GIT_COMMITTER_NAME": "test", "GIT_COMMITTER_EMAIL": "test@example.com",
+}  # fmt: skip
+
+
 def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     root = _project_copy(tmp_path, TINY)
-    assert _run(root, "init", "--no-scm", "-q").returncode == 0
+    _git(root, "init", "-q")
+    assert _run(root, "init", "-q").returncode == 0
     result = _run(root, "repro", "arap_refine")
     assert result.returncode == 0, result.stderr[-3000:]
     for stage in STAGES:
@@ -138,6 +150,34 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     forced = _run(root, "repro", "--force", "--single-item", "acquire")
     assert forced.returncode == 0, forced.stderr[-2000:]
     assert "reusing 8 finished items, running 0" in forced.stdout + forced.stderr
+
+    # Over to a folder of scans and back, as the README says: the experiment's results and
+    # the committed ones both come back from DVC's cache, nothing recomputed.
+    _git(root, "add", "-A")
+    _git(root, "commit", "-q", "-m", "synthetic")
+    committed = {path: path.read_bytes() for path in sorted((root / "data/rigid_align").rglob("transform.json"))}
+    folder = tmp_path / "their scans"
+    for scan in ("000/neutral_open", "000/smile", "001/neutral_open"):
+        (folder / scan).mkdir(parents=True)
+        shutil.copy(root / "data/acquire" / scan / "scan.ply", folder / scan / "scan.ply")
+    other = _run(root, "exp", "run", "-n", "theirs", "-S", "data.source=folder", "-S", f"data.root={folder}", "arap_refine")
+    assert other.returncode == 0, other.stderr[-3000:]
+    assert json.loads((root / "metrics/acquire.json").read_text())["scans"] == 3
+    back = subprocess.run(
+        ["git", "checkout", "params.yaml", "dvc.lock", "metrics"], cwd=root, env=GIT_IDENTITY, capture_output=True, timeout=120
+    )
+    assert back.returncode == 0, back.stderr
+    restored = _run(root, "checkout", "--with-deps", "arap_refine")  # only these stages ran here
+    assert restored.returncode == 0, restored.stderr[-2000:]
+    assert {path: path.read_bytes() for path in sorted((root / "data/rigid_align").rglob("transform.json"))} == committed
+    assert _changed_stages(root, "arap_refine") == set()
+    # `exp apply` checks out every stage: here the training stages never ran, so it names
+    # them as missing; the stages that ran come back, as after a full run everything does.
+    applied = _run(root, "exp", "apply", "theirs")
+    assert not [stage for stage in STAGES if f"data/{stage}\n" in applied.stderr], applied.stderr[-2000:]
+    assert _run(root, "checkout", "--with-deps", "arap_refine").returncode == 0
+    assert json.loads((root / "metrics/acquire.json").read_text())["scans"] == 3
+    assert _changed_stages(root, "arap_refine") == set()
 
 
 def _write_scan_folder(folder: Path, subjects: int, expressions: list[str]) -> None:

@@ -1,0 +1,142 @@
+"""The trained model as a tool: load and save a model folder that travels, sample codes,
+mesh at any resolution, interpolate, transfer an expression.
+
+The identity network is the toy one of ``toy_training`` (spheres), trained briefly; the
+expression network is a small untrained one (its deformation is small and smooth).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from conftest import PROJECT_ROOT
+from toy_training import identity_trainer, sphere_project
+
+from nphm_core.api import HeadModel
+from nphm_core.api.head_model import lattice_for
+from nphm_core.core.errors import ParamsError
+from nphm_core.core.scan_io import load_scan
+from nphm_core.models.config import ExpressionModelParams
+from nphm_core.models.expression_network import ExpressionNetwork
+from nphm_core.models.marching import extract_mesh_dense
+from nphm_core.models.train_identity import sdf_function
+from stages import head_model
+
+
+@pytest.fixture(scope="module")
+def toy_model(tmp_path_factory) -> HeadModel:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("api_spheres")
+    layout, subjects = sphere_project(root)
+    trainer, objective, _ = identity_trainer(layout, subjects, root / "work", steps=150)
+    trainer.run(objective)
+    torch.manual_seed(0)
+    expression = ExpressionNetwork(
+        ExpressionModelParams(expression_dim=4, identity_dim=3, hidden=16, layers=3, skip_layer=2),
+        trainer.network.identity_features(trainer.codes.weight[:1].detach()).shape[1],
+    )
+    codes = torch.randn(6, 4, generator=torch.Generator().manual_seed(1)) * 0.1
+    bounds = np.array([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]], dtype=np.float32)
+    model = HeadModel(
+        trainer.network, trainer.codes.weight.detach().clone(), [s.subject for s in subjects], bounds,
+        expression, codes, [f"{i}/smile" for i in range(6)], {"model": "toy"},
+    )  # fmt: skip
+    yield model
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("resolution", [2, 17, 20, 33, 50, 64, 100, 129, 256, 300, 1000])
+def test_any_resolution_gets_a_coarse_to_fine_lattice_of_at_least_that_size(resolution):
+    fine, coarse = lattice_for(resolution)
+    assert fine >= resolution and fine - resolution <= max(2, resolution // 16)
+    if resolution >= 33:
+        levels = np.log2((fine - 1) / (coarse - 1))
+        assert coarse >= 17 and levels == int(levels) and levels >= 1
+    assert lattice_for(64) == (65, 17) and lattice_for(256) == (257, 17) and lattice_for(100) == (101, 26)
+
+
+def test_the_coarse_to_fine_mesh_equals_the_dense_one(toy_model):
+    code = toy_model.identity_codes[0]
+    mesh = toy_model.mesh(code, resolution=64)
+    dense = extract_mesh_dense(sdf_function(toy_model.identity, code), toy_model.bounds[0], toy_model.bounds[1], 65)
+    assert len(mesh.faces) > 100 and len(mesh.faces) == len(dense.faces)
+    assert np.allclose(np.sort(mesh.vertices, axis=0), np.sort(dense.vertices, axis=0), atol=1e-6)
+
+
+def test_a_model_folder_travels_and_loads_to_the_same_model(toy_model, tmp_path):
+    saved = toy_model.save(tmp_path / "made_here")
+    moved = tmp_path / "elsewhere" / "model"
+    shutil.copytree(saved, moved)
+    shutil.rmtree(saved)
+    loaded = HeadModel.load(moved)
+    points = np.random.default_rng(0).uniform(-1.2, 1.2, (500, 3)).astype(np.float32)
+    identity, expression = toy_model.identity_codes[1], toy_model.expression_codes[2]
+    assert np.array_equal(loaded.sdf(points, identity), toy_model.sdf(points, identity))
+    assert np.array_equal(loaded.sdf(points, identity, expression), toy_model.sdf(points, identity, expression))
+    assert torch.equal(loaded.identity_codes, toy_model.identity_codes) and loaded.subjects == toy_model.subjects
+    assert loaded.card == {"model": "toy"} and loaded.scans == toy_model.scans
+
+
+def test_samples_follow_the_training_codes_gaussian_and_the_seed(toy_model):
+    assert torch.equal(toy_model.sample_identity(3, seed=4), toy_model.sample_identity(3, seed=4))
+    assert not torch.equal(toy_model.sample_identity(3, seed=4), toy_model.sample_identity(3, seed=5))
+    many = toy_model.sample_expression(4000, seed=0)
+    codes = toy_model.expression_codes
+    assert torch.allclose(many.mean(dim=0), codes.mean(dim=0), atol=0.01)
+    assert torch.allclose(many.std(dim=0), codes.std(dim=0), rtol=0.1)
+
+
+def test_interpolation_ends_at_both_codes(toy_model):
+    a, b = toy_model.identity_codes[0], toy_model.identity_codes[2]
+    path = HeadModel.interpolate(a, b, np.linspace(0.0, 1.0, 5))
+    assert path.shape == (5, len(a)) and torch.allclose(path[0], a) and torch.allclose(path[-1], b)
+    assert torch.allclose(HeadModel.interpolate(a, b, 0.5), (a + b) / 2)
+
+
+def test_a_transferred_expression_poses_the_other_head_where_its_posed_sdf_is_zero(toy_model):
+    """The posed mesh (canonical surface carried forward) lies on the posed SDF's zero set
+    (through the inverse deformation)."""
+    expression, onto = toy_model.expression_codes[3], toy_model.identity_codes[2]
+    posed = toy_model.transfer(expression, onto, resolution=48)
+    neutral = toy_model.mesh(onto, resolution=48)
+    assert len(posed.vertices) == len(neutral.vertices) and not np.allclose(posed.vertices, neutral.vertices)
+    distance = np.abs(toy_model.sdf(posed.vertices[::10], onto, expression))
+    assert np.median(distance) < 0.01
+
+
+def test_a_folder_without_a_model_names_the_stage_that_makes_it(tmp_path):
+    with pytest.raises(ParamsError, match=r"no trained nphm identity model .*`dvc repro train_identity` makes it"):
+        HeadModel.load(tmp_path)
+
+
+def test_the_cli_round_trips_a_model_folder_copied_elsewhere(toy_model, tmp_path, capsys):
+    moved = tmp_path / "copied" / "model"
+    shutil.copytree(toy_model.save(tmp_path / "saved"), moved)
+    out = tmp_path / "out"
+    head_model.main(["--model-dir", str(moved), "sample", str(out / "sampled"), "--count", "2", "--resolution", "33", "--expressions"])
+    codes = json.loads((out / "sampled" / "codes.json").read_text())["heads"]
+    assert sorted(codes) == ["sample_000", "sample_001"] and (out / "sampled" / "sheet.png").exists()
+    assert torch.allclose(torch.tensor(codes["sample_001"]["identity"]), toy_model.sample_identity(2, 0)[1])
+    subject = toy_model.subjects[1]
+    head_model.main(["--model-dir", str(moved), "transfer", str(out / "moved"), "--identity", subject, "--expression", "3/smile", "--resolution", "33"])
+    written = load_scan(out / "moved" / "head.ply")
+    expected = toy_model.transfer(toy_model.expression_codes[3], toy_model.identity_codes[1], 33)
+    assert np.allclose(written.vertices, expected.vertices, atol=1e-5)
+    with pytest.raises(SystemExit) as stopped:
+        head_model.main(["--model-dir", str(moved), "mesh", str(out / "none"), "--identity", "nobody"])
+    assert stopped.value.code == 2
+    assert capsys.readouterr().err.strip().startswith("head_model: no training subject 'nobody'; the model has 4: 000, 001")
+
+
+def test_the_readme_example_runs_as_written(toy_model, tmp_path, monkeypatch):
+    readme = (PROJECT_ROOT / "README.md").read_text()
+    example = readme.split("## Using the trained model", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    toy_model.save(tmp_path / "nphm_model")
+    monkeypatch.chdir(tmp_path)
+    exec(compile(example, "README.md", "exec"), {})
+    assert load_scan(tmp_path / "head.ply").vertices.shape[0] > 100
