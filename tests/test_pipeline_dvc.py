@@ -15,8 +15,16 @@ import numpy as np
 import pytest
 import yaml
 from conftest import PROJECT_ROOT
+from scipy.spatial import cKDTree
 
-from nphm_core.core.scan_io import save_scan
+from nphm_core.api import HeadModel
+from nphm_core.core.errors import ScanError
+from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.scan_io import load_scan, save_scan
+from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.frontend.steps import read_lifted, read_transform
+from nphm_core.geometry.surface_metrics import sample_surface
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.sources.acquire import build_template_model
 from nphm_core.sources.config import DataParams, ScannerParams
 from nphm_core.sources.expressions import expression_parameters
@@ -197,6 +205,35 @@ def _write_scan_folder(folder: Path, subjects: int, expressions: list[str]) -> N
     (folder / "no_scans_yet").mkdir()  # a subject folder without expression folders
 
 
+def _chamfer_mm(vertices: np.ndarray, faces: np.ndarray, target: np.ndarray) -> float:
+    """Symmetric mean nearest-neighbour distance (mm) between a mesh's surface samples and points."""
+    samples = sample_surface(vertices, faces, 20000, np.random.default_rng(0)).points
+    there = cKDTree(target).query(samples)[0].mean()
+    back = cKDTree(samples).query(target)[0].mean()
+    return float(there + back) / 2 * MM_PER_CANONICAL_UNIT
+
+
+def _api_fit_matches_evaluate(root: Path, scan: ScanId) -> None:
+    layout = Layout(root)
+    model = HeadModel.load(root, "nphm")
+    canonical = np.load(layout.evaluation_input(scan))["points"]
+    transform = read_transform(layout, scan)
+    raw_points = (canonical - transform.translation) @ transform.rotation / transform.scale  # scanner frame, mm
+    raw_landmarks, _ = read_lifted(layout, scan)
+    params = EvaluateFitParams(**yaml.safe_load((root / "params.yaml").read_text())["evaluate"]["fit"])
+    fitted = model.fit(raw_points, landmarks=raw_landmarks, units="mm", params=params, resolution=33)
+    assert np.allclose(fitted.similarity.rotation, transform.rotation, atol=1e-9)
+    scan_points = load_scan(layout.aligned_scan(scan)).vertices
+    evaluated = load_scan(layout.evaluation_mesh(scan, "nphm"))
+    through_api = _chamfer_mm(fitted.meshes[0].vertices, np.asarray(fitted.meshes[0].faces), scan_points)
+    through_evaluate = _chamfer_mm(evaluated.vertices, evaluated.faces, scan_points)
+    assert abs(through_api - through_evaluate) <= 0.1 * through_evaluate, (through_api, through_evaluate)
+    with pytest.raises(ScanError, match="looks like it is in m, not mm"):
+        model.fit(raw_points / 1000.0, landmarks=raw_landmarks / 1000.0, units="mm", params=params)
+    with pytest.raises(ScanError, match=r"observation 0: spans .* its frame or units \(mm\) cannot be right"):
+        model.fit(raw_points, units="mm", params=params)
+
+
 def _nulls(values, path: str = "") -> list[str]:
     """The dotted keys of ``values`` (nested dicts) whose value is None."""
     if isinstance(values, dict):
@@ -279,6 +316,15 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     report = (root / "reports/evaluation.md").read_text()
     assert "paper Table 2" in report and "NPHM better than NPM" in report and "person_3" in report
     assert (root / "reports/evaluation.png").exists()
+    # What each method fitted is kept beside its mesh: the same identity code for both scans.
+    fitted = {scan: json.loads((root / "data/evaluate/person_3" / scan / "nphm_codes.json").read_text()) for scan in ("000", "001")}
+    assert fitted["000"]["identity"] == fitted["001"]["identity"] and len(fitted["001"]["expression"]) == 32
+    assert {"identity", "expression"} <= set(json.loads((root / "data/evaluate/person_3/001/global_pca_codes.json").read_text()))
+    assert {"shape", "expression", "jaw_axis_angle"} <= set(json.loads((root / "data/evaluate/person_3/000/flame_codes.json").read_text()))
+
+    # The API fits a held-out scan's points given in the scanner frame and mm, aligned by
+    # the scan's own landmarks, as evaluate did: the same surface, the same Chamfer.
+    _api_fit_matches_evaluate(root, ScanId("person_3", "000"))
 
     # A docstring edited in the evaluation code: only the stages that run it are out of date.
     evaluation_code = root / "nphm_core/evaluation/metrics.py"

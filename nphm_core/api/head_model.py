@@ -28,8 +28,17 @@ import torch
 import trimesh
 
 from nphm_core.core.atomic import atomic_path, write_json
-from nphm_core.core.errors import ParamsError
+from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.layout import Layout
+from nphm_core.core.morphable import LANDMARKS_USED, template_model
+from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
+from nphm_core.frontend.backproject import MM_PER_UNIT, check_units
+from nphm_core.frontend.config import RigidAlignParams
+from nphm_core.frontend.steps import landmark_weights
+from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.geometry.similarity import Similarity, robust_umeyama
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
 from nphm_core.models.anchors import AnchorLayout
 from nphm_core.models.config import ExpressionModelParams, IdentityModelParams
 from nphm_core.models.expression_network import ExpressionNetwork, invert_deformation
@@ -66,6 +75,40 @@ class CodeDistribution:
         return self.mean + noise.to(self.mean) * self.std
 
 
+@dataclasses.dataclass
+class FitResult:
+    """What :meth:`HeadModel.fit` found for one person.
+
+    Attributes:
+        identity: (D,) the identity code.
+        expressions: one (d,) expression code per observation (None where only the
+            identity was fitted: the first observation, or all with ``expressions=False``).
+        meshes: the fitted surface of each observation, canonical frame, NPHM units.
+        residual_mm: per observation, each observed point's distance to its fitted mesh
+            (mm at the template's scale: canonical frame x 250).
+        similarity: raw -> canonical (``x' = s R x + t``) used for the observations.
+    """
+
+    identity: torch.Tensor
+    expressions: list[torch.Tensor | None]
+    meshes: list[trimesh.Trimesh]
+    residual_mm: list[np.ndarray]
+    similarity: Similarity
+
+    def to_json(self) -> dict:
+        return {
+            "identity": self.identity.tolist(),
+            "expressions": [None if e is None else e.tolist() for e in self.expressions],
+            "residual_mm_median": [float(np.median(r)) for r in self.residual_mm],
+            "similarity": self.similarity.to_json(),
+        }
+
+
+HEAD_EXTENT = (0.25, 3.0)
+"""An observation's extent in the canonical frame, as a share of the model's box diagonal,
+that a head (or a single view of its face) can have."""
+
+
 def lattice_for(resolution: int) -> tuple[int, int]:
     """(fine, coarse) lattice sizes for a mesh of about ``resolution`` points per axis.
 
@@ -100,6 +143,8 @@ class HeadModel:
         expression_codes: (E, d) the training scans' codes; ``scans`` names them.
         bounds: (2, 3) the box meshes are extracted in, NPHM units.
         card: what the model was trained on and how (data, params, code version, metrics).
+        landmarks: (68, 3) the template's iBUG-68 landmarks, canonical frame (what a
+            similarity from an observation's landmarks aligns to), or None.
     """
 
     def __init__(
@@ -112,6 +157,7 @@ class HeadModel:
         expression_codes: torch.Tensor | None = None,
         scans: list[str] | None = None,
         card: dict | None = None,
+        landmarks: np.ndarray | None = None,
     ):
         self.identity = identity.eval()
         self.identity_codes = identity_codes.detach().float()
@@ -123,6 +169,7 @@ class HeadModel:
         )
         self.scans = list(scans or [])
         self.card = dict(card or {})
+        self.landmarks = None if landmarks is None else np.asarray(landmarks, dtype=np.float64)
         self.identity_distribution = CodeDistribution.of(self.identity_codes)
         self.expression_distribution = (
             CodeDistribution.of(self.expression_codes) if len(self.expression_codes) else None
@@ -158,10 +205,12 @@ class HeadModel:
             logger.warning("%s: identity only, no expression model (%s)", path, error)
             expression = None
         card = _card_from_project(layout, model)
+        template = template_model(layout) if layout.template_model().exists() else None
+        landmarks = None if template is None else NPHM_UNITS_PER_METRE * template.landmarks(template.v_template)
         return cls(
             identity.network, identity.codes, identity.subjects, identity.bounds,
             expression.network if expression else None, expression.codes if expression else None,
-            expression.scans if expression else None, card,
+            expression.scans if expression else None, card, landmarks,
         )  # fmt: skip
 
     @classmethod
@@ -182,7 +231,7 @@ class HeadModel:
         return cls(
             identity, weights["identity_codes"], description["identity"]["subjects"], np.asarray(description["bounds"]),
             expression, weights.get("expression_codes"), description.get("expression", {}).get("scans"),
-            description.get("card"),
+            description.get("card"), description.get("landmarks"),
         )  # fmt: skip
 
     def save(self, folder: Path | str) -> Path:
@@ -203,6 +252,8 @@ class HeadModel:
             },
             "card": self.card,
         }
+        if self.landmarks is not None:
+            description["landmarks"] = self.landmarks.tolist()
         if self.expression is not None:
             weights.update(expression=self.expression.state_dict(), expression_codes=self.expression_codes)
             description["expression"] = {
@@ -270,6 +321,97 @@ class HeadModel:
         """Another person's expression on the head of ``onto``: the deformation takes the
         identity as a condition, so one expression code poses any identity its own way."""
         return self.mesh(onto, expression, resolution)
+
+    # fitting ------------------------------------------------------------------------------
+    def similarity_from_landmarks(self, landmarks: np.ndarray, units: str = "mm", source: str = "observation") -> Similarity:
+        """raw -> canonical similarity from an observation's (68, 3) iBUG landmarks (NaN
+        rows: not seen), as ``rigid_align`` fits it; ScanError when its scale says the
+        observation is not in ``units``."""
+        if self.landmarks is None:
+            raise ValueError("this model folder has no template landmarks to align to")
+        landmarks = np.asarray(landmarks, dtype=np.float64)
+        params = RigidAlignParams()
+        used = LANDMARKS_USED[np.isfinite(landmarks[LANDMARKS_USED]).all(axis=1)]
+        if len(used) < params.min_inliers:
+            raise ScanError(f"{source}: only {len(used)} usable landmarks (need {params.min_inliers})")
+        fit = robust_umeyama(
+            landmarks[used], self.landmarks[used], params.inlier_mm / MM_PER_CANONICAL_UNIT, params.iterations,
+            params.min_inliers, landmark_weights(params.weights)[used],
+        )  # fmt: skip
+        check_units(fit.transform.scale, units, source)
+        return fit.transform
+
+    def fit(
+        self,
+        observations: np.ndarray | list[np.ndarray],
+        *,
+        landmarks: np.ndarray | None = None,
+        similarity: Similarity | None = None,
+        units: str = "mm",
+        expressions: bool = True,
+        params: EvaluateFitParams | None = None,
+        resolution: int = 128,
+        seed: int = 0,
+    ) -> FitResult:
+        """Fit the model to one person's observations (the evaluation's protocol): the
+        identity to the first (the canonical expression), then, with ``expressions``, an
+        expression code to each of the others.
+
+        Args:
+            observations: (N, 3) points (a point cloud, a depth map's points, a mesh's
+                vertices or samples), or a list of them (several scans of the person).
+            landmarks: (68, 3) iBUG landmarks of the first observation, in its frame and
+                units: the similarity into the canonical frame is fitted to them.
+            similarity: raw -> canonical, when known; neither: the points are canonical.
+            units: the observations' units (``um``, ``mm``, ``cm``, ``m``), checked against
+                the similarity's scale.
+            expressions: fit an expression code to every observation after the first.
+            params: the fit's steps, rates and regularisers (default: ``evaluate.fit``'s).
+            resolution: of the fitted meshes.
+            seed: of the fits' point subsets.
+
+        Raises:
+            ScanError: the observations cannot be in the declared units or frame (one line).
+        """
+        clouds = [np.asarray(o, dtype=np.float64) for o in (observations if isinstance(observations, list) else [observations])]
+        if units not in MM_PER_UNIT:
+            raise ValueError(f"units must be one of {', '.join(MM_PER_UNIT)}, got {units!r}")
+        if similarity is None and landmarks is not None:
+            similarity = self.similarity_from_landmarks(landmarks, units)
+        similarity = similarity or Similarity(1.0, np.eye(3), np.zeros(3))
+        canonical = [similarity.apply(cloud).astype(np.float32) for cloud in clouds]
+        for index, points in enumerate(canonical):
+            self._check_extent(points, f"observation {index}", units)
+        params = params or EvaluateFitParams()
+        identity = fit_identity(self.identity, torch.as_tensor(canonical[0]), self.identity_distribution.mean, params, seed).code
+        codes: list[torch.Tensor | None] = [None]
+        for points in canonical[1:]:
+            if expressions and self.expression is not None:
+                start = self.expression_distribution.mean
+                codes.append(fit_expression(self.identity, identity, self.expression, torch.as_tensor(points), start, params, seed).code)
+            else:
+                codes.append(None)
+        neutral = self.mesh(identity, None, resolution)
+        meshes = [neutral if code is None else self.mesh(identity, code, resolution) for code in codes]
+        residual = [
+            closest_points(MeshRaycaster(mesh.vertices, np.asarray(mesh.faces)), points.astype(np.float64))[1] * MM_PER_CANONICAL_UNIT
+            for mesh, points in zip(meshes, canonical)
+        ]
+        return FitResult(identity, codes, meshes, residual, similarity)
+
+    def _check_extent(self, points: np.ndarray, source: str, units: str) -> None:
+        if points.ndim != 2 or points.shape[1] != 3 or len(points) < 10:
+            raise ScanError(f"{source}: expected (N, 3) points with N >= 10, got {points.shape}")
+        if not np.isfinite(points).all():
+            raise ScanError(f"{source}: has NaN or infinite coordinates")
+        extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+        head = float(np.linalg.norm(self.bounds[1] - self.bounds[0]))
+        low, high = HEAD_EXTENT
+        if not low * head <= extent <= high * head:
+            raise ScanError(
+                f"{source}: spans {extent:.3g} NPHM units in the canonical frame where a head spans about {head:.2g}: "
+                f"its frame or units ({units}) cannot be right; give its landmarks or similarity"
+            )
 
     def _expression_network(self) -> ExpressionNetwork:
         if self.expression is None:

@@ -251,6 +251,11 @@ class Layout:
         """A method's reconstruction of a held-out scan, canonical frame."""
         return self.scan_dir("evaluate", scan) / f"{method}.ply"
 
+    def evaluation_codes(self, scan: ScanId, method: str) -> Path:
+        """The codes (or coefficients) a method fitted to a held-out scan, beside its mesh:
+        JSON, name -> values (``identity``, ``expression``; FLAME: ``shape``, ``jaw_axis_angle``)."""
+        return self.scan_dir("evaluate", scan) / f"{method}_codes.json"
+
     def report_dir(self) -> Path:
         return self.root / "reports"
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nphm_core.core.atomic import write_npz
+from nphm_core.core.atomic import write_json, write_npz
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.morphable import Region, template_model
@@ -105,12 +105,14 @@ def _pca_model(path: Path) -> HeadPCA:
 @dataclasses.dataclass
 class Reconstruction:
     """A method's mesh of one scan, canonical frame, NPHM units; ``sampled_faces`` (F,)
-    bool marks the triangles the metrics sample (None: all)."""
+    bool marks the triangles the metrics sample (None: all); ``codes`` the fitted codes or
+    coefficients that give the mesh (name -> values), saved beside it."""
 
     vertices: np.ndarray
     faces: np.ndarray
     sampled_faces: np.ndarray | None
     seconds: float
+    codes: dict[str, list[float]] = dataclasses.field(default_factory=dict)
 
 
 def registration_topology(layout: Layout) -> dict:
@@ -138,7 +140,8 @@ def linear_reconstruction(
         fit,
         regularisation,
     )
-    return Reconstruction(result.vertices, topology["faces"], topology["outer"], time.perf_counter() - started)
+    codes = {"identity": result.identity.tolist(), "expression": result.expression.tolist(), "regularisation": [regularisation]}
+    return Reconstruction(result.vertices, topology["faces"], topology["outer"], time.perf_counter() - started, codes)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,7 +210,10 @@ class EvaluateStep:
         mesh = reconstruct(identity.network, code, identity.bounds, self.params.mesh_resolution)
         if len(mesh.faces) == 0:
             raise ScanError("the fitted identity has no surface in the bounding box")
-        results = {canonical: Reconstruction(mesh.vertices, mesh.faces, None, time.perf_counter() - started)}
+        identity_code = code.tolist()
+        results = {
+            canonical: Reconstruction(mesh.vertices, mesh.faces, None, time.perf_counter() - started, {"identity": identity_code})
+        }
         features = identity.network.identity_features(code[None]).detach()
         canonical_vertices = torch.as_tensor(mesh.vertices[None], dtype=torch.float32)
         for scan_id, observed in scans.items():
@@ -222,7 +228,8 @@ class EvaluateStep:
                 posed = (
                     expression.network.deform(canonical_vertices, expression_code[None], features)[0].double().numpy()
                 )
-            results[scan_id] = Reconstruction(posed, mesh.faces, None, time.perf_counter() - started)
+            codes = {"identity": identity_code, "expression": expression_code.tolist()}
+            results[scan_id] = Reconstruction(posed, mesh.faces, None, time.perf_counter() - started, codes)
         return results
 
     def _linear(self, name: str, observed: DepthInput, topology: dict) -> Reconstruction:
@@ -239,7 +246,11 @@ class EvaluateStep:
             model, [ScanTarget(observed.points, observed.normals, observed.landmarks)], face, self.flame_params
         )
         outer = ~np.isin(model.vertex_regions, [Region.MOUTH])[model.faces].any(axis=1)
-        return Reconstruction(fit.vertices[0], model.faces, outer, time.perf_counter() - started)
+        codes = {
+            "shape": np.asarray(fit.shape).tolist(), "expression": np.asarray(fit.expression[0]).tolist(),
+            "jaw_axis_angle": np.asarray(fit.jaw[0]).tolist(), "scale": [float(fit.scale)],
+        }  # fmt: skip
+        return Reconstruction(fit.vertices[0], model.faces, outer, time.perf_counter() - started, codes)
 
     def __call__(self, subject: SubjectId) -> dict:
         torch.set_num_threads(self.torch_threads)
@@ -269,6 +280,7 @@ class EvaluateStep:
                 layout.evaluation_mesh(scan_id, method),
                 Scan(vertices=reconstruction.vertices, faces=reconstruction.faces),
             )
+            write_json(layout.evaluation_codes(scan_id, method), {"method": method, **reconstruction.codes})
             metrics = compare(
                 reconstruction, truths[scan_id], topology["face_mask"], params.metric_points, self.seed, scan_id, method
             )

@@ -13,13 +13,16 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import PROJECT_ROOT
+from conftest import PROJECT_ROOT, random_rotation
 from toy_training import identity_trainer, sphere_project
 
 from nphm_core.api import HeadModel
 from nphm_core.api.head_model import lattice_for
-from nphm_core.core.errors import ParamsError
+from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.scan_io import load_scan
+from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.geometry.similarity import Similarity
+from nphm_core.geometry.surface_metrics import sample_surface
 from nphm_core.models.config import ExpressionModelParams
 from nphm_core.models.expression_network import ExpressionNetwork
 from nphm_core.models.marching import extract_mesh_dense
@@ -41,7 +44,7 @@ def toy_model(tmp_path_factory) -> HeadModel:
         trainer.network.identity_features(trainer.codes.weight[:1].detach()).shape[1],
     )
     codes = torch.randn(6, 4, generator=torch.Generator().manual_seed(1)) * 0.1
-    bounds = np.array([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]], dtype=np.float32)
+    bounds = np.array([[-0.6, -0.6, -0.6], [0.6, 0.6, 0.6]], dtype=np.float32)  # the spheres, radius <= 0.42, and room
     model = HeadModel(
         trainer.network, trainer.codes.weight.detach().clone(), [s.subject for s in subjects], bounds,
         expression, codes, [f"{i}/smile" for i in range(6)], {"model": "toy"},
@@ -140,3 +143,31 @@ def test_the_readme_example_runs_as_written(toy_model, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     exec(compile(example, "README.md", "exec"), {})
     assert load_scan(tmp_path / "head.ply").vertices.shape[0] > 100
+
+
+def test_fitting_its_own_sample_gives_back_the_surface(toy_model):
+    """A head drawn from the model, meshed, sampled and fitted again (points given in a
+    'scanner' frame, mm, with the similarity): the refit surface matches the drawn one."""
+    drawn = toy_model.sample_identity(1, seed=3)[0]
+    surface = toy_model.mesh(drawn, resolution=64)
+    points = sample_surface(surface.vertices, np.asarray(surface.faces), 3000, np.random.default_rng(0)).points
+    to_canonical = Similarity(0.004, random_rotation(np.random.default_rng(2)), np.array([0.1, -0.2, 0.05]))
+    raw = (points - to_canonical.translation) @ to_canonical.rotation / to_canonical.scale
+    params = EvaluateFitParams(identity_steps=300, learning_rate=0.01, batch_points=0)
+    fitted = toy_model.fit(raw, similarity=to_canonical, units="mm", params=params, resolution=64)
+    assert np.median(fitted.residual_mm[0]) < 0.5
+    refit = fitted.meshes[0]
+    back = np.abs(toy_model.sdf(refit.vertices[::5], drawn)).mean() * 250
+    assert back < 0.5, back
+    spread = toy_model.identity_distribution.std.norm()
+    # Measured: residual median 0.05 mm, drawn surface to refit 0.07 mm, code 0.2 spreads away.
+    assert (fitted.identity - drawn).norm() < 0.5 * spread
+
+
+def test_points_in_the_wrong_unit_or_frame_fail_with_one_line(toy_model):
+    points = toy_model.mesh(toy_model.identity_codes[0], resolution=33).vertices
+    raw_mm = points / 0.004
+    with pytest.raises(ScanError, match=r"observation 0: spans .* cannot be right; give its landmarks or similarity"):
+        toy_model.fit(raw_mm, units="mm")  # no similarity: taken as canonical, 250x too large
+    with pytest.raises(ScanError, match="observation 0: spans"):
+        toy_model.fit(raw_mm / 1000.0, similarity=Similarity(0.004, np.eye(3), np.zeros(3)), units="mm")
