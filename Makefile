@@ -67,6 +67,7 @@ bench: setup
 	$(BIN)/python -m bench.identity_network --out bench/results/identity_network.json
 	$(BIN)/python -m bench.marching --out bench/results/marching.json
 	$(BIN)/python -m bench.fitting --out bench/results/fitting.json
+	$(BIN)/python -m bench.head_model --out bench/results/head_model.json
 	if [ -f $(ICT_NPZ) ]; then $(BIN)/python -m bench.frontend --source ict --out bench/results/frontend_ict.json; \
 	else echo "ICT-FaceKit not found at $(ICT_NPZ): ICT benchmark skipped"; fi
 

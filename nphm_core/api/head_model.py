@@ -31,6 +31,7 @@ from nphm_core.core.atomic import atomic_path, write_json
 from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.layout import Layout
 from nphm_core.core.morphable import LANDMARKS_USED, template_model
+from nphm_core.core.render import Camera
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
 from nphm_core.frontend.backproject import MM_PER_UNIT, check_units
@@ -323,6 +324,24 @@ class HeadModel:
         return self.mesh(onto, expression, resolution)
 
     # fitting ------------------------------------------------------------------------------
+    @staticmethod
+    def depth_points(depth: np.ndarray, camera: Camera) -> np.ndarray:
+        """(N, 3) points of a depth map's valid pixels, in the frame ``camera`` maps from.
+
+        Args:
+            depth: (H, W) depth along the optical axis (0 or NaN where nothing was seen),
+                in the units the points should have.
+            camera: the depth camera: intrinsics K, and R, t with ``x_cam = R x + t``
+                (identity R and zero t: the points stay in the camera frame).
+        """
+        depth = np.asarray(depth, dtype=np.float64)
+        if depth.shape != (camera.height, camera.width):
+            raise ValueError(f"depth is {depth.shape}, the camera's image is {(camera.height, camera.width)}")
+        rows, cols = np.nonzero(np.nan_to_num(depth) > 0)
+        rays = camera.pixel_rays(np.column_stack([cols, rows]).astype(np.float64))
+        return camera.centre + rays * depth[rows, cols, None]
+
+
     def similarity_from_landmarks(self, landmarks: np.ndarray, units: str = "mm", source: str = "observation") -> Similarity:
         """raw -> canonical similarity from an observation's (68, 3) iBUG landmarks (NaN
         rows: not seen), as ``rigid_align`` fits it; ScanError when its scale says the

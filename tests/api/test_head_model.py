@@ -19,8 +19,10 @@ from toy_training import identity_trainer, sphere_project
 from nphm_core.api import HeadModel
 from nphm_core.api.head_model import lattice_for
 from nphm_core.core.errors import ParamsError, ScanError
-from nphm_core.core.scan_io import load_scan
+from nphm_core.core.render import RenderParams, frontal_camera, render_scan
+from nphm_core.core.scan_io import Scan, load_scan
 from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.surface_metrics import sample_surface
 from nphm_core.models.config import ExpressionModelParams
@@ -171,3 +173,14 @@ def test_points_in_the_wrong_unit_or_frame_fail_with_one_line(toy_model):
         toy_model.fit(raw_mm, units="mm")  # no similarity: taken as canonical, 250x too large
     with pytest.raises(ScanError, match="observation 0: spans"):
         toy_model.fit(raw_mm / 1000.0, similarity=Similarity(0.004, np.eye(3), np.zeros(3)), units="mm")
+
+
+def test_a_depth_maps_points_lie_on_the_surface_it_was_rendered_from(toy_model):
+    mesh = toy_model.mesh(toy_model.identity_codes[0], resolution=33)
+    scan = Scan(vertices=np.asarray(mesh.vertices) * 250.0, faces=np.asarray(mesh.faces))  # mm
+    camera = frontal_camera(scan.vertices, RenderParams(width=96, height=96))
+    depth = render_scan(scan, camera, shading=0.0).depth
+    points = HeadModel.depth_points(depth, camera)
+    assert len(points) == int((depth > 0).sum()) > 500
+    _, distance, _ = closest_points(MeshRaycaster(scan.vertices, scan.faces), points)
+    assert distance.max() < 1e-3  # mm
