@@ -89,12 +89,20 @@ def main(argv: list[str] | None = None) -> None:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
+        if args.model_dir and not (args.model_dir / "model.json").exists():
+            raise ParamsError(
+                f"--model-dir {args.model_dir}: no model folder there (no model.json); "
+                "`python -m stages.head_model save <folder>` makes one from a trained project"
+            )
         model = HeadModel.load(args.model_dir) if args.model_dir else HeadModel.load(args.root.resolve(), args.model)
         if args.command == "save":
             print(f"head_model: model folder {model.save(args.out)}")
             return
         if args.resolution < 2:
             raise ParamsError(f"--resolution must be at least 2, got {args.resolution}")
+        for option in ("count", "steps"):
+            if getattr(args, option, 1) < 1:
+                raise ParamsError(f"--{option} must be at least 1, got {getattr(args, option)}")
         renders, codes = [], {}
         for name, (identity, expression) in _heads(model, args).items():
             mesh = model.mesh(identity, expression, args.resolution)

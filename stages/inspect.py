@@ -11,23 +11,37 @@ import sys
 from pathlib import Path
 
 from nphm_core.core.inspect import format_summary, summarise, write_contact_sheet
-from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.layout import Layout, ScanId, SubjectId, safe_name
 from nphm_core.core.params import load_params_file, parse_section
+from nphm_core.core.runner import read_record, read_report
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.metrics import scan_quality
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m stages.inspect", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("scan", help="<subject>/<expression>")
+    parser.add_argument("scan", help="<subject>/<expression> (the folder names or their safe ids; <subject>/- for a subject folder that failed)")
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root")
     args = parser.parse_args(argv)
-    try:
-        scan = ScanId.parse(args.scan)
-    except ValueError as error:
-        parser.error(str(error))
     layout = Layout(args.root.resolve())
+    acquired = {record.item: record for record in read_report(layout, "acquire").records}
+    wanted = "/".join(safe_name(part) for part in args.scan.strip("/").split("/"))
+    if "/" not in wanted and f"{wanted}/-" in acquired:
+        wanted = f"{wanted}/-"
+    if wanted in acquired and not acquired[wanted].ok and wanted.endswith("/-"):
+        print(f"subject {wanted[:-2]}: acquire: {acquired[wanted].status} - {acquired[wanted].reason}")  # a folder, not a scan
+        return
+    if wanted not in acquired:
+        known = ", ".join(sorted(acquired)[:8]) + (" ..." if len(acquired) > 8 else "")
+        print(f"inspect: no scan {args.scan!r} in {layout.report('acquire')} (its scans: {known or 'none yet'})", file=sys.stderr)
+        raise SystemExit(2)
+    scan = ScanId.parse(wanted)
     summaries = summarise(layout, scan)
+    # flame_fit works per subject: its record is the subject's.
+    subject_record = read_record(layout.subject_record("flame_fit", SubjectId(scan.subject)))
+    for summary in summaries:
+        if summary.stage == "flame_fit" and subject_record is not None:
+            summary.status, summary.reason, summary.values = subject_record.status, subject_record.reason, subject_record.values
     print(format_summary(scan, summaries, layout.root))
     params = layout.root / "params.yaml"
     subdivisions = parse_section(load_params_file(params) if params.exists() else {}, "arap_refine", ArapRefineParams).subdivisions

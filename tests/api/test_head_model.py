@@ -136,6 +136,13 @@ def test_the_cli_round_trips_a_model_folder_copied_elsewhere(toy_model, tmp_path
         head_model.main(["--model-dir", str(moved), "mesh", str(out / "none"), "--identity", "nobody"])
     assert stopped.value.code == 2
     assert capsys.readouterr().err.strip().startswith("head_model: no training subject 'nobody'; the model has 4: 000, 001")
+    for bad in (["sample", str(out / "none"), "--count", "0"], ["interpolate", str(out / "none"), "--identity", "0", "--to", "1", "--steps", "0"]):
+        with pytest.raises(SystemExit) as stopped:
+            head_model.main(["--model-dir", str(moved), *bad])
+        assert stopped.value.code == 2 and "must be at least 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stopped:
+        head_model.main(["--model-dir", str(tmp_path / "no_model"), "sample", str(out / "none")])
+    assert stopped.value.code == 2 and "`python -m stages.head_model save <folder>` makes one" in capsys.readouterr().err
 
 
 def test_the_readme_example_runs_as_written(toy_model, tmp_path, monkeypatch):
