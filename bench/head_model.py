@@ -53,11 +53,11 @@ def main() -> None:
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        model, source = HeadModel.load(args.root, "nphm"), "the project's trained nphm model"
+        model, source = HeadModel.from_project(args.root, "nphm"), "the project's trained nphm model"
     except ParamsError as error:
         logger.warning("%s; timing an untrained network instead", error)
         model, source = untrained_model(), "an untrained network at the protocol's sizes (no trained model found)"
-    code = model.identity_distribution.mean
+    code = model.identity_codes.mean(dim=0)
     timings, faces = {}, {}
     for resolution in (128, 256):
         started = time.perf_counter()

@@ -89,12 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        if args.model_dir and not (args.model_dir / "model.json").exists():
-            raise ParamsError(
-                f"--model-dir {args.model_dir}: no model folder there (no model.json); "
-                "`python -m stages.head_model save <folder>` makes one from a trained project"
-            )
-        model = HeadModel.load(args.model_dir) if args.model_dir else HeadModel.load(args.root.resolve(), args.model)
+        model = HeadModel.load(args.model_dir) if args.model_dir else HeadModel.from_project(args.root.resolve(), args.model)
         if args.command == "save":
             print(f"head_model: model folder {model.save(args.out)}")
             return

@@ -215,7 +215,7 @@ def _chamfer_mm(vertices: np.ndarray, faces: np.ndarray, target: np.ndarray) -> 
 
 def _api_fit_matches_evaluate(root: Path, scan: ScanId) -> None:
     layout = Layout(root)
-    model = HeadModel.load(root, "nphm")
+    model = HeadModel.from_project(root, "nphm")
     canonical = np.load(layout.evaluation_input(scan))["points"]
     transform = read_transform(layout, scan)
     raw_points = (canonical - transform.translation) @ transform.rotation / transform.scale  # scanner frame, mm

@@ -2,7 +2,7 @@
 
     from nphm_core.api import HeadModel
 
-    model = HeadModel.load("data", "nphm")          # the pipeline's artifacts, or a model folder
+    model = HeadModel.from_project(".")              # the pipeline's artifacts; HeadModel.load(folder) for a model folder
     identity = model.sample_identity(1, seed=0)[0]   # (D,) from the training codes' Gaussian
     smile = model.expression_codes[2]                # a training expression code
     mesh = model.mesh(identity, smile, resolution=128)
@@ -46,7 +46,7 @@ from nphm_core.models.expression_network import ExpressionNetwork, invert_deform
 from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.models.marching import extract_mesh
 from nphm_core.models.train_expression import load_expression_model
-from nphm_core.models.train_identity import load_identity_model, sdf_function
+from nphm_core.models.train_identity import load_identity_model, sample_codes, sdf_function
 from nphm_core.models.training import TrainingError
 
 logger = logging.getLogger(__name__)
@@ -56,24 +56,6 @@ FORMAT = "nphm-head-model/1"
 
 COARSEST_LATTICE = 17
 """Marching cubes start on a lattice of at least this many points per axis."""
-
-
-@dataclasses.dataclass(frozen=True)
-class CodeDistribution:
-    """A diagonal Gaussian fitted to training codes: mean and std, (D,) float32 each."""
-
-    mean: torch.Tensor
-    std: torch.Tensor
-
-    @classmethod
-    def of(cls, codes: torch.Tensor) -> CodeDistribution:
-        std = codes.std(dim=0) if len(codes) > 1 else torch.zeros_like(codes[0])
-        return cls(codes.mean(dim=0), std)
-
-    def sample(self, count: int, seed: int) -> torch.Tensor:
-        """(count, D) codes drawn from the Gaussian, the same for the same seed."""
-        noise = torch.randn((count, len(self.mean)), generator=torch.Generator().manual_seed(seed))
-        return self.mean + noise.to(self.mean) * self.std
 
 
 @dataclasses.dataclass
@@ -171,30 +153,22 @@ class HeadModel:
         self.scans = list(scans or [])
         self.card = dict(card or {})
         self.landmarks = None if landmarks is None else np.asarray(landmarks, dtype=np.float64)
-        self.identity_distribution = CodeDistribution.of(self.identity_codes)
-        self.expression_distribution = (
-            CodeDistribution.of(self.expression_codes) if len(self.expression_codes) else None
-        )
 
     # loading and saving -------------------------------------------------------------------
     @classmethod
-    def load(cls, path: Path | str, model: str = "nphm") -> HeadModel:
-        """A model folder written by :meth:`save`, or the pipeline's artifacts.
+    def from_project(cls, root: Path | str, model: str = "nphm") -> HeadModel:
+        """The model the pipeline trained in the project at ``root`` (``train_identity`` /
+        ``train_expression`` done; an identity model alone loads with a warning).
 
         Args:
-            path: a model folder (holds ``model.json``), a project root or its ``data/``
-                folder (``train_identity`` / ``train_expression`` done).
-            model: which of the pipeline's models (``nphm`` or ``npm``) to take from a project.
+            root: the project root, or its ``data/`` folder.
+            model: ``nphm`` or ``npm``.
 
         Raises:
-            ParamsError: nothing loadable at ``path`` (one line: what is missing and which
-                stage makes it).
+            ParamsError: no trained identity model there (one line naming the stage that makes it).
         """
-        path = Path(path)
-        if (path / "model.json").exists():
-            return cls._load_folder(path)
-        root = path.parent if path.name == "data" else path
-        layout = Layout(root)
+        path = Path(root)
+        layout = Layout(path.parent if path.name == "data" else path)
         try:
             identity = load_identity_model(layout, model)
         except TrainingError as error:
@@ -215,7 +189,18 @@ class HeadModel:
         )  # fmt: skip
 
     @classmethod
-    def _load_folder(cls, folder: Path) -> HeadModel:
+    def load(cls, folder: Path | str) -> HeadModel:
+        """A model folder written by :meth:`save`, on any machine (no project needed).
+
+        Raises:
+            ParamsError: no model folder there, or one of another format (one line).
+        """
+        folder = Path(folder)
+        if not (folder / "model.json").exists():
+            raise ParamsError(
+                f"{folder}: no model folder (no model.json); `python -m stages.head_model save <folder>` makes one "
+                "from a trained project (HeadModel.from_project loads a project's model directly)"
+            )
         description = json.loads((folder / "model.json").read_text())
         if description.get("format") != FORMAT:
             raise ParamsError(f"{folder / 'model.json'}: format {description.get('format')!r}, expected {FORMAT!r}")
@@ -248,8 +233,8 @@ class HeadModel:
             "identity": {
                 "network": self.identity.config.model_dump(mode="json"),
                 "subjects": self.subjects,
-                "code_mean": self.identity_distribution.mean.tolist(),
-                "code_std": self.identity_distribution.std.tolist(),
+                "code_mean": self.identity_codes.mean(dim=0).tolist(),
+                "code_std": self.identity_codes.std(dim=0).tolist(),
             },
             "card": self.card,
         }
@@ -261,8 +246,8 @@ class HeadModel:
                 "network": self.expression.config.model_dump(mode="json"),
                 "identity_features": self.expression.identity_feature_count,
                 "scans": self.scans,
-                "code_mean": self.expression_distribution.mean.tolist(),
-                "code_std": self.expression_distribution.std.tolist(),
+                "code_mean": self.expression_codes.mean(dim=0).tolist(),
+                "code_std": self.expression_codes.std(dim=0).tolist(),
             }
         with atomic_path(folder / "weights.pt") as tmp:
             torch.save(weights, tmp)
@@ -272,14 +257,14 @@ class HeadModel:
 
     # codes ----------------------------------------------------------------------------------
     def sample_identity(self, count: int, seed: int = 0) -> torch.Tensor:
-        """(count, D) identity codes from the training codes' Gaussian."""
-        return self.identity_distribution.sample(count, seed)
+        """(count, D) identity codes from the training codes' Gaussian (as the training
+        stage's sample previews draw them)."""
+        return sample_codes(self.identity_codes, count, seed)
 
     def sample_expression(self, count: int, seed: int = 0) -> torch.Tensor:
         """(count, d) expression codes from the training codes' Gaussian."""
-        if self.expression_distribution is None:
-            raise ValueError("this model has no expression model")
-        return self.expression_distribution.sample(count, seed)
+        self._expression_network()
+        return sample_codes(self.expression_codes, count, seed)
 
     @staticmethod
     def interpolate(a: torch.Tensor, b: torch.Tensor, t: float | np.ndarray) -> torch.Tensor:
@@ -311,12 +296,18 @@ class HeadModel:
         extracted = extract_mesh(
             sdf_function(self.identity, identity.float()), self.bounds[0], self.bounds[1], fine, coarse_resolution=coarse
         )
-        vertices = extracted.vertices
-        if expression is not None and len(vertices):
-            with torch.no_grad():
-                canonical = torch.as_tensor(vertices, dtype=torch.float32)[None]
-                vertices = self._expression_network().deform(canonical, expression.float()[None], self._features(identity))[0].numpy()
-        return trimesh.Trimesh(vertices=np.asarray(vertices, dtype=np.float64), faces=extracted.faces, process=False)
+        neutral = trimesh.Trimesh(vertices=np.asarray(extracted.vertices, dtype=np.float64), faces=extracted.faces, process=False)
+        return neutral if expression is None else self.pose(neutral, identity, expression)
+
+    def pose(self, neutral: trimesh.Trimesh, identity: torch.Tensor, expression: torch.Tensor) -> trimesh.Trimesh:
+        """``neutral`` (the canonical mesh of ``identity``) carried by the forward deformation
+        of ``expression``: one marching cubes serves every expression of a person."""
+        if not len(neutral.vertices):
+            return neutral
+        with torch.no_grad():
+            canonical = torch.as_tensor(neutral.vertices, dtype=torch.float32)[None]
+            posed = self._expression_network().deform(canonical, expression.float()[None], self._features(identity))[0]
+        return trimesh.Trimesh(vertices=posed.double().numpy(), faces=neutral.faces, process=False)
 
     def transfer(self, expression: torch.Tensor, onto: torch.Tensor, resolution: int = 128) -> trimesh.Trimesh:
         """Another person's expression on the head of ``onto``: the deformation takes the
@@ -402,16 +393,16 @@ class HeadModel:
         for index, points in enumerate(canonical):
             self._check_extent(points, f"observation {index}", units)
         params = params or EvaluateFitParams()
-        identity = fit_identity(self.identity, torch.as_tensor(canonical[0]), self.identity_distribution.mean, params, seed).code
+        identity = fit_identity(self.identity, torch.as_tensor(canonical[0]), self.identity_codes.mean(dim=0), params, seed).code
         codes: list[torch.Tensor | None] = [None]
         for points in canonical[1:]:
             if expressions and self.expression is not None:
-                start = self.expression_distribution.mean
+                start = self.expression_codes.mean(dim=0)
                 codes.append(fit_expression(self.identity, identity, self.expression, torch.as_tensor(points), start, params, seed).code)
             else:
                 codes.append(None)
         neutral = self.mesh(identity, None, resolution)
-        meshes = [neutral if code is None else self.mesh(identity, code, resolution) for code in codes]
+        meshes = [neutral if code is None else self.pose(neutral, identity, code) for code in codes]
         residual = [
             closest_points(MeshRaycaster(mesh.vertices, np.asarray(mesh.faces)), points.astype(np.float64))[1] * MM_PER_CANONICAL_UNIT
             for mesh, points in zip(meshes, canonical)

@@ -116,7 +116,7 @@ def test_a_transferred_expression_poses_the_other_head_where_its_posed_sdf_is_ze
 
 def test_a_folder_without_a_model_names_the_stage_that_makes_it(tmp_path):
     with pytest.raises(ParamsError, match=r"no trained nphm identity model .*`dvc repro train_identity` makes it"):
-        HeadModel.load(tmp_path)
+        HeadModel.from_project(tmp_path)
 
 
 def test_the_cli_round_trips_a_model_folder_copied_elsewhere(toy_model, tmp_path, capsys):
@@ -168,7 +168,7 @@ def test_fitting_its_own_sample_gives_back_the_surface(toy_model):
     refit = fitted.meshes[0]
     back = np.abs(toy_model.sdf(refit.vertices[::5], drawn)).mean() * 250
     assert back < 0.5, back
-    spread = toy_model.identity_distribution.std.norm()
+    spread = toy_model.identity_codes.std(dim=0).norm()
     # Measured: residual median 0.05 mm, drawn surface to refit 0.07 mm, code 0.2 spreads away.
     assert (fitted.identity - drawn).norm() < 0.5 * spread
 
