@@ -45,7 +45,7 @@ ICT_PROTOCOL := -S data.source=ict -S data.ict_path=$(abspath $(ICT_NPZ)) -S dat
 	-S train_identity.optimiser.steps=2000 -S train_identity.optimiser.halve_every=700 \
 	-S train_identity.batch_subjects=8 -S train_expression.optimiser.steps=2000 \
 	-S train_expression.optimiser.halve_every=700 -S train_expression.batch_scans=16 \
-	-S evaluate.fit.identity_steps=600 -S evaluate.fit.expression_steps=300 \
+	-S evaluate.fit.identity_steps=200 -S evaluate.fit.expression_steps=300 \
 	-S evaluate.fit.batch_points=1000
 
 repro-ict: setup

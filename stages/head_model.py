@@ -1,36 +1,51 @@
 """Use a trained model from the command line: save a model folder that travels, sample
 random heads, mesh a training subject (with an expression), interpolate two identities,
-transfer an expression onto another head.
+transfer an expression onto another head, fit the model to your own scans of a person.
 
     python -m stages.head_model save my_model/              # from this project's data/
     python -m stages.head_model sample out/ --count 8 --model-dir my_model/
     python -m stages.head_model mesh out/ --identity 003 --expression 001/smile --resolution 256
     python -m stages.head_model interpolate out/ --identity 000 --to 003 --steps 5
     python -m stages.head_model transfer out/ --expression 001/smile --identity 003
+    python -m stages.head_model fit out/ person/ --units auto --mode joint
 
 Meshes go to ``<out>/*.ply`` (canonical frame, NPHM units), the codes of each to
 ``<out>/codes.json``, renders of them all to ``<out>/sheet.png``; every file is written
-atomically. A tool, not a DVC stage: it reads the training stages' artifacts (or a model
+atomically. ``fit`` takes scan files (PLY/OBJ meshes or point clouds, ``.npy`` (N, 3)
+points) or a folder of them, one person, the first by name the neutral one; it writes
+each fitted mesh twice, ``<scan>.ply`` in the scan's own frame and units and
+``<scan>_canonical.ply``, and ``codes.json`` with the codes, the residuals, the similarity
+and the landmarks it used. A tool, not a DVC stage: it reads the training stages' artifacts (or a model
 folder) and writes where it is told.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
+import trimesh
 
 from nphm_core.api import HeadModel
 from nphm_core.core.atomic import atomic_path, write_json
-from nphm_core.core.errors import ParamsError, WriteError
+from nphm_core.core.errors import ParamsError, ScanError, WriteError
 from nphm_core.core.previews import grid, label, render_mesh, save_png
+from nphm_core.core.scan_io import SCAN_SUFFIXES, Scan, load_observation
+from nphm_core.evaluation.config import EvaluateFitParams
+
+OBSERVATION_SUFFIXES = (*SCAN_SUFFIXES, ".npy")
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m stages.head_model", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m stages.head_model", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+        allow_abbrev=False,
+    )  # fmt: skip
     parser.add_argument("--model-dir", type=Path, help="a model folder (from `save`); default: this project's trained model")
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root whose data/ holds the trained model")
     parser.add_argument("--model", default="nphm", choices=["nphm", "npm"], help="which of the project's models")
@@ -57,7 +72,103 @@ def _parser() -> argparse.ArgumentParser:
         if name == "interpolate":
             command.add_argument("--to", required=True, help="the other training subject")
             command.add_argument("--steps", type=int, default=5, help="heads from one to the other, both included")
+    fit = commands.add_parser("fit", help="fit the model to scans of one person (the first: the neutral expression)")
+    fit.add_argument("out", type=Path, help="folder for the fitted meshes, codes.json and sheet.png")
+    fit.add_argument("scans", type=Path, nargs="+", help="scan files, or one folder of them")
+    fit.add_argument("--units", default="auto", choices=["auto", "um", "mm", "cm", "m"], help="the scans' units (auto: estimated from the face)")
+    fit.add_argument("--mode", default="sequential", choices=["identity", "sequential", "joint"], help="identity alone (first scan), identity then each expression, or all jointly")
+    fit.add_argument("--landmarks", type=Path, help="(68, 3) iBUG landmarks of the first scan (.npy or .json), its frame and units; default: found on its render")
+    fit.add_argument("--identity-steps", type=int, default=300, help="Adam steps of the identity (and joint) fit")
+    fit.add_argument("--expression-steps", type=int, default=300, help="Adam steps of each expression fit")
+    fit.add_argument("--points", type=int, default=5000, help="points fitted per scan (mesh surface samples); 1000 of them per step")
+    fit.add_argument("--resolution", type=int, default=128, help="marching cubes points per axis (at least)")
+    fit.add_argument("--seed", type=int, default=0, help="seed of the samples and the point subsets")
     return parser
+
+
+def _scan_files(paths: list[Path]) -> list[Path]:
+    """The scans of one person: the files given, or the scan files of one folder by name."""
+    if len(paths) == 1 and paths[0].is_dir():
+        files = sorted(path for path in paths[0].iterdir() if path.suffix.lower() in OBSERVATION_SUFFIXES)
+        if not files:
+            raise ParamsError(f"{paths[0]}: no scan files ({', '.join(OBSERVATION_SUFFIXES)})")
+        return files
+    for path in paths:
+        if not path.is_file():
+            raise ParamsError(f"{path}: no such scan file")
+        if path.suffix.lower() not in OBSERVATION_SUFFIXES:
+            raise ParamsError(f"{path}: unsupported format (expected {', '.join(OBSERVATION_SUFFIXES)})")
+    return paths
+
+
+def _read_observation(path: Path) -> Scan | np.ndarray:
+    """A mesh as a :class:`Scan` (colours kept), a point cloud as (N, 3) points."""
+    if path.suffix.lower() != ".npy":
+        return load_observation(path)
+    try:
+        points = np.asarray(np.load(path), dtype=np.float64)
+    except (OSError, ValueError) as error:
+        raise ScanError(f"{path}: cannot read points ({error})") from None
+    if points.ndim != 2 or points.shape[1] != 3 or not len(points) or not np.isfinite(points).all():
+        raise ScanError(f"{path}: expected finite (N, 3) points, got {points.shape}")
+    return points
+
+
+def _read_landmarks(path: Path) -> np.ndarray:
+    try:
+        values = np.load(path) if path.suffix.lower() == ".npy" else json.loads(path.read_text())
+        landmarks = np.array([[np.nan] * 3 if p is None else p for p in values], dtype=np.float64)
+    except (OSError, ValueError, TypeError) as error:
+        raise ParamsError(f"{path}: cannot read landmarks ({error})") from None
+    if landmarks.shape != (68, 3):
+        raise ParamsError(f"{path}: expected (68, 3) iBUG landmarks, got {landmarks.shape}")
+    return landmarks
+
+
+def _fit(model: HeadModel, args: argparse.Namespace) -> int:
+    """Fit the scans, write the meshes, codes.json and sheet.png; the number of meshes."""
+    for option in ("identity_steps", "expression_steps", "points"):
+        if getattr(args, option) < 1:
+            raise ParamsError(f"--{option.replace('_', '-')} must be at least 1, got {getattr(args, option)}")
+    files = _scan_files(args.scans)
+    observations = [_read_observation(path) for path in files]
+    landmarks = _read_landmarks(args.landmarks) if args.landmarks else None
+    params = EvaluateFitParams(
+        identity_steps=args.identity_steps, expression_steps=args.expression_steps, batch_points=min(1000, args.points)
+    )
+    fitted = model.fit(
+        observations, landmarks=landmarks, units=args.units, mode=args.mode, params=params, points=args.points,
+        resolution=args.resolution, seed=args.seed,
+    )  # fmt: skip
+    scans, renders = {}, []
+    to_scan = fitted.similarity
+    for path, mesh, code, residual in zip(files, fitted.meshes, fitted.expressions, fitted.residual_mm):
+        with atomic_path(args.out / f"{path.stem}_canonical.ply") as tmp:
+            mesh.export(tmp)
+        in_scan_frame = (np.asarray(mesh.vertices) - to_scan.translation) @ to_scan.rotation / to_scan.scale
+        with atomic_path(args.out / f"{path.stem}.ply") as tmp:
+            trimesh.Trimesh(in_scan_frame, mesh.faces, process=False).export(tmp)
+        scans[path.stem] = {
+            "scan": str(path),
+            "expression": None if code is None else code.tolist(),
+            "residual_mm_median": float(np.median(residual)),
+            "residual_mm_p95": float(np.percentile(residual, 95)),
+        }
+        renders.append(label(render_mesh(mesh.vertices, mesh.faces), f"{path.stem} {np.median(residual):.2f} mm"))
+    summary = fitted.to_json()
+    write_json(
+        args.out / "codes.json",
+        {
+            "frame": "codes of the canonical NPHM frame; <scan>.ply in the scan's frame and units",
+            "mode": args.mode,
+            "identity": summary["identity"],
+            "scans": scans,
+            "similarity": summary["similarity"],
+            "landmarks": summary["landmarks"],
+        },
+    )
+    save_png(args.out / "sheet.png", grid(renders, min(4, len(renders))))
+    return len(scans)
 
 
 def _pick(names: list[str], codes: torch.Tensor, wanted: str, what: str) -> torch.Tensor:
@@ -93,6 +204,12 @@ def main(argv: list[str] | None = None) -> None:
         if args.command == "save":
             print(f"head_model: model folder {model.save(args.out)}")
             return
+        if args.command == "fit":
+            if args.resolution < 2:
+                raise ParamsError(f"--resolution must be at least 2, got {args.resolution}")
+            count = _fit(model, args)
+            print(f"head_model: {count} fitted meshes (scan frame and canonical), codes.json and sheet.png in {args.out}")
+            return
         if args.resolution < 2:
             raise ParamsError(f"--resolution must be at least 2, got {args.resolution}")
         for option in ("count", "steps"):
@@ -107,7 +224,7 @@ def main(argv: list[str] | None = None) -> None:
             renders.append(label(render_mesh(mesh.vertices, mesh.faces), name))
         write_json(args.out / "codes.json", {"frame": "canonical NPHM units", "heads": codes})
         save_png(args.out / "sheet.png", grid(renders, min(4, len(renders))))
-    except (ParamsError, WriteError, ValueError) as error:
+    except (ParamsError, ScanError, WriteError, ValueError) as error:
         print(f"head_model: {error}", file=sys.stderr)
         raise SystemExit(2 if isinstance(error, ParamsError) else 1) from None
     print(f"head_model: {len(codes)} meshes, codes.json and sheet.png in {args.out}")

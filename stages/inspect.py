@@ -11,9 +11,9 @@ import sys
 from pathlib import Path
 
 from nphm_core.core.inspect import format_summary, summarise, write_contact_sheet
-from nphm_core.core.layout import Layout, ScanId, SubjectId, safe_name
+from nphm_core.core.layout import Layout, ScanId, safe_name
 from nphm_core.core.params import load_params_file, parse_section
-from nphm_core.core.runner import read_record, read_report
+from nphm_core.core.runner import read_report
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.metrics import scan_quality
 
@@ -37,11 +37,6 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(2)
     scan = ScanId.parse(wanted)
     summaries = summarise(layout, scan)
-    # flame_fit works per subject: its record is the subject's.
-    subject_record = read_record(layout.subject_record("flame_fit", SubjectId(scan.subject)))
-    for summary in summaries:
-        if summary.stage == "flame_fit" and subject_record is not None:
-            summary.status, summary.reason, summary.values = subject_record.status, subject_record.reason, subject_record.values
     print(format_summary(scan, summaries, layout.root))
     params = layout.root / "params.yaml"
     subdivisions = parse_section(load_params_file(params) if params.exists() else {}, "arap_refine", ArapRefineParams).subdivisions

@@ -17,12 +17,13 @@ import yaml
 from conftest import PROJECT_ROOT
 from scipy.spatial import cKDTree
 
-from nphm_core.api import HeadModel
+from nphm_core.api import DepthMap, HeadModel
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.render import Camera
 from nphm_core.core.scan_io import load_scan, save_scan
 from nphm_core.evaluation.config import EvaluateFitParams
-from nphm_core.frontend.steps import read_lifted, read_transform
+from nphm_core.frontend.steps import read_lifted, read_rgb, read_transform
 from nphm_core.geometry.surface_metrics import sample_surface
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.sources.acquire import build_template_model
@@ -228,10 +229,30 @@ def _api_fit_matches_evaluate(root: Path, scan: ScanId) -> None:
     through_api = _chamfer_mm(fitted.meshes[0].vertices, np.asarray(fitted.meshes[0].faces), scan_points)
     through_evaluate = _chamfer_mm(evaluated.vertices, evaluated.faces, scan_points)
     assert abs(through_api - through_evaluate) <= 0.1 * through_evaluate, (through_api, through_evaluate)
-    with pytest.raises(ScanError, match="looks like it is in m, not mm"):
+    with pytest.raises(ScanError, match="looks like it is in m, not mm as units= says"):
         model.fit(raw_points / 1000.0, landmarks=raw_landmarks / 1000.0, units="mm", params=params)
     with pytest.raises(ScanError, match=r"observation 0: spans .* its frame or units \(mm\) cannot be right"):
         model.fit(raw_points, units="mm", params=params)
+    _api_front_half_matches_the_stages(model, layout, scan, transform, params)
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a @ b.T) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _api_front_half_matches_the_stages(model, layout: Layout, scan: ScanId, transform, params) -> None:
+    """The raw scan mesh and the render stage's depth map (with its colours), fitted with
+    no landmarks or similarity, find their own: the similarity is rigid_align's."""
+    raw = load_scan(layout.scan_mesh(scan))
+    from_mesh = model.fit(raw, units="auto", mode="identity", params=params, resolution=33)
+    assert _angle_deg(from_mesh.similarity.rotation, transform.rotation) < 1e-6
+    assert from_mesh.similarity.scale == pytest.approx(transform.scale, rel=1e-6)
+    depth = DepthMap(np.load(layout.render_depth(scan)), Camera.load(layout.camera(scan)), read_rgb(layout.render_rgb(scan)))
+    from_depth = model.fit(depth, units="auto", mode="identity", params=params, resolution=33)
+    # Its own frontal framing of the seen half: other pixels, landmarks within a few mm.
+    assert _angle_deg(from_depth.similarity.rotation, transform.rotation) < 3.0
+    assert from_depth.similarity.scale == pytest.approx(transform.scale, rel=0.05)
+    assert np.median(from_depth.residual_mm[0]) < 3.0 * np.median(from_mesh.residual_mm[0]) + 1.0
 
 
 def _nulls(values, path: str = "") -> list[str]:

@@ -27,18 +27,19 @@ import numpy as np
 import torch
 import trimesh
 
+from nphm_core.api.observations import Observation, as_scan, observation_points
 from nphm_core.core.atomic import atomic_path, write_json
 from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.layout import Layout
-from nphm_core.core.morphable import LANDMARKS_USED, template_model
-from nphm_core.core.render import Camera
+from nphm_core.core.morphable import template_model
 from nphm_core.evaluation.config import EvaluateFitParams
-from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
+from nphm_core.evaluation.fit_neural import fit_expression, fit_identity, fit_jointly
+from nphm_core.frontend.alignment import align_landmarks
 from nphm_core.frontend.backproject import MM_PER_UNIT, check_units
 from nphm_core.frontend.config import RigidAlignParams
-from nphm_core.frontend.steps import landmark_weights
+from nphm_core.frontend.scan_landmarks import ScanLandmarks, scan_landmarks
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
-from nphm_core.geometry.similarity import Similarity, robust_umeyama
+from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
 from nphm_core.models.anchors import AnchorLayout
 from nphm_core.models.config import ExpressionModelParams, IdentityModelParams
@@ -64,12 +65,14 @@ class FitResult:
 
     Attributes:
         identity: (D,) the identity code.
-        expressions: one (d,) expression code per observation (None where only the
-            identity was fitted: the first observation, or all with ``expressions=False``).
+        expressions: one (d,) expression code per fitted observation (None for the
+            first, whose surface is the identity's; ``mode="identity"`` fits the first alone).
         meshes: the fitted surface of each observation, canonical frame, NPHM units.
         residual_mm: per observation, each observed point's distance to its fitted mesh
             (mm at the template's scale: canonical frame x 250).
         similarity: raw -> canonical (``x' = s R x + t``) used for the observations.
+        landmarks: (68, 3) the first observation's landmarks the similarity was fitted to
+            (given, or found on its mesh), its frame and units; None with a given similarity.
     """
 
     identity: torch.Tensor
@@ -77,14 +80,21 @@ class FitResult:
     meshes: list[trimesh.Trimesh]
     residual_mm: list[np.ndarray]
     similarity: Similarity
+    landmarks: np.ndarray | None = None
 
     def to_json(self) -> dict:
         return {
             "identity": self.identity.tolist(),
             "expressions": [None if e is None else e.tolist() for e in self.expressions],
             "residual_mm_median": [float(np.median(r)) for r in self.residual_mm],
+            "residual_mm_p95": [float(np.percentile(r, 95)) for r in self.residual_mm],
             "similarity": self.similarity.to_json(),
+            "landmarks": None if self.landmarks is None else np.where(np.isnan(self.landmarks), None, self.landmarks).tolist(),
         }
+
+
+# What HeadModel.fit fits: see its ``mode``.
+FIT_MODES = ("identity", "sequential", "joint")
 
 
 HEAD_EXTENT = (0.25, 3.0)
@@ -315,24 +325,6 @@ class HeadModel:
         return self.mesh(onto, expression, resolution)
 
     # fitting ------------------------------------------------------------------------------
-    @staticmethod
-    def depth_points(depth: np.ndarray, camera: Camera) -> np.ndarray:
-        """(N, 3) points of a depth map's valid pixels, in the frame ``camera`` maps from.
-
-        Args:
-            depth: (H, W) depth along the optical axis (0 or NaN where nothing was seen),
-                in the units the points should have.
-            camera: the depth camera: intrinsics K, and R, t with ``x_cam = R x + t``
-                (identity R and zero t: the points stay in the camera frame).
-        """
-        depth = np.asarray(depth, dtype=np.float64)
-        if depth.shape != (camera.height, camera.width):
-            raise ValueError(f"depth is {depth.shape}, the camera's image is {(camera.height, camera.width)}")
-        rows, cols = np.nonzero(np.nan_to_num(depth) > 0)
-        rays = camera.pixel_rays(np.column_stack([cols, rows]).astype(np.float64))
-        return camera.centre + rays * depth[rows, cols, None]
-
-
     def similarity_from_landmarks(self, landmarks: np.ndarray, units: str = "mm", source: str = "observation") -> Similarity:
         """raw -> canonical similarity from an observation's (68, 3) iBUG landmarks (NaN
         rows: not seen), as ``rigid_align`` fits it; ScanError when its scale says the
@@ -340,74 +332,114 @@ class HeadModel:
         if self.landmarks is None:
             raise ValueError("this model folder has no template landmarks to align to")
         landmarks = np.asarray(landmarks, dtype=np.float64)
-        params = RigidAlignParams()
-        used = LANDMARKS_USED[np.isfinite(landmarks[LANDMARKS_USED]).all(axis=1)]
-        if len(used) < params.min_inliers:
-            raise ScanError(f"{source}: only {len(used)} usable landmarks (need {params.min_inliers})")
-        fit = robust_umeyama(
-            landmarks[used], self.landmarks[used], params.inlier_mm / MM_PER_CANONICAL_UNIT, params.iterations,
-            params.min_inliers, landmark_weights(params.weights)[used],
-        )  # fmt: skip
-        check_units(fit.transform.scale, units, source)
+        if landmarks.shape != (68, 3):
+            raise ValueError(f"landmarks must be (68, 3) iBUG points, got {landmarks.shape}")
+        fit, _ = align_landmarks(landmarks, self.landmarks, RigidAlignParams(), source)
+        check_units(fit.transform.scale, units, source, setting="units=")
         return fit.transform
+
+    def find_landmarks(self, observation: Observation, units: str = "mm", source: str = "observation") -> ScanLandmarks:
+        """(68, 3) iBUG landmarks of a mesh or depth map found as the pipeline finds them
+        on a scan (frontal render, MediaPipe, colourless retries, back-projection), in the
+        observation's frame; ``units="auto"`` estimates its units from them.
+
+        Raises:
+            ScanError: a point cloud (nothing to render), or no face found (one line).
+        """
+        scan = as_scan(observation)
+        if scan is None:
+            raise ScanError(f"{source}: a point cloud has no surface to find landmarks on; give its landmarks or a similarity")
+        if self.landmarks is None:
+            raise ValueError("this model folder has no template landmarks to align to")
+        return scan_landmarks(scan, units, self.landmarks, source)
 
     def fit(
         self,
-        observations: np.ndarray | list[np.ndarray],
+        observations: Observation | list[Observation],
         *,
         landmarks: np.ndarray | None = None,
         similarity: Similarity | None = None,
         units: str = "mm",
-        expressions: bool = True,
+        mode: str = "sequential",
         params: EvaluateFitParams | None = None,
+        points: int = 5000,
         resolution: int = 128,
         seed: int = 0,
     ) -> FitResult:
-        """Fit the model to one person's observations (the evaluation's protocol): the
-        identity to the first (the canonical expression), then, with ``expressions``, an
-        expression code to each of the others.
+        """Fit the model to one person's observations, the first of them the canonical
+        (neutral) expression.
 
         Args:
-            observations: (N, 3) points (a point cloud, a depth map's points, a mesh's
-                vertices or samples), or a list of them (several scans of the person).
+            observations: one observation or a list (several scans of the person), each
+                (N, 3) points (a point cloud), a mesh (``trimesh.Trimesh`` or ``Scan``) or a
+                :class:`DepthMap`, all in one frame and unit.
             landmarks: (68, 3) iBUG landmarks of the first observation, in its frame and
                 units: the similarity into the canonical frame is fitted to them.
-            similarity: raw -> canonical, when known; neither: the points are canonical.
-            units: the observations' units (``um``, ``mm``, ``cm``, ``m``), checked against
-                the similarity's scale.
-            expressions: fit an expression code to every observation after the first.
-            params: the fit's steps, rates and regularisers (default: ``evaluate.fit``'s).
+            similarity: raw -> canonical, when known. With neither, a mesh or depth map
+                finds its own landmarks (:meth:`find_landmarks`); a point cloud is taken
+                to be canonical already.
+            units: the observations' units (``um``, ``mm``, ``cm``, ``m``; ``auto`` when
+                the landmarks are found here), checked against the similarity's scale.
+            mode: ``identity`` (the first observation only), ``sequential`` (the
+                identity on the first, then an expression code on each other; the
+                evaluation's protocol) or ``joint`` (identity and every expression
+                together, the reference's protocol for several scans).
+            params: the fit's steps, rates and regularisers (default: ``evaluate.fit``'s;
+                ``joint`` runs ``identity_steps``).
+            points: most points fitted per observation (meshes: surface samples).
             resolution: of the fitted meshes.
-            seed: of the fits' point subsets.
+            seed: of the samples and the fits' point subsets.
 
         Raises:
-            ScanError: the observations cannot be in the declared units or frame (one line).
+            ScanError: the observations cannot be in the declared units or frame, or no
+                face is found on a mesh (one line).
         """
-        clouds = [np.asarray(o, dtype=np.float64) for o in (observations if isinstance(observations, list) else [observations])]
-        if units not in MM_PER_UNIT:
-            raise ValueError(f"units must be one of {', '.join(MM_PER_UNIT)}, got {units!r}")
+        items = observations if isinstance(observations, list) else [observations]
+        if not items:
+            raise ValueError("fit needs at least one observation")
+        if units not in (*MM_PER_UNIT, "auto"):
+            raise ValueError(f"units must be one of {', '.join(MM_PER_UNIT)} or auto, got {units!r}")
+        if mode not in FIT_MODES:
+            raise ValueError(f"mode must be one of {', '.join(FIT_MODES)}, got {mode!r}")
+        if mode != "identity" and len(items) > 1 and self.expression is None:
+            raise ValueError("this model has no expression model: fit with mode='identity'")
+        found = None
+        if similarity is None and landmarks is None and as_scan(items[0]) is not None:
+            found = self.find_landmarks(items[0], units, "observation 0")
+            landmarks, units = found.points, found.units
+        if units == "auto":
+            raise ValueError("units='auto' needs a mesh or depth map to find the landmarks on; declare the units")
         if similarity is None and landmarks is not None:
-            similarity = self.similarity_from_landmarks(landmarks, units)
+            similarity = self.similarity_from_landmarks(landmarks, units, "observation 0")
         similarity = similarity or Similarity(1.0, np.eye(3), np.zeros(3))
-        canonical = [similarity.apply(cloud).astype(np.float32) for cloud in clouds]
-        for index, points in enumerate(canonical):
-            self._check_extent(points, f"observation {index}", units)
+        fitted = items[:1] if mode == "identity" else items
+        canonical = [
+            similarity.apply(observation_points(item, points, seed + index)).astype(np.float32)
+            for index, item in enumerate(fitted)
+        ]
+        for index, cloud in enumerate(canonical):
+            self._check_extent(cloud, f"observation {index}", units)
         params = params or EvaluateFitParams()
-        identity = fit_identity(self.identity, torch.as_tensor(canonical[0]), self.identity_codes.mean(dim=0), params, seed).code
+        clouds = [torch.as_tensor(cloud) for cloud in canonical]
+        start = self.identity_codes.mean(dim=0)
         codes: list[torch.Tensor | None] = [None]
-        for points in canonical[1:]:
-            if expressions and self.expression is not None:
-                start = self.expression_codes.mean(dim=0)
-                codes.append(fit_expression(self.identity, identity, self.expression, torch.as_tensor(points), start, params, seed).code)
-            else:
-                codes.append(None)
+        if mode == "joint" and len(clouds) > 1:
+            initial = self.expression_codes.mean(dim=0)
+            joint = fit_jointly(self.identity, self.expression, clouds[0], clouds[1:], start, initial, params, seed)
+            identity = joint.identity
+            codes += list(joint.expressions)
+        else:
+            identity = fit_identity(self.identity, clouds[0], start, params, seed).code
+            for cloud in clouds[1:]:
+                initial = self.expression_codes.mean(dim=0)
+                codes.append(fit_expression(self.identity, identity, self.expression, cloud, initial, params, seed).code)
         neutral = self.mesh(identity, None, resolution)
         meshes = [neutral if code is None else self.pose(neutral, identity, code) for code in codes]
         residual = [
-            closest_points(MeshRaycaster(mesh.vertices, np.asarray(mesh.faces)), points.astype(np.float64))[1] * MM_PER_CANONICAL_UNIT
-            for mesh, points in zip(meshes, canonical)
+            closest_points(MeshRaycaster(mesh.vertices, np.asarray(mesh.faces)), cloud.astype(np.float64))[1] * MM_PER_CANONICAL_UNIT
+            for mesh, cloud in zip(meshes, canonical)
         ]
-        return FitResult(identity, codes, meshes, residual, similarity)
+        return FitResult(identity, codes, meshes, residual, similarity, landmarks)
 
     def _check_extent(self, points: np.ndarray, source: str, units: str) -> None:
         if points.ndim != 2 or points.shape[1] != 3 or len(points) < 10:

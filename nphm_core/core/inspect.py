@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nphm_core.core.layout import STAGES, Layout, ScanId
+from nphm_core.core.layout import STAGES, Layout, ScanId, SubjectId
 from nphm_core.core.previews import save_png
 from nphm_core.core.runner import read_record
 
@@ -25,9 +25,11 @@ class StageSummary:
 
 
 def summarise(layout: Layout, scan: ScanId) -> list[StageSummary]:
+    """Each stage's summary for ``scan``; a stage that maps over subjects (``flame_fit``)
+    has no record of the scan's own, and shows its subject's."""
     summaries = []
     for stage in STAGES:
-        record = read_record(layout.record(stage, scan))
+        record = read_record(layout.record(stage, scan)) or read_record(layout.subject_record(stage, SubjectId(scan.subject)))
         folder = layout.scan_dir(stage, scan)
         artifacts = sorted((path, path.stat().st_size) for path in folder.glob("*") if path.is_file() and path.name != "record.json") if folder.is_dir() else []
         preview = layout.preview(stage, scan)

@@ -135,23 +135,32 @@ class MorphableModel:
             raise ValueError("this model has no landmark embedding (FLAME's pickles need landmark_embedding.npy)")
         return barycentric_points(vertices, self.faces, self.landmark_faces, self.landmark_bary)
 
-    def save(self, path: Path | str) -> None:
-        """Write a FLAME-format pickle (atomically)."""
-        joints = self.j_regressor @ self.v_template
-        parents = self.kintree_parents.astype(np.int64).copy()
-        kintree = np.stack([np.where(parents < 0, _FLAME_ROOT_PARENT, parents), np.arange(len(parents))]).astype(np.int64)
-        contour_faces = self.landmark_faces[IBUG68_CONTOUR]
-        payload = {
+    def flame_arrays(self, shapedirs: np.ndarray | None = None) -> dict:
+        """The arrays of a FLAME model file, named and typed as FLAME 2020/2023 have them.
+
+        Args:
+            shapedirs: (V, 3, K) the blendshapes to store, in the layout the file is for
+                (default: this model's own, identity then expression columns).
+        """
+        parents = self.kintree_parents.astype(np.int64)
+        return {
             "v_template": self.v_template,
             "f": self.faces.astype(np.uint32),
-            "shapedirs": self.shapedirs,
+            "shapedirs": self.shapedirs if shapedirs is None else shapedirs,
             "posedirs": self.posedirs,
             "J_regressor": scipy.sparse.csc_matrix(self.j_regressor),
             "weights": self.weights,
-            "kintree_table": kintree,
-            "J": joints,
+            "kintree_table": np.stack([np.where(parents < 0, _FLAME_ROOT_PARENT, parents), np.arange(len(parents))]).astype(np.int64),
+            "J": self.j_regressor @ self.v_template,
             "bs_style": "lbs",
             "bs_type": "lrotmin",
+        }
+
+    def save(self, path: Path | str) -> None:
+        """Write a FLAME-format pickle (atomically), with this project's extras."""
+        contour_faces = self.landmark_faces[IBUG68_CONTOUR]
+        payload = {
+            **self.flame_arrays(),
             "landmark_embedding": {
                 "full_lmk_faces_idx": self.landmark_faces.astype(np.int64)[None],
                 "full_lmk_bary_coords": self.landmark_bary[None],

@@ -61,6 +61,31 @@ def load_scan(path: Path | str) -> Scan:
         ScanError: the file is missing, unreadable, empty, has no faces or no surface,
             has NaN or infinite coordinates, or faces that index missing vertices.
     """
+    mesh, assets = _read_mesh(_checked_file(path))
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+    _check_geometry(path, vertices, faces)
+    return _with_colour(path, Scan(vertices=vertices, faces=faces), mesh.visual, assets)
+
+
+def load_observation(path: Path | str) -> Scan | np.ndarray:
+    """A surface mesh as :func:`load_scan` reads it, or a point cloud's (N, 3) float64
+    vertices (a PLY or OBJ with vertices and no faces).
+
+    Raises:
+        ScanError: as :func:`load_scan`, except for a file without faces.
+    """
+    path = _checked_file(Path(path))
+    try:
+        return load_scan(path)
+    except NoFacesError as error:
+        not_finite = ~np.isfinite(error.points).all(axis=1)
+        if not_finite.any():
+            raise ScanError(f"{path}: {not_finite.sum()} of {len(error.points)} points have NaN or infinite coordinates") from None
+        return error.points
+
+
+def _checked_file(path: Path) -> Path:
     path = Path(path)
     if not path.is_file():
         raise ScanError(f"{path}: scan file not found")
@@ -68,11 +93,15 @@ def load_scan(path: Path | str) -> Scan:
         raise ScanError(f"{path}: unsupported scan format '{path.suffix}' (expected .ply or .obj)")
     if path.stat().st_size == 0:
         raise ScanError(f"{path}: empty file (0 bytes)")
-    mesh, assets = _read_mesh(path)
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
-    _check_geometry(path, vertices, faces)
-    return _with_colour(path, Scan(vertices=vertices, faces=faces), mesh.visual, assets)
+    return path
+
+
+class NoFacesError(ScanError):
+    """A scan file with vertices and no faces; ``points`` (N, 3) float64 holds them."""
+
+    def __init__(self, message: str, points: np.ndarray):
+        super().__init__(message)
+        self.points = points
 
 
 def save_scan(path: Path | str, scan: Scan) -> None:
@@ -164,7 +193,8 @@ def _read_mesh(path: Path) -> tuple[trimesh.Trimesh, _AssetLog]:
         point_count = sum(len(getattr(geometry, "vertices", ())) for geometry in scene.geometry.values())
         if point_count == 0:
             raise ScanError(f"{path}: empty scan, no vertices")
-        raise ScanError(f"{path}: no faces, {point_count} points only (a point cloud or polylines, not a surface mesh)")
+        points = np.concatenate([np.asarray(getattr(g, "vertices", np.zeros((0, 3))), np.float64).reshape(-1, 3) for g in scene.geometry.values()])
+        raise NoFacesError(f"{path}: no faces, {point_count} points only (a point cloud or polylines, not a surface mesh)", points)
     return mesh, assets
 
 

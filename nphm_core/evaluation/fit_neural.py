@@ -15,7 +15,11 @@ in the canonical frame, NPHM units. The networks stay fixed; only latent codes m
       mean_i |SDF_id(x_c,i)| + lambda_ex ||z_ex||^2,    x_c,i + F_ex(x_c,i; z_ex) = x_obs,i,
 
   i.e. the observed points pulled back to the canonical space must lie on the neutral
-  surface. The roots x_c come from Newton's method (:func:`invert_deformation`, warm-started
+  surface.
+- Jointly (:func:`fit_jointly`, the reference's protocol for several scans of a person):
+  the identity code and one expression code per posed scan together, the mean of every
+  scan's data term plus both regularisers; the identity code then also moves the posed
+  scans' canonical points (through the anchors and local codes the deformation sees). The roots x_c come from Newton's method (:func:`invert_deformation`, warm-started
   from the previous step's roots since the code changes little per step) and their gradient
   with respect to z_ex from the implicit function theorem
   (:func:`canonical_points_with_gradient`), so the iterations are never differentiated.
@@ -192,20 +196,140 @@ def fit_expression(
     def loss(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         codes = code[None]
         rows = next(subsets)
-        posed = observed[rows][None]
-        found = invert_deformation(
-            expression, posed, codes, identity_features, iterations=params.root_iterations, initial=roots[rows][None]
+        data, roots[rows] = _posed_data_term(
+            identity, identity_codes, expression, observed[rows], codes, identity_features, roots[rows], params
         )
-        # As in fit_identity: a NaN point would get SDF 0 on the sparse path, not NaN.
-        if not bool(torch.isfinite(found).all()):
-            raise FloatingPointError("canonical correspondences are non-finite")
-        roots[rows] = found[0]
-        canonical = canonical_points_with_gradient(expression, found, posed, codes, identity_features)
-        data = identity(canonical, identity_codes).abs().mean()
         return data + params.expression_regularisation * code.square().sum(), data
 
     code, losses, seconds = _minimise(loss, initial_code, params.expression_steps, params, "expression")
     return ExpressionFit(code=code, losses=losses, seconds=seconds)
+
+
+@dataclasses.dataclass
+class JointFit:
+    """Result of :func:`fit_jointly`.
+
+    Attributes:
+        identity: (D,) fitted identity code, detached.
+        expressions: (P, d_ex) fitted expression codes, one per posed scan, detached.
+        losses: mean data term over the scans (NPHM units) at the codes before each step.
+        seconds: wall time of the fit.
+    """
+
+    identity: torch.Tensor
+    expressions: torch.Tensor
+    losses: list[float]
+    seconds: float
+
+
+def fit_jointly(
+    identity: IdentityNetwork,
+    expression: ExpressionNetwork,
+    neutral: torch.Tensor | None,
+    posed: list[torch.Tensor],
+    initial_identity: torch.Tensor,
+    initial_expression: torch.Tensor,
+    params: EvaluateFitParams,
+    seed: int = 0,
+) -> JointFit:
+    """Identity and expression codes of one person fitted to all of their scans at once.
+
+    Args:
+        identity: trained identity network; fixed.
+        expression: trained expression network; fixed.
+        neutral: (N0, 3) points of the neutral scan, or None (posed scans only).
+        posed: (N_p, 3) points of each posed scan; canonical frame, NPHM units, all on
+            the networks' device and dtype.
+        initial_identity: (D,) start of the identity code.
+        initial_expression: (d_ex,) start of every expression code.
+        params: steps (``identity_steps``), learning rate and its halvings, regularisers,
+            Newton iterations and points per step and scan.
+        seed: seed of the point subsets (scan i draws from seed + i).
+
+    Returns:
+        The codes, the mean data term per step and the wall time.
+
+    Raises:
+        ValueError: no scan, wrong shapes, non-finite inputs; "fit diverged: ..." as the
+            single fits.
+    """
+    scans = ([] if neutral is None else [neutral]) + list(posed)
+    if not scans:
+        raise ValueError("fit_jointly needs at least one scan")
+    for points in scans:
+        _check_points(points)
+    _check_code(initial_identity, identity.code_dim, "initial_identity")
+    expression_dim = expression.config.expression_dim
+    _check_code(initial_expression, expression_dim, "initial_expression")
+    observed = [points.detach() for points in scans]
+    subsets = [_point_subsets(len(points), params.batch_points, seed + i, points.device) for i, points in enumerate(observed)]
+    first_posed = 0 if neutral is None else 1
+    identity_dim = identity.code_dim
+    with torch.no_grad():
+        features = identity.identity_features(initial_identity.detach()[None])
+        roots = [
+            points - expression(points[None], initial_expression.detach()[None], features)[0]
+            for points in observed[first_posed:]
+        ]
+
+    def loss(packed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        identity_code = packed[:identity_dim][None]
+        expression_codes = packed[identity_dim:].view(len(posed), expression_dim)
+        if not bool(torch.isfinite(identity.anchor_positions(identity_code)).all()):
+            raise FloatingPointError("anchor positions are non-finite")
+        identity_features = identity.identity_features(identity_code)
+        data = []
+        for index, points in enumerate(observed):
+            rows = next(subsets[index])
+            if index < first_posed:
+                data.append(identity(points[rows][None], identity_code).abs().mean())
+                continue
+            scan = index - first_posed
+            term, roots[scan][rows] = _posed_data_term(
+                identity, identity_code, expression, points[rows], expression_codes[scan][None], identity_features,
+                roots[scan][rows], params,
+            )  # fmt: skip
+            data.append(term)
+        mean_data = torch.stack(data).mean()
+        regulariser = identity_regulariser(identity, identity_code, params)[0]
+        regulariser = regulariser + params.expression_regularisation * expression_codes.square().sum()
+        return mean_data + regulariser, mean_data
+
+    initial = torch.cat([initial_identity.detach(), initial_expression.detach().repeat(len(posed))])
+    packed, losses, seconds = _minimise(loss, initial, params.identity_steps, params, "joint")
+    return JointFit(packed[:identity_dim], packed[identity_dim:].view(len(posed), expression_dim), losses, seconds)
+
+
+def _posed_data_term(
+    identity: IdentityNetwork,
+    identity_codes: torch.Tensor,
+    expression: ExpressionNetwork,
+    posed: torch.Tensor,
+    expression_codes: torch.Tensor,
+    identity_features: torch.Tensor,
+    roots: torch.Tensor,
+    params: EvaluateFitParams,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """mean |SDF_id(x_c)| of posed points pulled back to the canonical space, and the roots.
+
+    Args:
+        identity, identity_codes: the identity network and (1, D) code (with or without grad).
+        expression, expression_codes: the deformation and its (1, d_ex) code.
+        posed: (n, 3) observed points; roots: (n, 3) their previous roots (the Newton start).
+        identity_features: (1, F) the identity's features for the deformation.
+        params: Newton iterations.
+
+    Returns:
+        (the data term, a scalar with the codes' gradients; the new (n, 3) roots, detached).
+    """
+    found = invert_deformation(
+        expression, posed[None], expression_codes, identity_features, iterations=params.root_iterations, initial=roots[None]
+    )
+    # As in fit_identity: a NaN point would get SDF 0 on the sparse path, not NaN.
+    if not bool(torch.isfinite(found).all()):
+        raise FloatingPointError("canonical correspondences are non-finite")
+    canonical = canonical_points_with_gradient(expression, found, posed[None], expression_codes, identity_features)
+    return identity(canonical, identity_codes).abs().mean(), found[0]
 
 
 def _point_subsets(count: int, batch_points: int, seed: int, device: torch.device) -> Iterator[torch.Tensor]:

@@ -89,6 +89,28 @@ def backproject(
     return LiftedLandmarks(points, status.astype(str))
 
 
+def lift_landmarks(
+    raycaster: MeshRaycaster,
+    camera: Camera,
+    depth: np.ndarray,
+    pixels: np.ndarray,
+    params: BackprojectParams,
+    units: str,
+    canonical: np.ndarray,
+    source: str,
+) -> tuple[LiftedLandmarks, str, float | None]:
+    """:func:`backproject` in declared units, or with ``auto`` in the units estimated from
+    the landmarks' spread against ``canonical`` (68, 3) (the template's, NPHM units).
+
+    Returns:
+        The lifted landmarks, the units used and the estimated mm per unit (None unless ``auto``).
+    """
+    estimate = None
+    if units == "auto":
+        units, estimate = estimate_units(backproject(raycaster, camera, depth, pixels, params, None).points, canonical, source)
+    return backproject(raycaster, camera, depth, pixels, params, MM_PER_UNIT[units]), units, estimate
+
+
 def _near_depth_jump(depth: np.ndarray, pixels: np.ndarray, hit_depth: np.ndarray, radius: int, max_jump: float) -> np.ndarray:
     """(N,) True where the window of ``radius`` px holds empty pixels, or a surface more
     than ``max_jump`` in front of the hit."""
@@ -136,7 +158,7 @@ def estimate_units(lifted: np.ndarray, canonical: np.ndarray, source: str) -> tu
     return unit, float(estimate)
 
 
-def check_units(scale_to_canonical: float, declared: str, source: str) -> None:
+def check_units(scale_to_canonical: float, declared: str, source: str, setting: str = "data.scan_units") -> None:
     """ScanError when a landmark fit's scale says the scan is not in the declared units.
 
     A scan in metres declared as mm has its landmarks 1000x too close together, so the
@@ -144,8 +166,9 @@ def check_units(scale_to_canonical: float, declared: str, source: str) -> None:
 
     Args:
         scale_to_canonical: s of the fitted raw -> canonical similarity.
-        declared: ``data.scan_units``.
+        declared: the declared unit.
         source: the file named in the message.
+        setting: where the unit was declared, for the message.
     """
     implied_mm_per_unit = scale_to_canonical * MM_PER_CANONICAL_UNIT
     guess = min(MM_PER_UNIT, key=lambda unit: abs(np.log(MM_PER_UNIT[unit] / implied_mm_per_unit)))
@@ -153,5 +176,5 @@ def check_units(scale_to_canonical: float, declared: str, source: str) -> None:
     if not 1 / UNIT_TOLERANCE < ratio < UNIT_TOLERANCE:
         raise ScanError(
             f"{source}: the landmarks span {1 / ratio:.3g}x the size of a face in {declared}, so the scan looks like "
-            f"it is in {guess}, not {declared} as data.scan_units says"
+            f"it is in {guess}, not {declared} as {setting} says"
         )

@@ -20,11 +20,12 @@ from nphm_core.core.morphable import LANDMARKS_USED, load_model_cached
 from nphm_core.core.previews import depth_to_rgb, draw_points, save_png, side_by_side
 from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, render_scan
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
-from nphm_core.frontend.backproject import MM_PER_UNIT, backproject, check_units, estimate_units
-from nphm_core.frontend.config import BackprojectParams, LandmarkGroupWeights, LandmarksParams, RigidAlignParams
+from nphm_core.frontend.alignment import align_landmarks
+from nphm_core.frontend.backproject import check_units, lift_landmarks
+from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
 from nphm_core.frontend.landmarks.views import find_face
 from nphm_core.geometry.raycast import MeshRaycaster
-from nphm_core.geometry.similarity import Similarity, robust_umeyama
+from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
 
 
@@ -74,8 +75,7 @@ class LandmarkStep:
             )
         except ScanError as error:
             raise ScanError(f"{self.layout.scan_mesh(scan_id)}: {error}") from None
-        retried = face.facing != "+z" or not face.colours
-        if retried:
+        if face.retried:
             save_png(self.layout.retried_view(scan_id, "rgb.png"), face.render.rgb)
             with atomic_path(self.layout.retried_view(scan_id, "depth.npy")) as tmp:
                 np.save(tmp, face.render.depth)
@@ -89,7 +89,7 @@ class LandmarkStep:
             {
                 "detector": detection.detector,
                 "confidence": detection.confidence,
-                "view": {**face.describe(), "retried": retried},
+                "view": face.describe(),
                 "ibug68_px": detection.ibug68,
                 "raw_px": detection.raw,
             },
@@ -135,10 +135,10 @@ class BackprojectStep:
         view = read_view(self.layout, scan_id)
         pixels = np.asarray(json.loads(self.layout.landmarks_2d(scan_id).read_text())["ibug68_px"], dtype=np.float64)
         raycaster = MeshRaycaster(scan.vertices, scan.faces)
-        units, estimate = self.scan_units, None
-        if units == "auto":
-            units, estimate = estimate_units(backproject(raycaster, view.camera, view.depth, pixels, self.params, None).points, canonical_landmarks(self.layout), str(self.layout.scan_mesh(scan_id)))
-        lifted = backproject(raycaster, view.camera, view.depth, pixels, self.params, MM_PER_UNIT[units])
+        lifted, units, estimate = lift_landmarks(
+            raycaster, view.camera, view.depth, pixels, self.params, self.scan_units, canonical_landmarks(self.layout),
+            str(self.layout.scan_mesh(scan_id)),
+        )  # fmt: skip
         write_json(
             self.layout.landmarks_3d(scan_id),
             {
@@ -171,13 +171,6 @@ def canonical_landmarks(layout: Layout) -> np.ndarray:
     return NPHM_UNITS_PER_METRE * model.landmarks(model.v_template)
 
 
-def landmark_weights(groups: LandmarkGroupWeights) -> np.ndarray:
-    """(68,) per-landmark weights from per-group ones (jaw contour 0)."""
-    weights = np.zeros(68)
-    weights[17:27], weights[27:36], weights[36:48], weights[48:68] = groups.brows, groups.nose, groups.eyes, groups.mouth
-    return weights
-
-
 @dataclasses.dataclass(frozen=True)
 class RigidAlignStep:
     layout: Layout
@@ -186,16 +179,7 @@ class RigidAlignStep:
     def __call__(self, scan_id: ScanId) -> dict:
         target = canonical_landmarks(self.layout)
         points, units = read_lifted(self.layout, scan_id)
-        used = LANDMARKS_USED[np.isfinite(points[LANDMARKS_USED]).all(axis=1)]
-        if len(used) < self.params.min_inliers:
-            raise ScanError(f"{self.layout.landmarks_3d(scan_id)}: only {len(used)} usable landmarks (need {self.params.min_inliers})")
-        try:
-            fit = robust_umeyama(
-                points[used], target[used], self.params.inlier_mm / MM_PER_CANONICAL_UNIT, self.params.iterations,
-                self.params.min_inliers, landmark_weights(self.params.weights)[used],
-            )
-        except ValueError as error:
-            raise ScanError(f"{self.layout.landmarks_3d(scan_id)}: {error}") from None
+        fit, used = align_landmarks(points, target, self.params, str(self.layout.landmarks_3d(scan_id)))
         transform = fit.transform
         check_units(transform.scale, units, str(self.layout.scan_mesh(scan_id)))
         scan = load_scan(self.layout.scan_mesh(scan_id))

@@ -37,7 +37,11 @@ Two evaluation paths use the same parameters:
 
 Both paths project the codes through the code columns of the first and the skip layer once
 per (subject, anchor) instead of concatenating the codes to every point: the same
-arithmetic, done once per anchor rather than once per point.
+arithmetic, done once per anchor rather than once per point. The sparse path adds those
+projections to a member's rows by one matrix product of [p, one-hot (slot, subject)]
+with [position columns; projections] (a few columns more than p alone) rather than by
+gathering a (pairs, hidden) copy of them: the gather and the copy it forces into each
+product cost about a quarter of an evaluation.
 """
 from __future__ import annotations
 
@@ -108,7 +112,20 @@ class IdentityNetwork(torch.nn.Module):
         self.register_buffer("slot_member", torch.from_numpy(slot_member))
         self.register_buffer("slot_sign", torch.from_numpy(slot_sign))
         # Slots ordered by member MLP, so the sparse path enumerates pairs grouped by MLP.
-        self.register_buffer("slot_order", torch.from_numpy(np.argsort(slot_member, kind="stable")))
+        slot_order = np.argsort(slot_member, kind="stable")
+        self.register_buffer("slot_order", torch.from_numpy(slot_order))
+        # Each member's slots (its anchor, both anchors of a shared pair), padded with -1,
+        # and each slot's rank among its member's slots: a pair's one-hot column.
+        self.member_slot_count = int(np.bincount(slot_member).max())
+        member_slots = np.full((self.member_count, self.member_slot_count), -1, dtype=np.int64)
+        slot_rank = np.zeros(anchor_count + 1, dtype=np.int64)
+        for slot in slot_order:
+            rank = int((member_slots[slot_member[slot]] >= 0).sum())
+            member_slots[slot_member[slot], rank] = slot
+            slot_rank[slot] = rank
+        # Derived from the layout, so not in the state dict: checkpoints stay loadable.
+        self.register_buffer("member_slots", torch.from_numpy(member_slots), persistent=False)
+        self.register_buffer("slot_rank", torch.from_numpy(slot_rank), persistent=False)
 
         input_dim = 3 + config.global_dim + config.local_dim
         hidden_inputs = [config.hidden] * (config.layers - 1)
@@ -196,7 +213,10 @@ class IdentityNetwork(torch.nn.Module):
             biases = [bias[member] for bias in self.biases]
             # Zero codes: the code projections are the layer biases.
             position = relative - offsets[member]
-            features = self._member_features(weights, biases, position, biases[0], biases[config.skip_layer]).double()
+            first = torch.addmm(biases[0], position, weights[0][:3])
+            skip_position = weights[config.skip_layer][config.hidden : config.hidden + 3]
+            skip = torch.addmm(biases[config.skip_layer], position, skip_position, alpha=_SKIP_SCALE)
+            features = self._member_features(weights, biases, first, skip).double()
             design = torch.cat([features, features.new_ones(len(features), 1)], dim=1)
             initial = torch.cat([weights[-1][:, 0], biases[-1]]).double()
             normal = design.T @ design
@@ -367,7 +387,6 @@ class IdentityNetwork(torch.nn.Module):
 
         Args as ``_dense_sdf``, with (B, N, K + 1) log blend weights instead of weights.
         """
-        config = self.config
         batch, count = points.shape[:2]
         slots = self.anchor_count + 1
         keep, kept_weights = self._select_members(log_weights)
@@ -376,17 +395,21 @@ class IdentityNetwork(torch.nn.Module):
         pair_slot = self.slot_order[order_position]
         rows_per_member = torch.bincount(self.slot_member[pair_slot], minlength=self.member_count).tolist()
         flat_point = pair_subject * count + pair_point
-        flat_slot = pair_subject * slots + pair_slot
-        pair_anchors = slot_anchors.reshape(-1, 3).index_select(0, flat_slot)
+        pair_anchors = slot_anchors.reshape(-1, 3).index_select(0, pair_subject * slots + pair_slot)
         local = points.reshape(-1, 3).index_select(0, flat_point) - pair_anchors
         local = local * self.slot_sign.index_select(0, pair_slot)
         pair_weights = kept_weights.reshape(-1).index_select(0, flat_point * slots + pair_slot)
+        # [p, one-hot of (slot rank, subject)]: times [position columns; code projections]
+        # it gives p W + projection of the pair's slot and subject.
+        columns = self.member_slot_count * batch
+        one_hot = F.one_hot(self.slot_rank[pair_slot] * batch + pair_subject, columns).to(local.dtype)
+        design = torch.cat([local, one_hot], dim=1)
+        first_stack, skip_stack = self._member_stacks(first_latent, skip_latent)
 
         # split/unbind instead of slicing and indexing per member: their backward is one
         # concatenation, not one zero-filled full-size gradient per member.
-        local_parts = local.split(rows_per_member)
-        first_parts = first_latent.reshape(-1, config.hidden).index_select(0, flat_slot).split(rows_per_member)
-        skip_parts = skip_latent.reshape(-1, config.hidden).index_select(0, flat_slot).split(rows_per_member)
+        design_parts = design.split(rows_per_member)
+        first_stacks, skip_stacks = first_stack.unbind(0), skip_stack.unbind(0)
         weights = [weight.unbind(0) for weight in self.weights]
         biases = [bias.unbind(0) for bias in self.biases]
         member_sdf = []
@@ -395,32 +418,51 @@ class IdentityNetwork(torch.nn.Module):
                 continue
             features = self._member_features(
                 [weight[member] for weight in weights], [bias[member] for bias in biases],
-                local_parts[member], first_parts[member], skip_parts[member],
+                design_parts[member] @ first_stacks[member], design_parts[member] @ skip_stacks[member],
             )
             member_sdf.append(torch.addmm(biases[-1][member], features, weights[-1][member]))
         weighted = torch.cat(member_sdf).squeeze(1) * pair_weights
         return points.new_zeros(batch * count).index_add(0, flat_point, weighted).view(batch, count)
 
-    def _member_features(self, weights, biases, position, first_latent, skip_latent) -> torch.Tensor:
+    def _member_stacks(self, first_latent: torch.Tensor, skip_latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Right-hand sides of the sparse path's design products, one per member MLP.
+
+        Args:
+            first_latent, skip_latent: (B, K + 1, hidden) code projections (``_latent_projections``).
+
+        Returns:
+            (M, 3 + S B, hidden) each, S = ``member_slot_count``: layer 0's position columns
+            (the skip layer's, scaled by 1/sqrt(2)), then the projections of the member's
+            slot of rank r for subject b in row 3 + r B + b (zero for a missing slot).
+        """
+        config = self.config
+        present = (self.member_slots >= 0)[:, :, None, None]
+        gather = self.member_slots.clamp(min=0)
+        stacks = []
+        positions = (self.weights[0][:, :3], _SKIP_SCALE * self.weights[config.skip_layer][:, config.hidden : config.hidden + 3])
+        for position_columns, latent in zip(positions, (first_latent, skip_latent)):
+            member_latent = latent.transpose(0, 1)[gather] * present  # (M, S, B, hidden)
+            stacks.append(torch.cat([position_columns, member_latent.flatten(1, 2)], dim=1))
+        return stacks[0], stacks[1]
+
+    def _member_features(self, weights, biases, first, skip) -> torch.Tensor:
         """Last hidden layer of one member MLP on its rows.
 
         Args:
             weights, biases: that member's per-layer (in, out) weights and (out,) biases.
-            position: (R, 3) member-frame positions p.
-            first_latent, skip_latent: (R, hidden) or (hidden,) code projections of layer 0
-                and of the skip layer (biases included, see ``_latent_projections``).
+            first: (R, hidden) pre-activation of layer 0 (p W_p + code projection).
+            skip: (R, hidden) the skip layer's pre-activation less its hidden columns'
+                term: (p W_p) / sqrt(2) + code projection.
 
         Returns:
             (R, hidden) activations fed to the output layer.
         """
         config = self.config
-        hidden = self._activation(torch.addmm(first_latent, position, weights[0][:3]))
+        hidden = self._activation(first)
         for layer in range(1, config.layers):
             if layer == config.skip_layer:
                 hidden_columns = weights[layer][: config.hidden]
-                position_columns = weights[layer][config.hidden : config.hidden + 3]
-                product = torch.addmm(skip_latent, position, position_columns, alpha=_SKIP_SCALE)
-                hidden = self._activation(torch.addmm(product, hidden, hidden_columns, alpha=_SKIP_SCALE))
+                hidden = self._activation(torch.addmm(skip, hidden, hidden_columns, alpha=_SKIP_SCALE))
             else:
                 hidden = self._activation(torch.addmm(biases[layer], hidden, weights[layer]))
         return hidden

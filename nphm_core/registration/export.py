@@ -20,7 +20,6 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse
 
 from nphm_core.core.atomic import atomic_path, write_json, write_npy
 from nphm_core.core.layout import Layout, ScanId
@@ -41,26 +40,36 @@ def copy_file(source: Path, target: Path) -> None:
         shutil.copyfile(source, tmp)
 
 
+def _numbers(names: list[str]) -> dict[str, str]:
+    """name -> three-digit folder: its own number when every name is one, else its rank."""
+    if all(name.isdigit() for name in names) and len({int(name) for name in names}) == len(names):
+        return {name: f"{int(name):03d}" for name in names}
+    return {name: f"{rank:03d}" for rank, name in enumerate(names)}
+
+
 def export_release(layout: Layout, out: Path, numbered: bool = False) -> dict[str, str]:
     """Write every registered scan as the NPHM release lays it out.
 
     Args:
         layout: the pipeline's artifacts (``arap_refine`` done).
         out: the tree's root.
-        numbered: name folders ``000``, ``001``, ... in sorted order (as the reference
-            code's data manager expects); the map from number to id goes to ``ids.json``.
+        numbered: name folders by number (as the reference code's data manager expects):
+            names that are all numbers already (an NPHM-release folder) keep theirs,
+            zero-padded to three digits; otherwise ``000``, ``001``, ... in sorted order.
+            Subjects, and each subject's expressions, are numbered apart; the map from
+            folder to id goes to ``ids.json``.
 
     Returns:
         ``"<subject>/<expression>"`` folder of each exported scan -> its scan id.
     """
     scans = sorted(ScanId.parse(record.item) for record in read_report(layout, "arap_refine").records if record.ok)
-    subjects = sorted({scan.subject for scan in scans})
+    subjects = _numbers(sorted({scan.subject for scan in scans}))
     exported: dict[str, str] = {}
     for scan in scans:
         subject, expression = scan.subject, scan.expression
         if numbered:
-            own = sorted(s.expression for s in scans if s.subject == scan.subject)
-            subject, expression = f"{subjects.index(subject):03d}", f"{own.index(expression):03d}"
+            own = _numbers(sorted(s.expression for s in scans if s.subject == scan.subject))
+            subject, expression = subjects[subject], own[expression]
         folder = out / subject / expression
         copy_file(layout.aligned_scan(scan), folder / "scan.ply")
         copy_file(layout.flame_mesh(scan), folder / "flame.ply")
@@ -82,29 +91,6 @@ def export_release(layout: Layout, out: Path, numbered: bool = False) -> dict[st
     return exported
 
 
-def flame_payload(model: MorphableModel, shapedirs: np.ndarray) -> dict:
-    """The arrays of a FLAME model file, as FLAME 2020/2023 name and type them.
-
-    Args:
-        model: the model (FLAME frame, metres).
-        shapedirs: (V, 3, K) the blendshapes to store, in the layout the file is for.
-    """
-    parents = model.kintree_parents.astype(np.int64)
-    return {
-        "v_template": model.v_template,
-        "f": model.faces.astype(np.uint32),
-        "shapedirs": shapedirs,
-        "posedirs": model.posedirs,
-        "J_regressor": scipy.sparse.csc_matrix(model.j_regressor),
-        "weights": model.weights,
-        # FLAME files mark the root with the largest uint32 as its parent.
-        "kintree_table": np.stack([np.where(parents < 0, np.iinfo(np.uint32).max, parents), np.arange(len(parents))]).astype(np.int64),
-        "J": model.j_regressor @ model.v_template,
-        "bs_style": "lbs",
-        "bs_type": "lrotmin",
-    }
-
-
 def export_flame(model: MorphableModel, folder: Path) -> None:
     """``FLAME_NEUTRAL.pkl`` and ``flame_static_embedding.pkl`` in ``folder`` (see the module docstring).
 
@@ -119,7 +105,7 @@ def export_flame(model: MorphableModel, folder: Path) -> None:
     shapedirs = np.zeros((model.num_vertices, 3, FLAME_SHAPE_COLUMNS + FLAME_EXPRESSION_COLUMNS))
     shapedirs[:, :, : model.num_shape] = model.shapedirs[:, :, : model.num_shape]
     shapedirs[:, :, FLAME_SHAPE_COLUMNS : FLAME_SHAPE_COLUMNS + model.num_expression] = model.shapedirs[:, :, model.num_shape :]
-    flame = flame_payload(model, shapedirs)
+    flame = model.flame_arrays(shapedirs)
     embedding = {
         "lmk_face_idx": model.landmark_faces[IBUG68_INNER].astype(np.int64),
         "lmk_b_coords": model.landmark_bary[IBUG68_INNER].astype(np.float64),

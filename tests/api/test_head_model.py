@@ -16,7 +16,7 @@ import torch
 from conftest import PROJECT_ROOT, random_rotation
 from toy_training import identity_trainer, sphere_project
 
-from nphm_core.api import HeadModel
+from nphm_core.api import DepthMap, HeadModel
 from nphm_core.api.head_model import lattice_for
 from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.render import RenderParams, frontal_camera, render_scan
@@ -182,12 +182,96 @@ def test_points_in_the_wrong_unit_or_frame_fail_with_one_line(toy_model):
         toy_model.fit(raw_mm / 1000.0, similarity=Similarity(0.004, np.eye(3), np.zeros(3)), units="mm")
 
 
-def test_a_depth_maps_points_lie_on_the_surface_it_was_rendered_from(toy_model):
+def test_a_depth_maps_points_and_mesh_lie_on_the_surface_it_was_rendered_from(toy_model):
     mesh = toy_model.mesh(toy_model.identity_codes[0], resolution=33)
     scan = Scan(vertices=np.asarray(mesh.vertices) * 250.0, faces=np.asarray(mesh.faces))  # mm
     camera = frontal_camera(scan.vertices, RenderParams(width=96, height=96))
     depth = render_scan(scan, camera, shading=0.0).depth
-    points = HeadModel.depth_points(depth, camera)
+    observed = DepthMap(depth, camera)
+    points = observed.points()
     assert len(points) == int((depth > 0).sum()) > 500
-    _, distance, _ = closest_points(MeshRaycaster(scan.vertices, scan.faces), points)
-    assert distance.max() < 1e-3  # mm
+    raycaster = MeshRaycaster(scan.vertices, scan.faces)
+    assert closest_points(raycaster, points)[1].max() < 1e-3  # mm
+    triangulated = observed.mesh()
+    np.testing.assert_array_equal(triangulated.vertices, points)
+    # Two triangles per 2 x 2 block of seen pixels, none across the sphere's outline:
+    # every triangle's centroid lies on the surface too (within the grid's chord error).
+    assert len(triangulated.faces) > len(points)
+    centroids = triangulated.vertices[triangulated.faces].mean(axis=1)
+    assert closest_points(raycaster, centroids)[1].max() < 1.0  # mm, against a ~100 mm sphere
+    with pytest.raises(ValueError, match="the camera's image"):
+        DepthMap(depth[1:], camera)
+
+
+def test_modes_identity_sequential_and_joint_fit_one_persons_scans(toy_model):
+    """Three scans of one drawn person (neutral and two expressions), in a scanner frame:
+    ``identity`` fits the first alone, ``sequential`` and ``joint`` every one; joint does
+    at least as well on the posed scans as fitting them one after the other."""
+    drawn = toy_model.sample_identity(1, seed=5)[0]
+    expressions = toy_model.expression_codes[[1, 4]]
+    neutral = toy_model.mesh(drawn, resolution=48)
+    scans = [neutral] + [toy_model.pose(neutral, drawn, code) for code in expressions]
+    to_canonical = Similarity(0.004, random_rotation(np.random.default_rng(4)), np.array([0.0, 0.1, -0.1]))
+    rng = np.random.default_rng(0)
+    raw = [
+        (sample_surface(m.vertices, np.asarray(m.faces), 2000, rng).points - to_canonical.translation)
+        @ to_canonical.rotation / to_canonical.scale
+        for m in scans
+    ]
+    params = EvaluateFitParams(identity_steps=150, expression_steps=100, batch_points=500)
+    alone = toy_model.fit(raw, similarity=to_canonical, mode="identity", params=params, resolution=33)
+    assert len(alone.meshes) == 1 and alone.expressions == [None]
+    results = {}
+    for mode in ("sequential", "joint"):
+        fitted = toy_model.fit(raw, similarity=to_canonical, mode=mode, params=params, resolution=48)
+        assert len(fitted.meshes) == 3 and fitted.expressions[0] is None
+        assert all(code is not None and code.shape == (4,) for code in fitted.expressions[1:])
+        results[mode] = [float(np.median(r)) for r in fitted.residual_mm]
+    # Measured: residual medians 0.093-0.095 mm sequential, 0.079-0.080 mm joint.
+    assert max(max(r) for r in results.values()) < 0.3, results
+    assert np.mean(results["joint"][1:]) <= 1.2 * np.mean(results["sequential"][1:]), results
+    with pytest.raises(ValueError, match="mode must be one of identity, sequential, joint"):
+        toy_model.fit(raw, similarity=to_canonical, mode="both")
+
+
+def test_a_point_cloud_cannot_find_its_own_landmarks(toy_model):
+    toy_model.landmarks = np.zeros((68, 3))
+    try:
+        with pytest.raises(ScanError, match="a point cloud has no surface to find landmarks on"):
+            toy_model.find_landmarks(np.zeros((100, 3)))
+        with pytest.raises(ValueError, match="units='auto' needs a mesh or depth map"):
+            toy_model.fit(np.zeros((100, 3)), units="auto")
+    finally:
+        toy_model.landmarks = None
+
+
+def test_the_cli_fits_point_clouds_of_one_person_and_writes_them_in_their_frame(toy_model, tmp_path, capsys):
+    folder = tmp_path / "model"
+    toy_model.save(folder)
+    drawn = toy_model.sample_identity(1, seed=6)[0]
+    neutral = toy_model.mesh(drawn, resolution=33)
+    rng = np.random.default_rng(1)
+    scans = tmp_path / "person"
+    scans.mkdir()
+    for name, mesh in (("a_neutral", neutral), ("b_smile", toy_model.pose(neutral, drawn, toy_model.expression_codes[2]))):
+        np.save(scans / f"{name}.npy", sample_surface(mesh.vertices, np.asarray(mesh.faces), 1500, rng).points)
+    out = tmp_path / "fitted"
+    head_model.main([
+        "--model-dir", str(folder), "fit", str(out), str(scans), "--units", "mm", "--mode", "joint",
+        "--identity-steps", "60", "--points", "1500", "--resolution", "33",
+    ])  # fmt: skip
+    assert "2 fitted meshes" in capsys.readouterr().out
+    record = json.loads((out / "codes.json").read_text())
+    assert record["mode"] == "joint" and list(record["scans"]) == ["a_neutral", "b_smile"]
+    assert record["scans"]["a_neutral"]["expression"] is None and len(record["scans"]["b_smile"]["expression"]) == 4
+    assert max(scan["residual_mm_median"] for scan in record["scans"].values()) < 2.0
+    # No landmarks or similarity: the points are canonical, so both copies coincide.
+    np.testing.assert_allclose(load_scan(out / "b_smile.ply").vertices, load_scan(out / "b_smile_canonical.ply").vertices, atol=1e-6)
+    assert (out / "sheet.png").exists()
+    for bad, message in ((["--units", "auto"], "units='auto' needs a mesh"), (["--identity-steps", "0"], "at least 1")):
+        with pytest.raises(SystemExit) as stopped:
+            head_model.main(["--model-dir", str(folder), "fit", str(out), str(scans), *bad])
+        assert stopped.value.code in (1, 2) and message in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stopped:
+        head_model.main(["--model-dir", str(folder), "fit", str(out), str(tmp_path / "nothing.ply")])
+    assert stopped.value.code == 2 and "no such scan file" in capsys.readouterr().err

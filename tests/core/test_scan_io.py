@@ -11,7 +11,14 @@ import trimesh
 from PIL import Image
 
 from nphm_core.core.errors import ScanError
-from nphm_core.core.scan_io import Scan, bake_texture_to_vertex_colors, load_scan, sample_texture_bilinear, save_scan
+from nphm_core.core.scan_io import (
+    Scan,
+    bake_texture_to_vertex_colors,
+    load_observation,
+    load_scan,
+    sample_texture_bilinear,
+    save_scan,
+)
 
 TEXTURE_SIZE = 8
 
@@ -347,3 +354,14 @@ def test_bad_input_is_a_one_line_scan_error_naming_the_file(tmp_path, make_bad_f
 def test_scan_error_says_what_is_wrong(tmp_path, make_bad_file, problem):
     with pytest.raises(ScanError, match=problem):
         load_scan(make_bad_file(tmp_path))
+
+
+def test_an_observation_file_is_a_scan_or_a_point_clouds_points(tmp_path):
+    cloud = load_observation(_point_cloud_ply(tmp_path))
+    np.testing.assert_allclose(cloud, _sphere().vertices, atol=1e-6)
+    mesh_path = tmp_path / "mesh.ply"
+    save_scan(mesh_path, Scan(vertices=np.asarray(_sphere().vertices), faces=np.asarray(_sphere().faces)))
+    assert isinstance(load_observation(mesh_path), Scan)
+    with pytest.raises(ScanError, match="empty file"):
+        (tmp_path / "empty.ply").write_bytes(b"")
+        load_observation(tmp_path / "empty.ply")

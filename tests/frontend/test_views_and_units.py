@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from nphm_core.core.errors import ScanError
-from nphm_core.core.render import Camera
+from nphm_core.core.render import Camera, Render
 from nphm_core.frontend.backproject import MM_PER_UNIT, estimate_units
-from nphm_core.frontend.landmarks.views import FACING, turned_camera, unturn_pixels
+from nphm_core.frontend.landmarks.views import FACING, shows_colours, turned_camera, unturn_pixels
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 
 
@@ -59,3 +59,15 @@ def test_a_size_between_units_is_an_error_naming_the_file():
         estimate_units(canonical * MM_PER_CANONICAL_UNIT / 3.2, canonical, "scan.ply")
     with pytest.raises(ScanError, match="too few to estimate"):
         estimate_units(np.full((68, 3), np.nan), canonical, "scan.ply")
+
+
+def test_a_render_shows_colours_only_where_the_scan_has_them():
+    depth = np.zeros((8, 8), np.float32)
+    depth[2:6, 2:6] = 1.0
+    grey = np.full((8, 8, 3), 90, np.uint8)
+    grey[0, 0] = [255, 0, 0]  # a background pixel (no depth) does not count
+    assert not shows_colours(Render(grey, depth))
+    tinted = grey.copy()
+    tinted[3, 3] = [120, 90, 80]
+    assert shows_colours(Render(tinted, depth))
+    assert not shows_colours(Render(grey, np.zeros_like(depth)))

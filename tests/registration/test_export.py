@@ -40,6 +40,19 @@ def test_the_release_tree_holds_each_registered_scan_and_its_similarity(tmp_path
     assert sorted(export_release(layout, tmp_path / "named")) == ["Zoe_Smith/neutral_open", "Zoe_Smith/smile", "b/neutral_open"]
 
 
+def test_numbered_folders_keep_the_numbers_they_already_have(tmp_path, rng):
+    layout = Layout(tmp_path / "project")
+    scans = [ScanId("017", "000"), ScanId("017", "012"), ScanId("42", "3")]
+    mesh = Scan(rng.normal(size=(5, 3)), np.array([[0, 1, 2]]))
+    for scan in scans:
+        for path in (layout.aligned_scan(scan), layout.flame_mesh(scan), layout.registration(scan)):
+            save_scan(path, mesh)
+        write_json(layout.transform(scan), {"s": 1.0, "R": np.eye(3), "t": [0.0, 0.0, 0.0]})
+    write_json(layout.report("arap_refine"), {"items": [{"item": str(s), "status": OK} for s in scans]})
+    exported = export_release(layout, tmp_path / "release", numbered=True)
+    assert exported == {"017/000": "017/000", "017/012": "017/012", "042/003": "42/3"}
+
+
 def test_smplx_flame_loads_the_exported_model_to_the_same_posed_surface(tmp_path, rng):
     smplx = pytest.importorskip("smplx", reason="smplx is in requirements/base.txt; this checks interop with it")
     model = build_synthetic_head_model(seed=0, num_shape=20)

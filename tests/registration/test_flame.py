@@ -13,7 +13,6 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from nphm_core.core.morphable import MorphableModel, linear_blend_skinning, load_model
-from nphm_core.registration.export import flame_payload
 from nphm_core.registration.flame_layer import FlameLayer, batch_rodrigues
 
 NUM_VERTICES, NUM_JOINTS, NUM_SHAPE, NUM_EXPRESSION = 40, 5, 6, 4
@@ -135,7 +134,7 @@ def test_truncated_layer_uses_the_leading_components(rng):
 
 def _flame_2020_like_dict(model: MorphableModel, shapedirs) -> dict:
     """What FLAME 2020's generic_model.pkl holds (no landmark embedding, no component count)."""
-    return flame_payload(model, shapedirs)
+    return model.flame_arrays(shapedirs)
 
 
 @pytest.fixture

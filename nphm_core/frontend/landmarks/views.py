@@ -51,9 +51,11 @@ class FoundFace:
         render: the view's image and depth (scan units).
         camera: the view's camera (scanner frame).
         facing: which scanner axis the face was found towards (``+z`` for the render stage's view).
-        colours: whether the view shows the scan's own colours (else grey, shaded).
+        colours: whether the view shows colours of the scan (else grey, shaded: a
+            retried view, or the render of a scan without colours).
         turns: quarter turns of the image under which the detector found the face.
         tried: how many views were tried.
+        retried: the view is one of the retries, not the render stage's own.
     """
 
     detection: Detection
@@ -63,10 +65,20 @@ class FoundFace:
     colours: bool
     turns: int
     tried: int
+    retried: bool
 
     def describe(self) -> dict:
         """The view, for the landmarks record."""
-        return {"facing": self.facing, "colours": self.colours, "turns": self.turns, "tried": self.tried}
+        return {
+            "facing": self.facing, "colours": self.colours, "turns": self.turns, "tried": self.tried, "retried": self.retried,
+        }
+
+
+def shows_colours(render: Render) -> bool:
+    """Whether a render shows any colour: a scan without colours renders grey (equal
+    channels, up to rounding) wherever the scan is seen."""
+    seen = render.rgb[render.depth > 0].astype(np.int16)
+    return bool(len(seen)) and int(np.ptp(seen, axis=1).max()) > 2
 
 
 def turned_camera(camera: Camera, rotation: np.ndarray) -> Camera:
@@ -135,7 +147,7 @@ def find_face(
     found = []
     try:
         detection = detect_landmarks(render.rgb, detector, min_confidence)
-        found.append(FoundFace(detection, render, camera, "+z", True, 0, 1))
+        found.append(FoundFace(detection, render, camera, "+z", shows_colours(render), 0, 1, False))
     except ScanError:
         pass
     if found and (found[0].detection.confidence >= confident or not retry):
@@ -154,7 +166,7 @@ def find_face(
         if best is None:
             continue
         if best[0].confidence >= confident:
-            found.append(FoundFace(best[0], image, view, facing, False, best[1], 0))
+            found.append(FoundFace(best[0], image, view, facing, False, best[1], 0, True))
         else:
             best_unsure = max(best_unsure, best[0].confidence)
     if not found:
@@ -163,7 +175,7 @@ def find_face(
             f"({len(FACING)} directions x {len(TURNS)} turns; the best scored {best_unsure:.2f}, "
             f"below landmarks.confident {confident})"
         )
-    retried = [face for face in found if not face.colours]
+    retried = [face for face in found if face.retried]
     winner = max(retried, key=lambda face: face.detection.confidence) if retried else found[0]
     winner.tried = tried
     return winner

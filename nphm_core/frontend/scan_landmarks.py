@@ -1,0 +1,82 @@
+"""The front half on one scan in memory: frontal render, landmarks, back-projection.
+
+What the ``render``, ``landmarks`` and ``backproject`` stages do to a scan on disk, for a
+scan a caller holds (the model's API fitting a mesh or a depth map): the same frontal
+view, the same retries on colourless views when the detector is unsure, and the same
+tests for dropping a landmark.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from nphm_core.core.errors import ScanError
+from nphm_core.core.render import RenderParams, frontal_camera, render_scan
+from nphm_core.core.scan_io import Scan
+from nphm_core.frontend.backproject import lift_landmarks
+from nphm_core.frontend.config import BackprojectParams, LandmarksParams
+from nphm_core.frontend.landmarks.views import FoundFace, find_face
+from nphm_core.geometry.raycast import MeshRaycaster
+
+
+@dataclasses.dataclass
+class ScanLandmarks:
+    """iBUG-68 landmarks of one scan.
+
+    Attributes:
+        points: (68, 3) float64 scanner frame and units, NaN where dropped.
+        status: (68,) str, why each was kept or dropped (``ok``, ``missed``, ...).
+        units: the scan's units (the declared ones, or the estimate under ``auto``).
+        mm_per_unit_estimate: the estimate under ``auto``, else None.
+        view: the view the face was found on.
+    """
+
+    points: np.ndarray
+    status: np.ndarray
+    units: str
+    mm_per_unit_estimate: float | None
+    view: FoundFace
+
+
+def scan_landmarks(
+    scan: Scan,
+    units: str,
+    canonical: np.ndarray,
+    source: str,
+    render: RenderParams | None = None,
+    landmarks: LandmarksParams | None = None,
+    backproject_params: BackprojectParams | None = None,
+) -> ScanLandmarks:
+    """Landmarks of a scan the way the front-half stages find them.
+
+    Args:
+        scan: the scan, scanner frame and units (with faces; colours optional).
+        units: ``um``, ``mm``, ``cm``, ``m`` or ``auto``.
+        canonical: (68, 3) the template's mean-face landmarks (NPHM units), for ``auto``.
+        source: what the scan is, for messages.
+        render, landmarks, backproject_params: the stages' sections (defaults when None).
+
+    Raises:
+        ScanError: no face on any view, the render shows nothing, or ambiguous units (one line).
+    """
+    render = render or RenderParams()
+    landmarks = landmarks or LandmarksParams()
+    if len(scan.faces) == 0:
+        raise ScanError(f"{source}: has no faces to render; give its landmarks or a similarity")
+    camera = frontal_camera(scan.vertices, render)
+    image = render_scan(scan, camera, render.shading)
+    if not (image.depth > 0).any():
+        raise ScanError(f"{source}: the frontal render shows nothing")
+    try:
+        face = find_face(
+            lambda: scan, (image, camera), render, landmarks.detector, landmarks.min_confidence,
+            landmarks.confident, landmarks.retry,
+        )  # fmt: skip
+    except ScanError as error:
+        raise ScanError(f"{source}: {error}") from None
+    lifted, units, estimate = lift_landmarks(
+        MeshRaycaster(scan.vertices, scan.faces), face.camera, face.render.depth, face.detection.ibug68,
+        backproject_params or BackprojectParams(), units, canonical, source,
+    )  # fmt: skip
+    return ScanLandmarks(lifted.points, lifted.status, units, estimate, face)
