@@ -88,6 +88,8 @@ def as_scan(observation: Observation) -> Scan | None:
     if isinstance(observation, trimesh.Trimesh):
         colours = None
         visual = observation.visual
+        if getattr(visual, "kind", None) == "texture":
+            visual = visual.to_color()  # the texture sampled at the vertices
         if getattr(visual, "kind", None) == "vertex":
             colours = np.asarray(visual.vertex_colors)[:, :3].astype(np.uint8)
         return Scan(vertices=np.asarray(observation.vertices, np.float64), faces=np.asarray(observation.faces, np.int64), vertex_colors=colours)

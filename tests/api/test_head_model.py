@@ -13,11 +13,13 @@ import shutil
 import numpy as np
 import pytest
 import torch
+import trimesh
 from conftest import PROJECT_ROOT, random_rotation
 from toy_training import identity_trainer, sphere_project
 
 from nphm_core.api import DepthMap, HeadModel
 from nphm_core.api.head_model import lattice_for
+from nphm_core.api.observations import as_scan, observation_points
 from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.core.scan_io import Scan, load_scan
@@ -275,3 +277,16 @@ def test_the_cli_fits_point_clouds_of_one_person_and_writes_them_in_their_frame(
     with pytest.raises(SystemExit) as stopped:
         head_model.main(["--model-dir", str(folder), "fit", str(out), str(tmp_path / "nothing.ply")])
     assert stopped.value.code == 2 and "no such scan file" in capsys.readouterr().err
+
+
+def test_observations_become_scans_with_their_colours_or_stay_points():
+    sphere = trimesh.creation.icosphere(subdivisions=1)
+    colours = np.tile(np.array([[200, 30, 10, 255]], np.uint8), (len(sphere.vertices), 1))
+    coloured = trimesh.Trimesh(sphere.vertices, sphere.faces, vertex_colors=colours, process=False)
+    scan = as_scan(coloured)
+    np.testing.assert_array_equal(scan.vertex_colors, colours[:, :3])
+    assert as_scan(trimesh.Trimesh(sphere.vertices, sphere.faces, process=False)).vertex_colors is None
+    assert as_scan(np.zeros((5, 3))) is None
+    points = observation_points(coloured, 100, seed=0)
+    assert points.shape == (100, 3) and np.allclose(np.linalg.norm(points, axis=1), 1.0, atol=0.2)
+    assert observation_points(np.ones((50, 3)), 100, seed=0).shape == (50, 3)
