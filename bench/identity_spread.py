@@ -58,6 +58,13 @@ def run_point(work: Path, source: str, spread: float, seed: int, args: argparse.
     params["data"].update(source=source, subjects=args.subjects, expressions=list(args.expressions))
     params["data"]["ict_path"] = str(Path(args.ict_path).resolve())
     params["data"]["scanner"].update(identity_std=spread, vertices=args.vertices)
+    for assignment in args.set:
+        key, value = assignment.split("=", 1)
+        *path, last = key.split(".")
+        section = params
+        for name in path:
+            section = section[name]
+        section[last] = yaml.safe_load(value)
     root.mkdir(parents=True, exist_ok=True)
     (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     started = time.perf_counter()
@@ -119,10 +126,10 @@ def plot(summary: dict, path: Path) -> None:
         cv2.putText(image, f"{name} (bar red)", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
         cv2.putText(image, f"spread {low_x:g}..{high_x:g} sd; max {high_y:.2f}", (8, height - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
         panels.append(image)
-    sheet = np.vstack([np.hstack(panels[:2]), np.hstack(panels[2:])])
-    legend = "  ".join(f"{source}: {'orange' if source == 'synthetic' else 'blue'}" for source in summary)
-    cv2.putText(sheet, legend, (8, sheet.shape[0] - 28), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    save_png(path, sheet)
+    header = np.full((24, 2 * width, 3), 255, np.uint8)
+    legend = "median over seeds;  " + "  ".join(f"{source}: {'orange' if source == 'synthetic' else 'blue'}" for source in summary)
+    cv2.putText(header, legend, (8, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    save_png(path, np.vstack([header, np.hstack(panels[:2]), np.hstack(panels[2:])]))
 
 
 def main() -> None:
@@ -135,6 +142,7 @@ def main() -> None:
     parser.add_argument("--expressions", nargs="+", default=["neutral_open"])
     parser.add_argument("--vertices", type=int, default=60000, help="scanner vertices per scan")
     parser.add_argument("--ict-path", default=str(REPO / "../shared/data/ict-facekit/ict_facekit_light.npz"))
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="params overrides, e.g. rigid_align.shape_components=10")
     parser.add_argument("--work", type=Path, help="keep the projects here (default: a temporary folder)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -156,6 +164,7 @@ def main() -> None:
             "subjects_per_point": args.subjects,
             "expressions": args.expressions,
             "scanner_vertices": args.vertices,
+            "overrides": args.set,
             "bars_at_2x_on_ict": BARS,
             "median_over_seeds": summary,
             "points": points,
