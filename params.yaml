@@ -35,6 +35,7 @@ render:
   fov_deg: 25.0
   margin: 1.15
   shading: 0.5
+  key_light_deg: 30.0        # scans without colours: the light raised above the camera
 
 landmarks:
   detector: mediapipe        # mediapipe | dlib
@@ -64,7 +65,7 @@ flame_fit:
   iterations: 250
   learning_rate: 0.02
   correspondence_every: 10
-  landmark_weight: 0.1
+  landmark_weight: 0.03
   data_weight: 1.0
   cutoff_mm: 5.0
   robust_mm: 1.0

@@ -113,7 +113,9 @@ def cast_image(raycaster: MeshRaycaster, camera: Camera) -> tuple[RayHits, np.nd
     return raycaster.cast(camera.centre[None], rays), rays
 
 
-def render_scan(scan: Scan, camera: Camera, shading: float, raycaster: MeshRaycaster | None = None) -> Render:
+def render_scan(
+    scan: Scan, camera: Camera, shading: float, raycaster: MeshRaycaster | None = None, key_light_deg: float = 0.0
+) -> Render:
     """Render a scan: its vertex colours, its texture, or grey, times Lambert shading.
 
     Args:
@@ -121,6 +123,10 @@ def render_scan(scan: Scan, camera: Camera, shading: float, raycaster: MeshRayca
         camera: the view.
         shading: 0 = flat colour, 1 = full Lambert shading with a light at the camera.
         raycaster: reuse a scene already built for this scan.
+        key_light_deg: for a scan without colours, raise the light this far above the
+            camera (towards the image's up): brow ridges, eye sockets and the nose then
+            shade as in a portrait, where a light at the camera leaves a frontal face flat.
+            Coloured scans keep the light at the camera.
     """
     raycaster = raycaster or MeshRaycaster(scan.vertices, scan.faces)
     hits, rays = cast_image(raycaster, camera)
@@ -135,7 +141,13 @@ def render_scan(scan: Scan, camera: Camera, shading: float, raycaster: MeshRayca
         albedo = np.broadcast_to(UNCOLOURED_ALBEDO, (int(hit.sum()), 3))
 
     view = rays[hit] / np.linalg.norm(rays[hit], axis=1, keepdims=True)
-    lambert = np.abs((hits.normal[hit] * view).sum(axis=1))  # light at the camera
+    facing = (hits.normal[hit] * view).sum(axis=1)
+    lambert = np.abs(facing)  # light at the camera
+    if key_light_deg and scan.vertex_colors is None and scan.texture is None:
+        towards_camera = hits.normal[hit] * -np.sign(facing)[:, None]
+        to_light = -view + np.tan(np.radians(key_light_deg)) * -camera.rotation[1]  # row 1: the image's down
+        to_light /= np.linalg.norm(to_light, axis=1, keepdims=True)
+        lambert = np.clip((towards_camera * to_light).sum(axis=1), 0.0, 1.0)
     light = (1.0 - shading) + shading * (0.3 + 0.7 * lambert)
 
     rgb = np.tile(BACKGROUND, (camera.height * camera.width, 1))
@@ -153,4 +165,9 @@ class RenderParams(Section):
     )
     shading: float = Field(
         0.5, ge=0.0, le=1.0, description="Lambert shading mixed into vertex/texture colours (0: flat colour, 1: full)."
+    )
+    key_light_deg: float = Field(
+        30.0, ge=0.0, le=80.0,
+        description="For scans without colours (and the colourless retries): the light this far above the camera, "
+        "so the face's relief shades (0: at the camera).",
     )

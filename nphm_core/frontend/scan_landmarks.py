@@ -65,7 +65,7 @@ def scan_landmarks(
     if len(scan.faces) == 0:
         raise ScanError(f"{source}: has no faces to render; give its landmarks or a similarity")
     camera = frontal_camera(scan.vertices, render)
-    image = render_scan(scan, camera, render.shading)
+    image = render_scan(scan, camera, render.shading, key_light_deg=render.key_light_deg)
     if not (image.depth > 0).any():
         raise ScanError(f"{source}: the frontal render shows nothing")
     try:

@@ -44,7 +44,7 @@ class RenderStep:
     def __call__(self, scan_id: ScanId) -> dict:
         scan = load_scan(self.layout.scan_mesh(scan_id))
         camera = frontal_camera(scan.vertices, self.params)
-        image = render_scan(scan, camera, self.params.shading)
+        image = render_scan(scan, camera, self.params.shading, key_light_deg=self.params.key_light_deg)
         coverage = float((image.depth > 0).mean())
         if coverage < 0.01:
             raise ScanError(f"{self.layout.scan_mesh(scan_id)}: the frontal render shows almost nothing ({coverage:.1%} of pixels)")

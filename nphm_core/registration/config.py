@@ -24,7 +24,12 @@ class FlameFitParams(Section):
     correspondence_every: int = Field(
         10, ge=1, le=1000, description="Recompute nearest scan points every this many steps."
     )
-    landmark_weight: float = Field(0.1, ge=0.0, description="Weight of the landmark L1 term (mm).")
+    landmark_weight: float = Field(
+        0.03,
+        ge=0.0,
+        description="Weight of the landmark L1 term (mm). Detected landmarks carry a few mm of bias that grows with how "
+        "unusual the face is; 0.1 pulled the surface towards it (bench.identity_spread).",
+    )
     data_weight: float = Field(1.0, ge=0.0, description="Weight of the point-to-plane term (mm).")
     cutoff_mm: float = Field(
         5.0, gt=0.0, description="Model-scan pairs farther apart than this are ignored (hair, holes)."

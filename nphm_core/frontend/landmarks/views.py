@@ -160,7 +160,7 @@ def find_face(
     tried, best_unsure = 1, 0.0
     for facing, rotation in FACING.items():
         view = turned_camera(frontal_camera(scan.vertices @ rotation.T, params), rotation)
-        image = render_scan(colourless, view, SHADED, raycaster)
+        image = render_scan(colourless, view, SHADED, raycaster, params.key_light_deg)
         tried += len(TURNS)
         best = detect_turned(image.rgb, detector, min_confidence)
         if best is None:
