@@ -46,6 +46,22 @@ def test_frontal_render_of_a_sphere(fine_sphere):
     assert row[100] > row[inside[0] + 1] + 30
 
 
+def test_a_key_light_above_the_camera_lights_a_colourless_sphere_from_the_top(fine_sphere):
+    scan = _scan(fine_sphere)
+    camera = frontal_camera(scan.vertices, RenderParams(width=200, height=200))
+    headlight = render_scan(scan, camera, shading=1.0).rgb[:, 100, 0].astype(int)
+    keyed = render_scan(scan, camera, shading=1.0, key_light_deg=30.0).rgb[:, 100, 0].astype(int)
+    seen = np.flatnonzero(render_scan(scan, camera, shading=1.0).depth[:, 100] > 0)
+    top, bottom = seen[0] + 10, seen[-1] - 10
+    assert abs(headlight[top] - headlight[bottom]) <= 2  # symmetric about the optical axis
+    assert keyed[top] > keyed[bottom] + 30  # image row 0 is up: the light is above
+    # The brightest row moves up from the centre, towards the light.
+    assert np.argmax(keyed[seen]) + seen[0] < 100 - 10
+    coloured = _scan(fine_sphere, np.full((len(fine_sphere.vertices), 3), 200, np.uint8))
+    same = [render_scan(coloured, camera, shading=1.0, key_light_deg=k).rgb for k in (0.0, 30.0)]
+    np.testing.assert_array_equal(same[0], same[1])  # coloured scans keep the light at the camera
+
+
 def test_vertex_colours_reach_the_image(fine_sphere):
     colours = np.tile([[255, 0, 0]], (len(fine_sphere.vertices), 1)).astype(np.uint8)
     colours[fine_sphere.vertices[:, 0] > 0] = [0, 0, 255]
