@@ -31,16 +31,16 @@ from nphm_core.api.observations import Observation, as_scan, observation_points
 from nphm_core.core.atomic import atomic_path, write_json
 from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.layout import Layout
-from nphm_core.core.morphable import template_model
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity, fit_jointly
 from nphm_core.frontend.alignment import align_landmarks
 from nphm_core.frontend.backproject import MM_PER_UNIT, check_units
 from nphm_core.frontend.config import RigidAlignParams
 from nphm_core.frontend.scan_landmarks import ScanLandmarks, scan_landmarks
+from nphm_core.frontend.steps import canonical_landmarks
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.similarity import Similarity
-from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.anchors import AnchorLayout
 from nphm_core.models.config import ExpressionModelParams, IdentityModelParams
 from nphm_core.models.expression_network import ExpressionNetwork, invert_deformation
@@ -190,8 +190,7 @@ class HeadModel:
             logger.warning("%s: identity only, no expression model (%s)", path, error)
             expression = None
         card = _card_from_project(layout, model)
-        template = template_model(layout) if layout.template_model().exists() else None
-        landmarks = None if template is None else NPHM_UNITS_PER_METRE * template.landmarks(template.v_template)
+        landmarks = canonical_landmarks(layout) if layout.template_model().exists() else None
         return cls(
             identity.network, identity.codes, identity.subjects, identity.bounds,
             expression.network if expression else None, expression.codes if expression else None,
@@ -404,8 +403,9 @@ class HeadModel:
         if mode != "identity" and len(items) > 1 and self.expression is None:
             raise ValueError("this model has no expression model: fit with mode='identity'")
         found = None
-        if similarity is None and landmarks is None and as_scan(items[0]) is not None:
-            found = self.find_landmarks(items[0], units, "observation 0")
+        surface = as_scan(items[0]) if similarity is None and landmarks is None else None
+        if surface is not None:  # a mesh, or a depth map triangulated once here
+            found = self.find_landmarks(surface, units, "observation 0")
             landmarks, units = found.points, found.units
         if units == "auto":
             raise ValueError("units='auto' needs a mesh or depth map to find the landmarks on; declare the units")
