@@ -154,7 +154,6 @@ stages:
       - nphm_core/registration
       - data/acquire
       - data/backproject
-      - data/rigid_align
       - data/flame_fit
       - data/ground_truth
     params:
@@ -178,7 +177,7 @@ stages:
       - nphm_core/geometry
       - nphm_core/models
       - data/acquire
-      - data/rigid_align
+      - data/flame_fit
       - data/arap_refine
     params:
       - base.seed
@@ -228,7 +227,7 @@ stages:
       - nphm_core/registration
       - data/acquire
       - data/backproject
-      - data/rigid_align
+      - data/flame_fit
       - data/arap_refine
       - data/sample_sdf
     params:
@@ -268,7 +267,7 @@ stages:
       - nphm_core/geometry
       - nphm_core/models
       - data/acquire
-      - data/rigid_align
+      - data/flame_fit
       - data/arap_refine
       - data/sample_sdf
       - data/train_pca
@@ -434,7 +433,7 @@ stages:
       - nphm_core/registration
       - data/acquire
       - data/backproject
-      - data/rigid_align
+      - data/flame_fit
       - data/arap_refine
       - data/train_pca
       - data/tune_pca

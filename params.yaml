@@ -62,7 +62,7 @@ flame_fit:
   shape_components: 40
   scan_points: 20000
   rigid_iterations: 60
-  iterations: 250
+  iterations: 500
   learning_rate: 0.02
   correspondence_every: 10
   landmark_weight: 0.03

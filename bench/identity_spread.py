@@ -6,8 +6,8 @@ in units of the source's own identity standard deviation) and each seed (``base.
 people, poses and scanner noise), a fresh project of ``--subjects`` subjects with the
 neutral expression runs the stages ``acquire`` .. ``arap_refine`` with the project's params
 otherwise, and the truth-based figures of their metrics are collected: back-projected
-landmarks (median mm), rigid rotation (median deg), FLAME-fit and ARAP correspondence
-(median mm). Output: one JSON (every point, and the median over seeds per spread) and a
+landmarks (median mm), rigid rotation (median deg; and split, see ``FIGURES``), FLAME-fit
+and ARAP correspondence (median mm). Output: one JSON (every point, and the median over seeds per spread) and a
 plot of the four figures against the spread, one line per source.
 
     python -m bench.identity_spread --out bench/results/identity_spread.json \\
@@ -44,10 +44,20 @@ FIGURES = {
     "rotation_deg": ("rigid_align", "rotation_error_deg_median"),
     "flame_correspondence_mm": ("flame_fit", "correspondence_error_mm_median"),
     "arap_correspondence_mm": ("arap_refine", "correspondence_error_mm_median"),
+    "rotation_vs_ideal_landmarks_deg": ("rigid_align", "rotation_vs_ideal_landmarks_deg_median"),
+    "canonical_rotation_deg": ("flame_fit", "canonical_rotation_error_deg_median"),
 }
-"""figure -> (stage, key of its metrics)."""
-BARS = {"backproject_mm": 3.0, "rotation_deg": 2.0, "flame_correspondence_mm": 3.0, "arap_correspondence_mm": 2.5}
-"""Issue 14's bars at twice the default spread on ICT, drawn on the plot."""
+"""figure -> (stage, key of its metrics). Of the rotations against the scanner's pose:
+``rotation_deg`` is rigid_align's landmark frame, ``rotation_vs_ideal_landmarks_deg`` that
+frame against the same fit on the true landmarks (the detector's share), and
+``canonical_rotation_deg`` the canonical frame every later stage uses (the landmark frame
+refined by the FLAME fit, which knows the identity)."""
+BARS = {
+    "backproject_mm": 3.0, "rotation_deg": 2.0, "flame_correspondence_mm": 3.0, "arap_correspondence_mm": 2.5,
+    "rotation_vs_ideal_landmarks_deg": 2.0, "canonical_rotation_deg": 2.0,
+}  # fmt: skip
+"""Issue 14's bars at twice the default spread on ICT, drawn on the plot (the rotation bar
+on both parts of the split)."""
 
 
 def run_point(work: Path, source: str, spread: float, seed: int, args: argparse.Namespace) -> dict:
@@ -98,7 +108,7 @@ def summarise(points: list[dict]) -> dict:
 
 
 def plot(summary: dict, path: Path) -> None:
-    """Four panels (one per figure) of the median against the spread, a line per source."""
+    """One panel per figure (two a row) of the median against the spread, a line per source."""
     width, height, margin = 360, 260, 40
     colours = {"synthetic": (200, 120, 0), "ict": (0, 120, 220)}
     panels = []
@@ -129,7 +139,8 @@ def plot(summary: dict, path: Path) -> None:
     header = np.full((24, 2 * width, 3), 255, np.uint8)
     legend = "median over seeds;  " + "  ".join(f"{source}: {'orange' if source == 'synthetic' else 'blue'}" for source in summary)
     cv2.putText(header, legend, (8, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
-    save_png(path, np.vstack([header, np.hstack(panels[:2]), np.hstack(panels[2:])]))
+    rows = [np.hstack(panels[i : i + 2] + [np.full_like(panels[0], 255)] * (i + 2 - len(panels))) for i in range(0, len(panels), 2)]
+    save_png(path, np.vstack([header, *rows]))
 
 
 def main() -> None:

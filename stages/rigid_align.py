@@ -19,7 +19,7 @@ def main(argv: list[str] | None = None) -> None:
         "rigid_align", context.layout, RigidAlignStep(context.layout, params),
         fingerprint(params, context.code), context.base.executor, upstream="backproject",
     )
-    finish(context, report, rigid_align_metrics(context.layout, report))
+    finish(context, report, rigid_align_metrics(context.layout, report, params))
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from conftest import PROJECT_ROOT
 from scipy.spatial import cKDTree
 
 from nphm_core.api import DepthMap, HeadModel
+from nphm_core.core.canonical import load_canonical_scan, read_canonical_transform
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.render import Camera
@@ -214,19 +215,27 @@ def _chamfer_mm(vertices: np.ndarray, faces: np.ndarray, target: np.ndarray) -> 
     return float(there + back) / 2 * MM_PER_CANONICAL_UNIT
 
 
+def _to_raw(similarity, points: np.ndarray) -> np.ndarray:
+    """(N, 3) points mapped back through a raw -> canonical similarity."""
+    return (points - similarity.translation) @ similarity.rotation / similarity.scale
+
+
 def _api_fit_matches_evaluate(root: Path, scan: ScanId) -> None:
     layout = Layout(root)
     model = HeadModel.from_project(root, "nphm")
     canonical = np.load(layout.evaluation_input(scan))["points"]
-    transform = read_transform(layout, scan)
-    raw_points = (canonical - transform.translation) @ transform.rotation / transform.scale  # scanner frame, mm
+    frame = read_canonical_transform(layout, scan)
+    raw_points = _to_raw(frame, canonical)  # scanner frame, mm
     raw_landmarks, _ = read_lifted(layout, scan)
     params = EvaluateFitParams(**yaml.safe_load((root / "params.yaml").read_text())["evaluate"]["fit"])
     fitted = model.fit(raw_points, landmarks=raw_landmarks, units="mm", params=params, resolution=33)
-    assert np.allclose(fitted.similarity.rotation, transform.rotation, atol=1e-9)
-    scan_points = load_scan(layout.aligned_scan(scan)).vertices
+    transform = read_transform(layout, scan)
+    assert np.allclose(fitted.similarity.rotation, transform.rotation, atol=1e-9), "the API aligns by landmarks, as rigid_align"
+    scan_points = load_canonical_scan(layout, scan).vertices
     evaluated = load_scan(layout.evaluation_mesh(scan, "nphm"))
-    through_api = _chamfer_mm(fitted.meshes[0].vertices, np.asarray(fitted.meshes[0].faces), scan_points)
+    # The API's mesh is in its landmark frame: compared in the pipeline's canonical frame.
+    api_vertices = frame.apply(_to_raw(fitted.similarity, fitted.meshes[0].vertices))
+    through_api = _chamfer_mm(api_vertices, np.asarray(fitted.meshes[0].faces), scan_points)
     through_evaluate = _chamfer_mm(evaluated.vertices, evaluated.faces, scan_points)
     assert abs(through_api - through_evaluate) <= 0.1 * through_evaluate, (through_api, through_evaluate)
     with pytest.raises(ScanError, match="looks like it is in m, not mm as units= says"):

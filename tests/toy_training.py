@@ -13,9 +13,10 @@ import numpy as np
 import torch
 import trimesh
 
-from nphm_core.core.atomic import write_npz
+from nphm_core.core.atomic import write_json, write_npz
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.scan_io import Scan, save_scan
+from nphm_core.geometry.similarity import Similarity
 from nphm_core.models.anchors import choose_anchors
 from nphm_core.models.config import IdentityModelParams, OptimiserParams, SampleSdfParams, TrainIdentityParams
 from nphm_core.models.identity_network import IdentityNetwork
@@ -52,7 +53,9 @@ def sphere_project(root: Path, radii=RADII) -> tuple[Layout, list[SubjectId]]:
         posed = neutral + face_mask[:, None] * np.array([0.0, -0.02, 0.01])
         for expression, vertices in zip(EXPRESSIONS, (neutral, posed)):
             save_scan(layout.registration(ScanId(subject.subject, expression)), Scan(vertices=vertices, faces=faces))
-        save_scan(layout.aligned_scan(ScanId(subject.subject, EXPRESSIONS[0])), Scan(vertices=neutral, faces=faces))
+        neutral_scan = ScanId(subject.subject, EXPRESSIONS[0])
+        save_scan(layout.scan_mesh(neutral_scan), Scan(vertices=neutral, faces=faces))
+        write_json(layout.canonical_transform(neutral_scan), Similarity(1.0, np.eye(3), np.zeros(3)).to_json())
     params = SampleSdfParams(face_points=2000, non_face_points=1000, pairs_per_scan=1000, face_distance_mm=20.0)
     step = SampleSdfStep(layout, params, 0, {s.subject: EXPRESSIONS for s in subjects}, {s.subject: EXPRESSIONS[0] for s in subjects})
     for subject in subjects:

@@ -151,20 +151,27 @@ class Layout:
         return self.scan_dir("backproject", scan) / "landmarks3d.json"
 
     def transform(self, scan: ScanId) -> Path:
-        """Similarity raw scan -> canonical frame: x' = s R x + t."""
+        """rigid_align's similarity raw scan -> landmark frame (the scan's landmarks onto the
+        mean face's): x' = s R x + t."""
         return self.scan_dir("rigid_align", scan) / "transform.json"
 
     def aligned_scan(self, scan: ScanId) -> Path:
-        """The scan in the NPHM canonical frame."""
+        """The scan in rigid_align's landmark frame, where the FLAME fit runs."""
         return self.scan_dir("rigid_align", scan) / "scan_canonical.ply"
 
     # flame_fit ----------------------------------------------------------------------------
     def flame_mesh(self, scan: ScanId) -> Path:
-        """The fitted model mesh (the model's topology), canonical frame."""
+        """The fitted model mesh (the model's topology), canonical frame (see
+        :meth:`canonical_transform`)."""
         return self.scan_dir("flame_fit", scan) / "flame.ply"
 
     def flame_scan_params(self, scan: ScanId) -> Path:
         return self.scan_dir("flame_fit", scan) / "fit.json"
+
+    def canonical_transform(self, scan: ScanId) -> Path:
+        """The similarity raw scan -> NPHM canonical frame every later stage uses:
+        rigid_align's, refined by the FLAME fit with the subject's identity."""
+        return self.scan_dir("flame_fit", scan) / "transform.json"
 
     def hair_mask(self, scan: ScanId) -> Path:
         """(N,) bool per raw scan vertex: hair or non-skin, kept out of the data terms."""

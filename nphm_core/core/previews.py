@@ -33,11 +33,21 @@ def depth_to_rgb(depth: np.ndarray) -> np.ndarray:
 
 def label(image: np.ndarray, text: str) -> np.ndarray:
     """Copy of an (H, W, 3) uint8 image with ``text`` in its top-left corner (white on a
-    dark outline, readable on any background)."""
+    dark outline, readable on any background). Text wider than the image is set smaller,
+    then shortened in the middle (names differ at their ends, figures come last)."""
     out = np.ascontiguousarray(image.copy())
+    room = image.shape[1] - 12
     scale = max(0.4, min(0.7, image.shape[1] / 400))
+    width = lambda words, size: cv2.getTextSize(words, cv2.FONT_HERSHEY_SIMPLEX, size, 1)[0][0]  # noqa: E731
+    scale = max(0.3, min(scale, scale * room / max(width(text, scale), 1)))
+    cut = 0
+    shown = text
+    while width(shown, scale) > room and cut < len(text) - 2:
+        cut += 1
+        keep = len(text) - cut
+        shown = text[: keep // 2] + ".." + text[len(text) - (keep - keep // 2) :]
     for colour, thickness in (((0, 0, 0), 4), ((255, 255, 255), 1)):
-        cv2.putText(out, text, (6, int(22 * scale / 0.7)), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thickness, cv2.LINE_AA)
+        cv2.putText(out, shown, (6, int(22 * scale / 0.7)), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, thickness, cv2.LINE_AA)
     return out
 
 

@@ -75,7 +75,7 @@ def load_observation(path: Path | str) -> Scan | np.ndarray:
     Raises:
         ScanError: as :func:`load_scan`, except for a file without faces.
     """
-    path = _checked_file(Path(path))
+    path = Path(path)
     try:
         return load_scan(path)
     except NoFacesError as error:

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from nphm_core.core.atomic import write_json, write_npz
+from nphm_core.core.canonical import load_canonical_scan, read_canonical_transform
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.morphable import Region, template_model
@@ -35,7 +36,7 @@ from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.evaluation.config import EvaluateFitParams, EvaluateParams
 from nphm_core.evaluation.fit_linear import PointObservation, fit_linear_model
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
-from nphm_core.frontend.steps import read_lifted, read_transform
+from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.surface_metrics import SurfaceSamples, sample_surface, surface_comparison
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
@@ -81,14 +82,14 @@ def depth_input(
     count = int(valid.sum())
     if count < params.min_points:
         raise ScanError(
-            f"{layout.aligned_scan(scan_id)}: only {count} valid depth points (evaluate.min_points is {params.min_points})"
+            f"{layout.scan_mesh(scan_id)}: only {count} valid depth points (evaluate.min_points is {params.min_points})"
         )
     chosen = rng.choice(np.flatnonzero(valid), size=min(params.points, count), replace=False)
     points = camera.centre + hits.t[chosen, None].astype(np.float64) * rays[chosen]
     normals = hits.normal[chosen].astype(np.float64) * np.sign(facing[chosen])[:, None]
     points = points + rng.normal(scale=params.noise_mm / MM_PER_CANONICAL_UNIT, size=points.shape)
     lifted, _ = read_lifted(layout, scan_id)
-    return DepthInput(points, normals, read_transform(layout, scan_id).apply(lifted))
+    return DepthInput(points, normals, read_canonical_transform(layout, scan_id).apply(lifted))
 
 
 @functools.lru_cache(maxsize=4)
@@ -261,7 +262,7 @@ class EvaluateStep:
         results: dict[str, dict] = {str(scan_id): {} for scan_id in scan_ids}
         inputs, truths = {}, {}
         for scan_id in scan_ids:
-            scan = load_scan(layout.aligned_scan(scan_id))
+            scan = load_canonical_scan(layout, scan_id)
             try:
                 inputs[scan_id] = depth_input(layout, scan_id, scan, params, rng)
             except ScanError as error:

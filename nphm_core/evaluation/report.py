@@ -9,6 +9,7 @@ import logging
 import numpy as np
 
 from nphm_core.core.atomic import write_bytes
+from nphm_core.core.canonical import load_canonical_scan
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.previews import grid, render_mesh, save_png, splat_points
 from nphm_core.core.render import RenderParams, frontal_camera
@@ -86,7 +87,7 @@ def write_figure(layout: Layout, report: StageReport, methods: list[str], rows: 
             shown += [s for s in scans if s.expression == canonical][:1] + [s for s in scans if s.expression != canonical][:1]
     images = []
     for scan_id in shown[:rows]:
-        scan = load_scan(layout.aligned_scan(scan_id))
+        scan = load_canonical_scan(layout, scan_id)
         camera = frontal_camera(scan.vertices, RenderParams(width=256, height=256))
         row = [
             splat_points(np.load(layout.evaluation_input(scan_id))["points"], camera)

@@ -21,10 +21,10 @@ import logging
 import numpy as np
 import torch
 
+from nphm_core.core.canonical import load_canonical_scan
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.runner import StageReport
-from nphm_core.core.scan_io import load_scan
 from nphm_core.evaluation.config import EvaluateParams
 from nphm_core.evaluation.evaluate import (
     compare,
@@ -79,7 +79,7 @@ class TunePcaStep:
         unusable: dict[str, str] = {}
         for expression in self.expressions[subject.subject]:
             scan_id = ScanId(subject.subject, expression)
-            scan = load_scan(layout.aligned_scan(scan_id))
+            scan = load_canonical_scan(layout, scan_id)
             try:
                 observed = depth_input(layout, scan_id, scan, self.evaluate, rng)
             except ScanError as error:

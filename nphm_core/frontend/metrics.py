@@ -11,18 +11,22 @@ from collections import Counter
 import numpy as np
 
 from nphm_core.core.layout import Layout
-from nphm_core.core.morphable import LANDMARKS_USED
+from nphm_core.core.morphable import LANDMARKS_USED, template_model
 from nphm_core.core.runner import SKIPPED, StageReport
 from nphm_core.core.stage_metrics import TRUTH_UNITS_MM, ok_scans, percentile, read_truth
+from nphm_core.frontend.alignment import align_landmarks
 from nphm_core.frontend.backproject import MM_PER_UNIT
-from nphm_core.frontend.steps import read_lifted, read_transform
-from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.frontend.config import RigidAlignParams
+from nphm_core.frontend.steps import canonical_landmarks, read_lifted, read_transform
+from nphm_core.geometry.similarity import umeyama
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
 
 
 def landmark_metrics(report: StageReport) -> dict:
     """Detection rate (over the scans that reached the detector: ``skipped`` ones failed
     upstream), the detector's confidence, and how many faces needed a retried view
-    (colourless, or another facing: see :mod:`nphm_core.frontend.landmarks.views`)."""
+    (colourless, or another facing: see :mod:`nphm_core.frontend.landmarks.views`; the
+    render of a scan without colours is grey but not a retry)."""
     scans = len(report.records)
     skipped = sum(record.status == SKIPPED for record in report.records)
     found = [record.values for record in report.records if record.ok]
@@ -35,7 +39,7 @@ def landmark_metrics(report: StageReport) -> dict:
         "detection_rate": len(found) / (scans - skipped) if scans > skipped else None,
         "confidence_median": percentile(confidence, 50),
         "confidence_min": min(confidence, default=None),
-        "retried_views": sum(count for view, count in views.items() if view != "+z colour"),
+        "retried_views": sum(bool(values["retried"]) for values in found),
         "views": dict(sorted(views.items())),
         "seconds_per_scan": report.seconds_per_item(),
     }
@@ -86,10 +90,40 @@ def rigid_errors(
     return float(angle), float(translation_mm), float(scale_pct)
 
 
-def rigid_align_metrics(layout: Layout, report: StageReport) -> dict:
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    """The angle (deg) of a (3, 3) rotation matrix."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def pose_rotations(layout: Layout, truth: dict, estimated_r: np.ndarray, params: RigidAlignParams) -> tuple[float, float, float]:
+    """Where a rigid rotation error comes from, against a simulated scan's truth (deg).
+
+    Returns:
+        vs_ideal: the estimated rotation against the one the same fit gives on the true
+            landmarks (what perfect detection and back-projection would give: the
+            detector's and the lifting's share);
+        ideal: that ideal fit against the scanner's pose (the share of the convention
+            itself, mean-face landmarks, for this person's face);
+        drawn_head: the whole drawn head (every template vertex) Procrustes-aligned onto
+            the template's mean head, against the scanner's pose (how far the identity
+            draw itself turns the head: no alignment of the surface can remove it).
+    """
+    target = canonical_landmarks(layout)
+    ideal, _ = align_landmarks(truth["landmarks"], target, params, "true landmarks")
+    model = template_model(layout)
+    head = umeyama(truth["vertex_positions"], NPHM_UNITS_PER_METRE * model.v_template)
+    return (
+        rotation_angle_deg(estimated_r @ ideal.transform.rotation.T),
+        rotation_angle_deg(ideal.transform.rotation @ truth["rotation"].T),
+        rotation_angle_deg(head.rotation @ truth["rotation"].T),
+    )
+
+
+def rigid_align_metrics(layout: Layout, report: StageReport, params: RigidAlignParams) -> dict:
     """The similarity's landmark residual (canonical frame, mm; median over scans of each
     scan's inlier median) and inlier count; where ground truth exists, the rotation,
-    translation and scale errors of the similarity."""
+    translation and scale errors of the similarity against the scanner's pose, and the
+    rotation error split by :func:`pose_rotations`."""
     found = [record.values for record in report.records if record.ok]
     inliers = [values["inliers"] for values in found]
     metrics = {
@@ -98,21 +132,21 @@ def rigid_align_metrics(layout: Layout, report: StageReport) -> dict:
         "inliers_median": percentile(inliers, 50),
         "inliers_min": min(inliers, default=None),
     }
-    rotation, translation, scale = [], [], []
+    errors = []
     for scan_id in ok_scans(report):
         truth = read_truth(layout, scan_id)
         if truth is None:
             continue
         transform = read_transform(layout, scan_id)
         centre = truth["landmarks"][LANDMARKS_USED].mean(axis=0)
-        errors = rigid_errors(transform.scale, transform.rotation, transform.translation, truth, centre)
-        rotation.append(errors[0])
-        translation.append(errors[1])
-        scale.append(errors[2])
-    if rotation:
-        metrics.update(
-            rotation_error_deg_median=percentile(rotation, 50),
-            translation_error_mm_median=percentile(translation, 50),
-            scale_error_pct_median=percentile(scale, 50),
+        errors.append(
+            rigid_errors(transform.scale, transform.rotation, transform.translation, truth, centre)
+            + pose_rotations(layout, truth, transform.rotation, params)
         )
+    if errors:
+        names = (
+            "rotation_error_deg", "translation_error_mm", "scale_error_pct",
+            "rotation_vs_ideal_landmarks_deg", "ideal_landmarks_rotation_deg", "drawn_head_rotation_deg",
+        )  # fmt: skip
+        metrics.update({f"{name}_median": percentile(column, 50) for name, column in zip(names, zip(*errors))})
     return {**metrics, "seconds_per_scan": report.seconds_per_item()}

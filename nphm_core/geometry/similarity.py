@@ -18,6 +18,14 @@ class Similarity:
         """(N, 3) -> (N, 3)."""
         return self.scale * points @ self.rotation.T + self.translation
 
+    def then(self, after: Similarity) -> Similarity:
+        """The similarity that applies ``self`` first, then ``after``."""
+        return Similarity(
+            after.scale * self.scale,
+            after.rotation @ self.rotation,
+            after.scale * after.rotation @ self.translation + after.translation,
+        )
+
     def to_json(self) -> dict:
         return {"s": float(self.scale), "R": self.rotation.tolist(), "t": self.translation.tolist()}
 

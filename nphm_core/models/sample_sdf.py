@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from nphm_core.core.atomic import write_json, write_npy
+from nphm_core.core.canonical import load_canonical_scan
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.morphable import barycentric_points
@@ -137,7 +138,7 @@ class SampleSdfStep:
         }
         neutral = registrations[canonical_name]
 
-        scan = load_scan(layout.aligned_scan(canonical))
+        scan = load_canonical_scan(layout, canonical)
         centroids = scan.vertices[scan.faces].mean(axis=1)
         distance = cKDTree(neutral[face_mask]).query(centroids, workers=-1)[0] * MM_PER_CANONICAL_UNIT
         on_face = distance < params.face_distance_mm
@@ -146,7 +147,7 @@ class SampleSdfStep:
             try:
                 samples = sample_surface(scan.vertices, scan.faces, counts[part], rng, face_mask=mask)
             except ValueError as error:
-                raise ScanError(f"{layout.aligned_scan(canonical)}: no {part} surface to sample ({error})") from None
+                raise ScanError(f"{layout.scan_mesh(canonical)}: no {part} surface to sample ({error})") from None
             write_npy(
                 layout.surface_samples(subject, part),
                 np.concatenate([samples.points, samples.normals], axis=1).astype(np.float32),

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from nphm_core.core.atomic import write_json
+from nphm_core.core.canonical import load_canonical_scan
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.morphable import Region, template_model
 from nphm_core.core.previews import grid, label, render_mesh, save_png, side_by_side
@@ -339,7 +340,7 @@ def training_reconstruction_metrics(trained: TrainedIdentity) -> dict:
     network.eval()
     for index, (subject, samples) in enumerate(zip(data.subjects, data.samples)):
         rng = np.random.default_rng([seed, index])
-        scan = load_scan(layout.aligned_scan(ScanId(subject.subject, samples.manifest["canonical_expression"])))
+        scan = load_canonical_scan(layout, ScanId(subject.subject, samples.manifest["canonical_expression"]))
         truth = sample_surface(scan.vertices, scan.faces, params.metric_points, rng)
         registration = data.neutral[index].astype(np.float64)
         mesh = reconstruct(network, codes[index], data.bounds, params.mesh_resolution)
@@ -389,7 +390,7 @@ def write_previews(trained: TrainedIdentity) -> None:
     pairs = []
     for subject, samples in list(zip(data.subjects, data.samples))[: params.previews]:
         mesh = load_scan(layout.reconstruction(model, subject))
-        scan = load_scan(layout.aligned_scan(ScanId(subject.subject, samples.manifest["canonical_expression"])))
+        scan = load_canonical_scan(layout, ScanId(subject.subject, samples.manifest["canonical_expression"]))
         pairs.append(
             side_by_side(
                 render_mesh(mesh.vertices, mesh.faces),

@@ -21,6 +21,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from nphm_core.core.atomic import write_npz
+from nphm_core.core.canonical import load_canonical_scan, read_canonical_transform
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.morphable import LANDMARKS_USED, MorphableModel, Region, template_model
 from nphm_core.core.previews import save_png
@@ -202,8 +203,8 @@ class ArapRefineStep:
         topology = registration_topology(model, self.params.subdivisions)
         initial = topology.upsample(load_scan(self.layout.flame_mesh(scan_id)).vertices, model)
         rng = np.random.default_rng([self.seed, zlib.crc32(str(scan_id).encode())])
-        scan = load_scan(self.layout.aligned_scan(scan_id))
-        target = scan_target(self.layout, scan_id, scan, self.params.scan_points, rng)
+        scan = load_canonical_scan(self.layout, scan_id)
+        target = scan_target(self.layout, scan_id, scan, read_canonical_transform(self.layout, scan_id), self.params.scan_points, rng)
         result = refine(initial, topology, target, self.params)
         save_scan(self.layout.registration(scan_id), Scan(vertices=result.vertices, faces=topology.faces))
         save_png(

@@ -19,7 +19,14 @@ class FlameFitParams(Section):
     rigid_iterations: int = Field(
         60, ge=0, le=5000, description="Warm-up steps on scale, rotation, translation (landmarks only)."
     )
-    iterations: int = Field(250, ge=1, le=20000, description="Steps of the full fit.")
+    iterations: int = Field(
+        500,
+        ge=1,
+        le=20000,
+        description="Steps of the full fit. Adam moves a coefficient about learning_rate per step, and a head two "
+        "standard deviations from the mean needs coefficients of 4-6: 250 steps stopped short of them "
+        "(bench.identity_spread).",
+    )
     learning_rate: float = Field(0.02, gt=0.0, le=1.0, description="Adam step size.")
     correspondence_every: int = Field(
         10, ge=1, le=1000, description="Recompute nearest scan points every this many steps."

@@ -22,10 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from nphm_core.core.atomic import atomic_path, write_json, write_npy
+from nphm_core.core.canonical import load_canonical_scan, read_canonical_transform
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.morphable import IBUG68_INNER, MorphableModel
 from nphm_core.core.runner import read_report
-from nphm_core.frontend.steps import read_transform
+from nphm_core.core.scan_io import save_scan
 
 logger = logging.getLogger(__name__)
 
@@ -71,10 +72,10 @@ def export_release(layout: Layout, out: Path, numbered: bool = False) -> dict[st
             own = _numbers(sorted(s.expression for s in scans if s.subject == scan.subject))
             subject, expression = subjects[subject], own[expression]
         folder = out / subject / expression
-        copy_file(layout.aligned_scan(scan), folder / "scan.ply")
+        save_scan(folder / "scan.ply", load_canonical_scan(layout, scan))
         copy_file(layout.flame_mesh(scan), folder / "flame.ply")
         copy_file(layout.registration(scan), folder / "registration.ply")
-        transform = read_transform(layout, scan)
+        transform = read_canonical_transform(layout, scan)
         write_npy(folder / "s.npy", np.asarray(transform.scale, dtype=np.float64))
         write_npy(folder / "R.npy", np.asarray(transform.rotation, dtype=np.float64))
         write_npy(folder / "t.npy", np.asarray(transform.translation, dtype=np.float64))

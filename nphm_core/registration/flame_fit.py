@@ -20,6 +20,7 @@ from collections import defaultdict
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from nphm_core.core.atomic import atomic_path, write_json
 from nphm_core.core.errors import ScanError
@@ -38,6 +39,7 @@ from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.frontend.steps import read_lifted, read_transform, read_view
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
 from nphm_core.registration.config import FlameFitParams
 from nphm_core.registration.flame_layer import FlameLayer, batch_rodrigues
@@ -180,6 +182,16 @@ def fit_subject(model: MorphableModel, scans: list[ScanTarget], face_vertex_ids:
     )
 
 
+def frame_correction(fit: SubjectFit, index: int) -> Similarity:
+    """The rigid map from the frame the fit ran in (rigid_align's) to the fitted model's own
+    frame for scan ``index``: the fit places the model at x = 4 s (R v + t), so
+    R^T (x - 4 s t) = 4 s v puts the scan where the model's unturned head is (the subject's
+    scale s kept). Canonical NPHM units in and out."""
+    rotation = Rotation.from_rotvec(fit.rotation[index]).as_matrix()
+    shift = NPHM_UNITS_PER_METRE * fit.scale * fit.translation[index] / 1000.0
+    return Similarity(1.0, rotation.T, -rotation.T @ shift)
+
+
 def _prepare(scan: ScanTarget) -> dict:
     points_mm = scan.points * MM_PER_CANONICAL_UNIT
     return {
@@ -209,10 +221,12 @@ def _point_to_plane(vertices: torch.Tensor, pairs: dict[str, torch.Tensor], robu
     return (robust * pairs["valid"]).sum() / pairs["valid"].sum().clamp(min=1)
 
 
-def scan_target(layout: Layout, scan_id: ScanId, scan: Scan, count: int, rng: np.random.Generator) -> ScanTarget:
-    """``count`` random points of ``scan`` (``rigid_align``'s canonical-frame output) away
-    from hair (``flame_fit``'s mask, where there is one), and its back-projected landmarks
-    moved by the same transform."""
+def scan_target(
+    layout: Layout, scan_id: ScanId, scan: Scan, transform: Similarity, count: int, rng: np.random.Generator
+) -> ScanTarget:
+    """``count`` random points of ``scan`` (the raw scan moved by ``transform``: rigid_align's
+    frame or the canonical one) away from hair (``flame_fit``'s mask, where there is one),
+    and its back-projected landmarks moved by the same transform."""
     normals = vertex_normals(scan.vertices, scan.faces)
     keep = np.ones(len(scan.vertices), dtype=bool)
     if layout.hair_mask(scan_id).exists():
@@ -220,7 +234,7 @@ def scan_target(layout: Layout, scan_id: ScanId, scan: Scan, count: int, rng: np
     candidates = np.flatnonzero(keep)
     chosen = rng.choice(candidates, size=min(count, len(candidates)), replace=False)
     lifted, _ = read_lifted(layout, scan_id)
-    return ScanTarget(scan.vertices[chosen], normals[chosen], read_transform(layout, scan_id).apply(lifted))
+    return ScanTarget(scan.vertices[chosen], normals[chosen], transform.apply(lifted))
 
 
 def write_hair_mask(layout: Layout, scan_id: ScanId, canonical_vertices: np.ndarray, max_distance: float) -> float:
@@ -272,14 +286,27 @@ class FlameFitStep:
             else:
                 self.layout.hair_mask(scan_id).unlink(missing_ok=True)
         rng = np.random.default_rng([self.seed, zlib.crc32(subject.subject.encode())])
-        targets = [scan_target(self.layout, scan_id, scan, self.params.scan_points, rng) for scan_id, scan in zip(scan_ids, scans)]
+        targets = [
+            scan_target(self.layout, scan_id, scan, read_transform(self.layout, scan_id), self.params.scan_points, rng)
+            for scan_id, scan in zip(scan_ids, scans)
+        ]
         face = np.flatnonzero(model.vertex_regions == Region.FACE)
         try:
             fit = fit_subject(model, targets, face, self.params)
         except ScanError as error:
             raise ScanError(f"subject {subject}: {error}") from None
         for index, scan_id in enumerate(scan_ids):
-            save_scan(self.layout.flame_mesh(scan_id), Scan(vertices=fit.vertices[index], faces=model.faces))
+            correction = frame_correction(fit, index)
+            canonical = read_transform(self.layout, scan_id).then(correction)
+            write_json(
+                self.layout.canonical_transform(scan_id),
+                {
+                    "maps": "raw scan -> NPHM canonical frame: x' = s R x + t (rigid_align's, refined by the fit)",
+                    **canonical.to_json(),
+                },
+            )
+            fitted = correction.apply(fit.vertices[index])
+            save_scan(self.layout.flame_mesh(scan_id), Scan(vertices=fitted, faces=model.faces))
             write_json(
                 self.layout.flame_scan_params(scan_id),
                 {
@@ -290,7 +317,8 @@ class FlameFitStep:
                     "translation_correction_mm": fit.translation[index],
                 },
             )
-            save_png(self.layout.preview("flame_fit", scan_id), distance_preview(scans[index], fit.vertices[index], model.faces))
+            scan = Scan(vertices=correction.apply(scans[index].vertices), faces=scans[index].faces, vertex_colors=scans[index].vertex_colors)
+            save_png(self.layout.preview("flame_fit", scan_id), distance_preview(scan, fitted, model.faces))
         write_json(
             self.layout.flame_identity(subject),
             {"shape": fit.shape, "scale": fit.scale, "scans": [str(s) for s in scan_ids], "losses": fit.losses},

@@ -5,20 +5,22 @@ surface over the face (scan points the colour hair mask did not flag, whose clos
 fitted triangle is a face triangle) and how far the fitted landmarks are from the
 back-projected ones. Where a simulated scanner wrote ground truth, the correspondence
 errors against the true surface are added. Distances are in the scan's own frame and
-millimetres (through the inverse of rigid_align's similarity and the scan's units).
+millimetres (through the inverse of the canonical similarity and the scan's units).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from nphm_core.core.canonical import read_canonical_transform
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.morphable import LANDMARKS_USED, Region, template_model
 from nphm_core.core.runner import StageReport
 from nphm_core.core.scan_io import load_scan
 from nphm_core.core.stage_metrics import ok_scans, percentile, read_truth
 from nphm_core.frontend.backproject import MM_PER_UNIT
-from nphm_core.frontend.steps import read_lifted, read_transform
+from nphm_core.frontend.metrics import rigid_errors
+from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.registration.arap_refine import registration_topology
 
@@ -30,15 +32,17 @@ class ScanFrame:
     """One scan's raw vertices, hair flags and the way from the canonical frame back to it.
 
     Attributes:
-        points: (N, 3) raw scan vertices, scanner frame, scan units.
+        scan: the raw scan, scanner frame, scan units.
+        points: (N, 3) its vertices.
         hair: (N,) bool, flagged by flame_fit's colour hair mask (all False without one).
         mm_per_unit: millimetres per scan unit.
         lifted: (68, 3) back-projected landmarks, scan units, NaN where dropped.
     """
 
     def __init__(self, layout: Layout, scan_id: ScanId):
-        self.transform = read_transform(layout, scan_id)
-        self.points = load_scan(layout.scan_mesh(scan_id)).vertices
+        self.transform = read_canonical_transform(layout, scan_id)
+        self.scan = load_scan(layout.scan_mesh(scan_id))
+        self.points = self.scan.vertices
         mask = layout.hair_mask(scan_id)
         self.hair = np.load(mask) if mask.exists() else np.zeros(len(self.points), dtype=bool)
         self.lifted, units = read_lifted(layout, scan_id)
@@ -82,8 +86,7 @@ def arap_distances(layout: Layout, topology, scan_id: ScanId, frame: ScanFrame) 
     """One refined scan: (scan-to-registration distances, each face vertex's distance to
     the scan) in mm and the registration's vertices in the raw frame."""
     registration = frame.to_raw(load_scan(layout.registration(scan_id)).vertices)
-    scan = load_scan(layout.scan_mesh(scan_id))
-    _, off_scan, _ = closest_points(MeshRaycaster(scan.vertices, scan.faces), registration[topology.face_mask])
+    _, off_scan, _ = closest_points(MeshRaycaster(frame.points, frame.scan.faces), registration[topology.face_mask])
     distances = frame.scan_to_surface_mm(registration, topology.faces, topology.face_mask)
     return distances, off_scan * frame.mm_per_unit, registration
 
@@ -118,9 +121,11 @@ def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
     scan_to_model: scan points to the fitted surface (see the module docstring);
     landmark_residual: the fitted model's landmarks to the back-projected ones. With ground
     truth: correspondence, each fitted face vertex (away from true hair) to its true
-    position; landmark_error, the fitted landmarks to the true ones.
+    position; landmark_error, the fitted landmarks to the true ones; canonical rotation,
+    translation and scale errors, the canonical frame the fit refined (see
+    :mod:`nphm_core.core.canonical`) against the scanner's pose, as rigid_align's are.
     """
-    scan_to_model, residual, correspondence, landmark = [], [], [], []
+    scan_to_model, residual, correspondence, landmark, pose = [], [], [], [], []
     model = template_model(layout) if report.ok_items else None
     face_vertices = model.vertex_regions == Region.FACE if model is not None else None
     for scan_id in fitted_scans(layout, report):
@@ -136,6 +141,8 @@ def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
                 np.linalg.norm(model.landmarks(fitted)[LANDMARKS_USED] - truth["landmarks"][LANDMARKS_USED], axis=1)
                 * frame.mm_per_unit
             ).tolist()
+            centre = truth["landmarks"][LANDMARKS_USED].mean(axis=0)
+            pose.append(rigid_errors(frame.transform.scale, frame.transform.rotation, frame.transform.translation, truth, centre))
     metrics = {
         "scan_to_model_mm_median": percentile(scan_to_model, 50),
         "scan_to_model_mm_p95": percentile(scan_to_model, 95),
@@ -146,6 +153,8 @@ def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
             landmark_error_mm_median=percentile(landmark, 50),
             correspondence_error_mm_median=percentile(correspondence, 50),
         )
+        for index, name in enumerate(("rotation_error_deg", "translation_error_mm", "scale_error_pct")):
+            metrics[f"canonical_{name}_median"] = percentile([errors[index] for errors in pose], 50)
     return {**metrics, "seconds_per_subject": report.seconds_per_item()}
 
 

@@ -28,7 +28,7 @@ def _sphere_scan(tmp_path, radius=0.3):
     layout = Layout(tmp_path)
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=radius)
     scan = Scan(vertices=np.asarray(sphere.vertices), faces=np.asarray(sphere.faces))
-    save_scan(layout.aligned_scan(SCAN), scan)
+    save_scan(layout.scan_mesh(SCAN), scan)
     landmarks = np.full((68, 3), np.nan)
     landmarks[30] = [0.0, 0.0, radius]
     write_json(
@@ -36,7 +36,7 @@ def _sphere_scan(tmp_path, radius=0.3):
         {"points": [None if np.isnan(p[0]) else p.tolist() for p in landmarks], "units": "mm"},
     )
     identity = Similarity(1.0, np.eye(3), np.zeros(3))
-    write_json(layout.transform(SCAN), identity.to_json())
+    write_json(layout.canonical_transform(SCAN), identity.to_json())
     return layout, scan
 
 
@@ -70,7 +70,7 @@ def test_too_few_depth_points_fail_the_scan_with_the_file_named(tmp_path):
     )
     scan = sheet
     with pytest.raises(
-        ScanError, match=r"scan_canonical.ply: only \d+ valid depth points \(evaluate.min_points is 1000\)"
+        ScanError, match=r"scan.ply: only \d+ valid depth points \(evaluate.min_points is 1000\)"
     ):
         depth_input(layout, SCAN, scan, EvaluateParams(), np.random.default_rng(0))
 

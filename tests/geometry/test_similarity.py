@@ -58,3 +58,10 @@ def test_robust_umeyama_fails_when_too_few_inliers(rng):
     target = rng.normal(size=(10, 3)) * 10
     with pytest.raises(ValueError, match="landmarks fit within"):
         robust_umeyama(source, target, inlier_distance=1e-3, iterations=10, min_inliers=8)
+
+
+def test_then_applies_one_similarity_after_the_other(rng):
+    first = Similarity(0.004, random_rotation(rng), rng.normal(size=3))
+    after = Similarity(1.0, random_rotation(rng), rng.normal(size=3))
+    points = rng.normal(size=(50, 3)) * 100.0
+    np.testing.assert_allclose(first.then(after).apply(points), after.apply(first.apply(points)), atol=1e-12)

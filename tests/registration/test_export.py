@@ -23,9 +23,9 @@ def test_the_release_tree_holds_each_registered_scan_and_its_similarity(tmp_path
     mesh = Scan(rng.normal(size=(10, 3)), np.array([[0, 1, 2], [2, 3, 4]]))
     rotation = random_rotation(rng)
     for scan in scans:
-        for path in (layout.aligned_scan(scan), layout.flame_mesh(scan), layout.registration(scan)):
+        for path in (layout.scan_mesh(scan), layout.flame_mesh(scan), layout.registration(scan)):
             save_scan(path, mesh)
-        write_json(layout.transform(scan), {"s": 0.004, "R": rotation, "t": [1.0, 2.0, 3.0]})
+        write_json(layout.canonical_transform(scan), {"s": 0.004, "R": rotation, "t": [1.0, 2.0, 3.0]})
     failed = ScanId("c", "neutral_open")
     items = [{"item": str(s), "status": OK} for s in scans] + [{"item": str(failed), "status": "failed"}]
     write_json(layout.report("arap_refine"), {"items": items})
@@ -36,6 +36,8 @@ def test_the_release_tree_holds_each_registered_scan_and_its_similarity(tmp_path
     assert sorted(p.name for p in folder.iterdir()) == ["R.npy", "flame.ply", "registration.ply", "s.npy", "scan.ply", "t.npy"]
     assert np.load(folder / "s.npy") == 0.004 and np.allclose(np.load(folder / "R.npy"), rotation)
     assert np.allclose(load_scan(folder / "registration.ply").vertices, mesh.vertices)
+    canonical = 0.004 * mesh.vertices @ np.asarray(rotation).T + [1.0, 2.0, 3.0]
+    assert np.allclose(load_scan(folder / "scan.ply").vertices, canonical, atol=1e-6), "the raw scan in the canonical frame"
     assert json.loads((tmp_path / "release" / "ids.json").read_text())["scans"] == exported
     assert sorted(export_release(layout, tmp_path / "named")) == ["Zoe_Smith/neutral_open", "Zoe_Smith/smile", "b/neutral_open"]
 
@@ -45,9 +47,9 @@ def test_numbered_folders_keep_the_numbers_they_already_have(tmp_path, rng):
     scans = [ScanId("017", "000"), ScanId("017", "012"), ScanId("42", "3")]
     mesh = Scan(rng.normal(size=(5, 3)), np.array([[0, 1, 2]]))
     for scan in scans:
-        for path in (layout.aligned_scan(scan), layout.flame_mesh(scan), layout.registration(scan)):
+        for path in (layout.scan_mesh(scan), layout.flame_mesh(scan), layout.registration(scan)):
             save_scan(path, mesh)
-        write_json(layout.transform(scan), {"s": 1.0, "R": np.eye(3), "t": [0.0, 0.0, 0.0]})
+        write_json(layout.canonical_transform(scan), {"s": 1.0, "R": np.eye(3), "t": [0.0, 0.0, 0.0]})
     write_json(layout.report("arap_refine"), {"items": [{"item": str(s), "status": OK} for s in scans]})
     exported = export_release(layout, tmp_path / "release", numbered=True)
     assert exported == {"017/000": "017/000", "017/012": "017/012", "042/003": "42/3"}

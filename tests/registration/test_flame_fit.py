@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from nphm_core.core.morphable import JOINT_NAMES, Region
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
 from nphm_core.registration.config import FlameFitParams
-from nphm_core.registration.flame_fit import ScanTarget, fit_subject
+from nphm_core.registration.flame_fit import ScanTarget, fit_subject, frame_correction
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 
@@ -63,3 +64,28 @@ def test_a_fit_far_from_its_landmarks_is_reported_as_failed(model):
     params = FlameFitParams(shape_components=5, rigid_iterations=5, iterations=5)
     with pytest.raises(ScanError, match="fit diverged"):
         fit_subject(model, targets, np.flatnonzero(model.vertex_regions == Region.FACE), params)
+
+
+def test_the_frame_correction_undoes_a_known_turn_of_the_scan(model):
+    """A scan of the model turned by 4 deg and shifted 3 mm (as a biased landmark frame
+    leaves it): the fit's frame correction maps it back onto the unturned model, and the
+    corrected fitted mesh is the unturned model's surface."""
+    rng = np.random.default_rng(7)
+    shape = np.zeros(model.num_shape)
+    shape[:5] = rng.normal(size=5)
+    (target,) = _scans(model, shape, np.zeros((1, model.num_expression)), [0.0])
+    unturned = target.points.copy()
+    turn = Rotation.from_euler("xy", [4.0, -2.0], degrees=True).as_matrix()
+    shift = np.array([3.0, -1.0, 2.0]) / 250.0  # mm -> NPHM units
+    centre = unturned.mean(axis=0)
+    turned = (unturned - centre) @ turn.T + centre + shift
+    scan = ScanTarget(turned, vertex_normals(turned, model.faces), model.landmarks(turned))
+    params = FlameFitParams(shape_components=5, iterations=300, shape_regularisation=1e-6, expression_regularisation=1e-6, jaw_regularisation=1e-6)
+    fit = fit_subject(model, [scan], np.arange(model.num_vertices), params)
+    correction = frame_correction(fit, 0)
+    back_mm = np.linalg.norm(correction.apply(turned) - unturned, axis=1) * 250.0
+    assert np.median(back_mm) < 0.3, np.median(back_mm)
+    angle = np.degrees(Rotation.from_matrix(correction.rotation @ turn).magnitude())
+    assert angle < 0.2, angle
+    fitted_mm = np.linalg.norm(correction.apply(fit.vertices[0]) - unturned, axis=1) * 250.0
+    assert np.median(fitted_mm) < 0.3, np.median(fitted_mm)
