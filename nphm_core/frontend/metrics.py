@@ -73,6 +73,15 @@ def backproject_metrics(layout: Layout, report: StageReport) -> dict:
     return {**metrics, "seconds_per_scan": report.seconds_per_item()}
 
 
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    """The angle (deg) of a (3, 3) rotation matrix."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+RIGID_ERRORS = ("rotation_error_deg", "translation_error_mm", "scale_error_pct")
+"""The names of :func:`rigid_errors`' figures, in its order."""
+
+
 def rigid_errors(
     estimated_s: float, estimated_r: np.ndarray, estimated_t: np.ndarray, truth: dict, centre: np.ndarray
 ) -> tuple[float, float, float]:
@@ -81,8 +90,7 @@ def rigid_errors(
     Translation error is where the two transforms put the head centre (the true landmark
     centroid), so it does not depend on where the raw frame's origin happens to be.
     """
-    relative = estimated_r @ truth["rotation"].T
-    angle = np.degrees(np.arccos(np.clip((np.trace(relative) - 1.0) / 2.0, -1.0, 1.0)))
+    angle = rotation_angle_deg(estimated_r @ truth["rotation"].T)
     moved = estimated_s * estimated_r @ centre + estimated_t
     true_moved = float(truth["scale"]) * truth["rotation"] @ centre + truth["translation"]
     translation_mm = np.linalg.norm(moved - true_moved) * MM_PER_CANONICAL_UNIT
@@ -90,13 +98,13 @@ def rigid_errors(
     return float(angle), float(translation_mm), float(scale_pct)
 
 
-def rotation_angle_deg(rotation: np.ndarray) -> float:
-    """The angle (deg) of a (3, 3) rotation matrix."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
-
-
-def pose_rotations(layout: Layout, truth: dict, estimated_r: np.ndarray, params: RigidAlignParams) -> tuple[float, float, float]:
+def pose_rotations(
+    truth: dict, estimated_r: np.ndarray, target: np.ndarray, mean_head: np.ndarray, params: RigidAlignParams
+) -> tuple[float, float, float]:
     """Where a rigid rotation error comes from, against a simulated scan's truth (deg).
+
+    ``target``: (68, 3) the template's mean-face landmarks and ``mean_head``: (V, 3) its
+    mean head, canonical NPHM units.
 
     Returns:
         vs_ideal: the estimated rotation against the one the same fit gives on the true
@@ -108,10 +116,8 @@ def pose_rotations(layout: Layout, truth: dict, estimated_r: np.ndarray, params:
             the template's mean head, against the scanner's pose (how far the identity
             draw itself turns the head: no alignment of the surface can remove it).
     """
-    target = canonical_landmarks(layout)
     ideal, _ = align_landmarks(truth["landmarks"], target, params, "true landmarks")
-    model = template_model(layout)
-    head = umeyama(truth["vertex_positions"], NPHM_UNITS_PER_METRE * model.v_template)
+    head = umeyama(truth["vertex_positions"], mean_head)
     return (
         rotation_angle_deg(estimated_r @ ideal.transform.rotation.T),
         rotation_angle_deg(ideal.transform.rotation @ truth["rotation"].T),
@@ -133,7 +139,10 @@ def rigid_align_metrics(layout: Layout, report: StageReport, params: RigidAlignP
         "inliers_min": min(inliers, default=None),
     }
     errors = []
-    for scan_id in ok_scans(report):
+    scans = ok_scans(report)
+    if scans:
+        target, mean_head = canonical_landmarks(layout), NPHM_UNITS_PER_METRE * template_model(layout).v_template
+    for scan_id in scans:
         truth = read_truth(layout, scan_id)
         if truth is None:
             continue
@@ -141,12 +150,9 @@ def rigid_align_metrics(layout: Layout, report: StageReport, params: RigidAlignP
         centre = truth["landmarks"][LANDMARKS_USED].mean(axis=0)
         errors.append(
             rigid_errors(transform.scale, transform.rotation, transform.translation, truth, centre)
-            + pose_rotations(layout, truth, transform.rotation, params)
+            + pose_rotations(truth, transform.rotation, target, mean_head, params)
         )
     if errors:
-        names = (
-            "rotation_error_deg", "translation_error_mm", "scale_error_pct",
-            "rotation_vs_ideal_landmarks_deg", "ideal_landmarks_rotation_deg", "drawn_head_rotation_deg",
-        )  # fmt: skip
+        names = (*RIGID_ERRORS, "rotation_vs_ideal_landmarks_deg", "ideal_landmarks_rotation_deg", "drawn_head_rotation_deg")
         metrics.update({f"{name}_median": percentile(column, 50) for name, column in zip(names, zip(*errors))})
     return {**metrics, "seconds_per_scan": report.seconds_per_item()}

@@ -286,9 +286,10 @@ class FlameFitStep:
             else:
                 self.layout.hair_mask(scan_id).unlink(missing_ok=True)
         rng = np.random.default_rng([self.seed, zlib.crc32(subject.subject.encode())])
+        rigid = [read_transform(self.layout, scan_id) for scan_id in scan_ids]
         targets = [
-            scan_target(self.layout, scan_id, scan, read_transform(self.layout, scan_id), self.params.scan_points, rng)
-            for scan_id, scan in zip(scan_ids, scans)
+            scan_target(self.layout, scan_id, scan, transform, self.params.scan_points, rng)
+            for scan_id, scan, transform in zip(scan_ids, scans, rigid)
         ]
         face = np.flatnonzero(model.vertex_regions == Region.FACE)
         try:
@@ -297,7 +298,7 @@ class FlameFitStep:
             raise ScanError(f"subject {subject}: {error}") from None
         for index, scan_id in enumerate(scan_ids):
             correction = frame_correction(fit, index)
-            canonical = read_transform(self.layout, scan_id).then(correction)
+            canonical = rigid[index].then(correction)
             write_json(
                 self.layout.canonical_transform(scan_id),
                 {

@@ -19,7 +19,7 @@ from nphm_core.core.runner import StageReport
 from nphm_core.core.scan_io import load_scan
 from nphm_core.core.stage_metrics import ok_scans, percentile, read_truth
 from nphm_core.frontend.backproject import MM_PER_UNIT
-from nphm_core.frontend.metrics import rigid_errors
+from nphm_core.frontend.metrics import RIGID_ERRORS, rigid_errors
 from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.registration.arap_refine import registration_topology
@@ -153,8 +153,7 @@ def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
             landmark_error_mm_median=percentile(landmark, 50),
             correspondence_error_mm_median=percentile(correspondence, 50),
         )
-        for index, name in enumerate(("rotation_error_deg", "translation_error_mm", "scale_error_pct")):
-            metrics[f"canonical_{name}_median"] = percentile([errors[index] for errors in pose], 50)
+        metrics.update({f"canonical_{name}_median": percentile(column, 50) for name, column in zip(RIGID_ERRORS, zip(*pose))})
     return {**metrics, "seconds_per_subject": report.seconds_per_item()}
 
 

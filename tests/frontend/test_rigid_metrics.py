@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from nphm_core.core.layout import Layout
 from nphm_core.frontend.config import RigidAlignParams
 from nphm_core.frontend.metrics import pose_rotations, rotation_angle_deg
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
@@ -31,23 +30,22 @@ def _truth(model, turn_deg: float, pose: Rotation) -> dict:
     }  # fmt: skip
 
 
-def test_the_split_recovers_a_known_turn_of_the_head_and_of_the_estimate(tmp_path, model):
-    layout = Layout(tmp_path)
-    layout.template_model().parent.mkdir(parents=True, exist_ok=True)
-    model.save(layout.template_model())
+def test_the_split_recovers_a_known_turn_of_the_head_and_of_the_estimate(model):
     pose = Rotation.from_euler("xyz", [12.0, -25.0, 4.0], degrees=True)
     params = RigidAlignParams()
+    target = NPHM_UNITS_PER_METRE * model.landmarks(model.v_template)
+    mean_head = NPHM_UNITS_PER_METRE * model.v_template
 
     exact = _truth(model, 0.0, pose)
-    vs_ideal, ideal, drawn = pose_rotations(layout, exact, pose.as_matrix(), params)
+    vs_ideal, ideal, drawn = pose_rotations(exact, pose.as_matrix(), target, mean_head, params)
     assert max(vs_ideal, ideal, drawn) < 1e-3
 
     off = Rotation.from_euler("y", 3.0, degrees=True) * pose
-    vs_ideal, ideal, drawn = pose_rotations(layout, exact, off.as_matrix(), params)
+    vs_ideal, ideal, drawn = pose_rotations(exact, off.as_matrix(), target, mean_head, params)
     assert vs_ideal == pytest.approx(3.0, abs=1e-3) and max(ideal, drawn) < 1e-3
 
     turned = _truth(model, 5.0, pose)
-    vs_ideal, ideal, drawn = pose_rotations(layout, turned, pose.as_matrix(), params)
+    vs_ideal, ideal, drawn = pose_rotations(turned, pose.as_matrix(), target, mean_head, params)
     assert drawn == pytest.approx(5.0, abs=1e-3), "the drawn head's own turn"
     assert ideal == pytest.approx(5.0, abs=1e-3), "the landmarks turn with it"
     assert vs_ideal == pytest.approx(5.0, abs=1e-3)
