@@ -14,6 +14,7 @@ data:
   ict_path: ../shared/data/ict-facekit/ict_facekit_light.npz
   root: scans
   scan_units: mm             # um | mm | cm | m | auto (estimated per scan from its landmarks)
+  interior: drop             # folder scans: drop | keep the geometry no ray from outside reaches (teeth, eyeballs, sockets)
   scanner:
     vertices: 60000
     detail_mm: 0.1

@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> None:
     skipped: list[ItemRecord] = []
     if data.source == "folder":
         items, skipped, folders = folder_scan_ids(resolve_path(layout.root, data.root))
-        work = FolderAcquisition(layout, resolve_path(layout.root, data.root), folders)
+        work = FolderAcquisition(layout, resolve_path(layout.root, data.root), folders, data.interior)
     else:
         items = simulated_scan_ids(data)
         work = SimulatedAcquisition(layout, data, seed)
@@ -35,7 +35,10 @@ def main(argv: list[str] | None = None) -> None:
     report = run_stage(
         "acquire", layout, work, fingerprint(data, seed, context.code), context.base.executor, items=items, skipped=skipped
     )
-    finish(context, report, basic_metrics(report))
+    metrics = basic_metrics(report)
+    if data.source == "folder":
+        metrics["interior_vertices_dropped"] = sum(record.values.get("interior_vertices_dropped", 0) for record in report.records)
+    finish(context, report, metrics)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,9 @@ import numpy as np
 import trimesh
 
 from nphm_core.core.render import Camera
-from nphm_core.core.scan_io import Scan
+from nphm_core.core.scan_io import Scan, submesh
+from nphm_core.geometry.exterior import exterior_vertices
+from nphm_core.geometry.normals import vertex_normals
 
 
 @dataclasses.dataclass
@@ -98,8 +100,9 @@ def as_scan(observation: Observation) -> Scan | None:
 
 def observation_points(observation: Observation, count: int, seed: int) -> np.ndarray:
     """(M, 3) float64 points to fit: a cloud's points, a depth map's pixels, or ``count``
-    area-uniform samples of a mesh's surface (seeded); clouds and depth maps of more than
-    ``count`` points are subsampled to ``count``."""
+    area-uniform samples of a mesh's outer surface (seeded; interior geometry such as a
+    rig's teeth and eyeballs is left out, see :mod:`nphm_core.geometry.exterior`); clouds
+    and depth maps of more than ``count`` points are subsampled to ``count``."""
     rng = np.random.default_rng(seed)
     if isinstance(observation, DepthMap):
         points = observation.points()
@@ -108,6 +111,7 @@ def observation_points(observation: Observation, count: int, seed: int) -> np.nd
         if len(scan.faces) == 0:
             points = np.asarray(scan.vertices, dtype=np.float64)
         else:
+            scan = submesh(scan, exterior_vertices(scan.vertices, scan.faces, vertex_normals(scan.vertices, scan.faces)))
             mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
             points = np.asarray(trimesh.sample.sample_surface(mesh, count, seed=int(rng.integers(2**31)))[0])
     else:

@@ -116,6 +116,22 @@ def save_scan(path: Path | str, scan: Scan) -> None:
     write_bytes(path, trimesh.exchange.ply.export_ply(mesh, encoding="binary"))
 
 
+def submesh(scan: Scan, keep: np.ndarray) -> Scan:
+    """The part of ``scan`` on (N,) bool ``keep`` vertices: the faces whose three vertices
+    are kept, and the kept vertices they use, in their order, with their colours and uv."""
+    faces = scan.faces[keep[scan.faces].all(axis=1)]
+    used = np.zeros(len(scan.vertices), dtype=bool)
+    used[faces.ravel()] = True
+    new_index = np.cumsum(used) - 1
+    return dataclasses.replace(
+        scan,
+        vertices=scan.vertices[used],
+        faces=new_index[faces],
+        vertex_colors=None if scan.vertex_colors is None else scan.vertex_colors[used],
+        uv=None if scan.uv is None else scan.uv[used],
+    )
+
+
 def bake_texture_to_vertex_colors(scan: Scan) -> Scan:
     """A copy of ``scan`` whose vertex colours are its texture sampled (bilinearly) at each
     vertex's uv; the copy has no uv and no texture.

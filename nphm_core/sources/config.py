@@ -51,4 +51,10 @@ class DataParams(Section):
         description="Units of the raw scans (synthetic and ict write mm); auto: estimated per scan from the "
         "size of its landmarks against the template face, and recorded in data/backproject.",
     )
+    interior: Literal["drop", "keep"] = Field(
+        "drop",
+        description="Folder source: drop = geometry no ray from outside reaches (the teeth, tongue, eyeballs and "
+        "mouth and eye sockets of modelled heads and rigs) is cut off the scan at acquire, so that the "
+        "registration and sampling see what a scanner sees; keep = the scan as it is.",
+    )
     scanner: ScannerParams = Field(default_factory=ScannerParams, description="Simulated scanner.")

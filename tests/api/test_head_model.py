@@ -290,3 +290,12 @@ def test_observations_become_scans_with_their_colours_or_stay_points():
     points = observation_points(coloured, 100, seed=0)
     assert points.shape == (100, 3) and np.allclose(np.linalg.norm(points, axis=1), 1.0, atol=0.2)
     assert observation_points(np.ones((50, 3)), 100, seed=0).shape == (50, 3)
+
+
+def test_a_meshs_interior_shell_gives_no_points_to_fit():
+    """A rig's teeth inside its head are not what a fit should reach for."""
+    head = trimesh.util.concatenate(
+        [trimesh.creation.icosphere(subdivisions=3, radius=1.0), trimesh.creation.icosphere(subdivisions=2, radius=0.3)]
+    )
+    points = observation_points(head, 2000, seed=0)
+    assert len(points) == 2000 and np.linalg.norm(points, axis=1).min() > 0.95
