@@ -15,6 +15,7 @@ data:
   root: scans
   scan_units: mm             # um | mm | cm | m | auto (estimated per scan from its landmarks)
   interior: drop             # folder scans: drop | keep the geometry no ray from outside reaches (teeth, eyeballs, sockets)
+  clutter: drop              # folder scans: drop | keep the pieces away from the head (floor, furniture)
   scanner:
     vertices: 60000
     detail_mm: 0.1

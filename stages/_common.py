@@ -16,7 +16,7 @@ from nphm_core.core.errors import ParamsError, WriteError
 from nphm_core.core.layout import Layout
 from nphm_core.core.params import BaseParams, Section, describe_section, load_params_file, parse_section
 from nphm_core.core.pipeline import code_deps, code_fingerprint, params_keys
-from nphm_core.core.runner import StageReport
+from nphm_core.core.runner import FAILED, StageReport
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
@@ -117,5 +117,12 @@ def finish(context: StageContext, report: StageReport, metrics: dict) -> None:
     summary = report.summary()
     logging.getLogger(report.stage).info("%s: %s -> %s", report.stage, summary, context.layout.metrics(report.stage))
     if report.records and not report.ok_items:
-        print(f"{report.stage}: every item failed; see {context.layout.report(report.stage)}", file=sys.stderr)
+        if summary[FAILED]:
+            print(f"{report.stage}: every item failed; see {context.layout.report(report.stage)}", file=sys.stderr)
+        else:
+            print(
+                f"{report.stage}: nothing to work on: all {len(report.records)} items were skipped "
+                f"({report.records[0].item}: {report.records[0].reason}); see {context.layout.report(report.stage)}",
+                file=sys.stderr,
+            )
         raise SystemExit(1)

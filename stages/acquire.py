@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> None:
     skipped: list[ItemRecord] = []
     if data.source == "folder":
         items, skipped, folders = folder_scan_ids(resolve_path(layout.root, data.root))
-        work = FolderAcquisition(layout, resolve_path(layout.root, data.root), folders, data.interior)
+        work = FolderAcquisition(layout, resolve_path(layout.root, data.root), folders, data.interior, data.clutter)
     else:
         items = simulated_scan_ids(data)
         work = SimulatedAcquisition(layout, data, seed)
@@ -37,7 +37,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     metrics = basic_metrics(report)
     if data.source == "folder":
-        metrics["interior_vertices_dropped"] = sum(record.values.get("interior_vertices_dropped", 0) for record in report.records)
+        for name in ("unreferenced", "clutter", "interior"):
+            key = f"{name}_vertices_dropped"
+            metrics[key] = sum(record.values.get(key, 0) for record in report.records)
     finish(context, report, metrics)
 
 

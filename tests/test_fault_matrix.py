@@ -195,7 +195,7 @@ def test_a_full_disk_under_a_stage_is_one_line_and_status_1_and_the_rerun_finish
         ("nan/neutral_open", "acquire", ["nan", "scan.ply"]),
         ("missing/smile", "acquire", ["no scan.ply or scan.obj", "missing/smile"]),
         ("nothing/-", "acquire", ["no expression folders", "nothing"]),
-        ("noface/neutral_open", "landmarks", ["no face found", "scan.ply", "24 colourless views"]),
+        ("noface/neutral_open", "landmarks", ["no face found", "scan.ply", "24 retried views"]),
         ("metres/neutral_open", "rigid_align", ["looks like it is in m, not mm", "scan.ply"]),
     ],
 )

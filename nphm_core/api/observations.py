@@ -13,9 +13,8 @@ import numpy as np
 import trimesh
 
 from nphm_core.core.render import Camera
-from nphm_core.core.scan_io import Scan, submesh
-from nphm_core.geometry.exterior import exterior_vertices
-from nphm_core.geometry.normals import vertex_normals
+from nphm_core.core.scan_cleanup import clean_scan
+from nphm_core.core.scan_io import Scan
 
 
 @dataclasses.dataclass
@@ -82,11 +81,14 @@ Observation = np.ndarray | trimesh.Trimesh | Scan | DepthMap
 
 
 def as_scan(observation: Observation) -> Scan | None:
-    """The observation as a mesh the front half can render, or None for a point cloud."""
+    """The observation as a mesh the front half can render, or None for a point cloud. A
+    mesh loses what no scanner of the head gives, as a folder scan does at ``acquire``
+    (:func:`~nphm_core.core.scan_cleanup.clean_scan`: loose vertices, the room around the
+    head, a rig's teeth and eyeballs)."""
     if isinstance(observation, DepthMap):
         return observation.mesh()
     if isinstance(observation, Scan):
-        return observation
+        return _cleaned(observation)
     if isinstance(observation, trimesh.Trimesh):
         colours = None
         visual = observation.visual
@@ -94,14 +96,19 @@ def as_scan(observation: Observation) -> Scan | None:
             visual = visual.to_color()  # the texture sampled at the vertices
         if getattr(visual, "kind", None) == "vertex":
             colours = np.asarray(visual.vertex_colors)[:, :3].astype(np.uint8)
-        return Scan(vertices=np.asarray(observation.vertices, np.float64), faces=np.asarray(observation.faces, np.int64), vertex_colors=colours)
+        return _cleaned(Scan(vertices=np.asarray(observation.vertices, np.float64), faces=np.asarray(observation.faces, np.int64), vertex_colors=colours))
     return None
+
+
+def _cleaned(scan: Scan) -> Scan:
+    if len(scan.faces) == 0:
+        return scan
+    return clean_scan(scan, interior="drop", clutter="drop", source="the observation")[0]
 
 
 def observation_points(observation: Observation, count: int, seed: int) -> np.ndarray:
     """(M, 3) float64 points to fit: a cloud's points, a depth map's pixels, or ``count``
-    area-uniform samples of a mesh's outer surface (seeded; interior geometry such as a
-    rig's teeth and eyeballs is left out, see :mod:`nphm_core.geometry.exterior`); clouds
+    area-uniform samples of a mesh's surface (seeded; cleaned by :func:`as_scan`); clouds
     and depth maps of more than ``count`` points are subsampled to ``count``."""
     rng = np.random.default_rng(seed)
     if isinstance(observation, DepthMap):
@@ -111,7 +118,6 @@ def observation_points(observation: Observation, count: int, seed: int) -> np.nd
         if len(scan.faces) == 0:
             points = np.asarray(scan.vertices, dtype=np.float64)
         else:
-            scan = submesh(scan, exterior_vertices(scan.vertices, scan.faces, vertex_normals(scan.vertices, scan.faces)))
             mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
             points = np.asarray(trimesh.sample.sample_surface(mesh, count, seed=int(rng.integers(2**31)))[0])
     else:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.runner import StageReport
+from nphm_core.core.runner import FAILED, SKIPPED, StageReport
 
 TRUTH_UNITS_MM = 1.0
 """The simulated scanner writes scans and truth in millimetres."""
@@ -34,4 +34,6 @@ def ok_scans(report: StageReport) -> list[ScanId]:
 
 
 def basic_metrics(report: StageReport) -> dict:
-    return {"scans": len(report.records), "seconds_per_scan": report.seconds_per_item()}
+    """How many scans the stage saw, how many it failed or skipped (an upstream stage failed them)."""
+    summary = report.summary()
+    return {"scans": len(report.records), "failed": summary[FAILED], "skipped": summary[SKIPPED], "seconds_per_scan": report.seconds_per_item()}

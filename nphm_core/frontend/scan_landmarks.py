@@ -71,7 +71,7 @@ def scan_landmarks(
     try:
         face = find_face(
             lambda: scan, (image, camera), render, landmarks.detector, landmarks.min_confidence,
-            landmarks.confident, landmarks.retry,
+            landmarks.confident, landmarks.retry, canonical,
         )  # fmt: skip
     except ScanError as error:
         raise ScanError(f"{source}: {error}") from None

@@ -71,7 +71,7 @@ class LandmarkStep:
         try:
             face = find_face(
                 functools.partial(load_scan, self.layout.scan_mesh(scan_id)), first, self.render, params.detector,
-                params.min_confidence, params.confident, params.retry,
+                params.min_confidence, params.confident, params.retry, canonical_landmarks(self.layout),
             )
         except ScanError as error:
             raise ScanError(f"{self.layout.scan_mesh(scan_id)}: {error}") from None

@@ -2,8 +2,8 @@
 
 - ``synthetic``: the procedural head model (built by this project) through the scanner.
 - ``ict``: ICT-FaceKit Light through the same scanner.
-- ``folder``: a user's scans, ``<root>/<subject>/<expression>/scan.ply|obj``, less the
-  geometry no ray from outside reaches (``data.interior``).
+- ``folder``: a user's scans, ``<root>/<subject>/<expression>/scan.ply|obj``, less what
+  no scanner of the head gives (:func:`clean_scan`).
 
 Every source writes the same artifacts: ``scan.ply`` per scan (scanner frame and units,
 vertex colours) and one FLAME-format template model whose mean face defines the
@@ -24,9 +24,8 @@ from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.layout import Layout, ScanId, safe_name
 from nphm_core.core.morphable import MorphableModel, load_model_cached
 from nphm_core.core.runner import FAILED, ItemRecord
-from nphm_core.core.scan_io import load_scan, save_scan, submesh
-from nphm_core.geometry.exterior import exterior_vertices
-from nphm_core.geometry.normals import vertex_normals
+from nphm_core.core.scan_cleanup import clean_scan
+from nphm_core.core.scan_io import load_scan, save_scan
 from nphm_core.sources.albedo import paint_albedo
 from nphm_core.sources.config import DataParams
 from nphm_core.sources.expressions import EXPRESSIONS, expression_parameters
@@ -156,6 +155,7 @@ class FolderAcquisition:
     scans_root: Path
     folders: dict[str, str]  # str(scan id) -> its folder under scans_root (names kept as they are)
     interior: str  # DataParams.interior: drop or keep
+    clutter: str  # DataParams.clutter: drop or keep
 
     def __call__(self, scan_id: ScanId) -> dict:
         folder = self.scans_root / self.folders[str(scan_id)]
@@ -163,16 +163,11 @@ class FolderAcquisition:
         found = [path for path in candidates if path.exists()]
         if not found:
             raise ScanError(f"{folder}: no scan.ply or scan.obj in this expression folder")
-        scan = load_scan(found[0])
-        loaded = len(scan.vertices)
-        if self.interior == "drop":
-            scan = submesh(scan, exterior_vertices(scan.vertices, scan.faces, vertex_normals(scan.vertices, scan.faces)))
-            if len(scan.faces) == 0:
-                raise ScanError(f"{found[0]}: no part of the mesh can be seen from outside (data.interior: keep takes it as it is)")
+        scan, dropped = clean_scan(load_scan(found[0]), self.interior, self.clutter, found[0])
         save_scan(self.layout.scan_mesh(scan_id), scan)
         return {
             "vertices": len(scan.vertices),
             "faces": len(scan.faces),
-            "interior_vertices_dropped": loaded - len(scan.vertices),
+            **dropped,
             "source_file": str(found[0]),
         }

@@ -57,4 +57,9 @@ class DataParams(Section):
         "mouth and eye sockets of modelled heads and rigs) is cut off the scan at acquire, so that the "
         "registration and sampling see what a scanner sees; keep = the scan as it is.",
     )
+    clutter: Literal["drop", "keep"] = Field(
+        "drop",
+        description="Folder source: drop = pieces of the mesh wholly outside the largest piece's box grown by half "
+        "its diagonal (a floor, furniture, background) are cut off at acquire; keep = the scan as it is.",
+    )
     scanner: ScannerParams = Field(default_factory=ScannerParams, description="Simulated scanner.")

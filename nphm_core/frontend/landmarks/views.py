@@ -7,9 +7,16 @@ skin), or other axes (z up with the face towards -y, ...). :func:`find_face` kee
 frontal colour detection when the detector is sure of it; otherwise it renders the scan
 without colours, shaded, from each of the six axis directions, tries four in-plane turns
 of each image (the face mesh does not recover an upside-down face), and keeps the
-detection the detector is most sure of. A retried view counts only when the detector is
-sure of it (``confident``): a plain shaded ball scores about 0.5 on MediaPipe's face
-detector, a colourless face about 0.85.
+detection the detector is most sure of; a scan with colours is tried with them too, since
+real colours are the detector's best cue on a scan that only lies in other axes. A
+retried view counts only when the detector is sure of it (``confident``): a plain shaded
+ball scores about 0.5 on MediaPipe's face detector, a colourless face about 0.85.
+
+A face found turned far from its view (a head scanned in near profile, or at an angle
+between the axes) is then looked at head-on: the landmarks, lifted on the view's depth
+and matched to the template's, give the face's direction and its up, a view along them is rendered, and
+its detection replaces the oblique one when the detector is sure of it. Landmarks found
+on a face turned 70 deg away are ~10 deg off in rotation; head-on, they are not.
 """
 from __future__ import annotations
 
@@ -19,10 +26,12 @@ from collections.abc import Callable
 import numpy as np
 
 from nphm_core.core.errors import ScanError
+from nphm_core.core.morphable import LANDMARKS_USED
 from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, render_scan
 from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.landmarks.detectors import Detection, detect_landmarks
 from nphm_core.geometry.raycast import MeshRaycaster
+from nphm_core.geometry.similarity import umeyama
 
 FACING = {
     "+z": np.eye(3),
@@ -40,6 +49,10 @@ TURNS = (0, 1, 2, 3)
 
 SHADED = 1.0
 """Full Lambert shading for the colourless renders: the geometry alone shows the face."""
+
+AIM_DEG = 35.0
+"""A face turned more than this from its view is rendered again, head-on (the simulated
+scanners' poses stay within ~25 deg: their scans keep their views)."""
 
 
 @dataclasses.dataclass
@@ -118,6 +131,88 @@ def detect_turned(rgb: np.ndarray, detector: str, min_confidence: float) -> tupl
     return best
 
 
+def lift_on_view(detection: Detection, render: Render, camera: Camera) -> np.ndarray:
+    """(68, 3) the iBUG landmarks on the view's depth (scanner frame), NaN off the surface."""
+    pixels = detection.ibug68
+    inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= camera.width - 1) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= camera.height - 1)
+    columns = np.clip(np.rint(pixels[:, 0]).astype(int), 0, camera.width - 1)
+    rows = np.clip(np.rint(pixels[:, 1]).astype(int), 0, camera.height - 1)
+    depth = np.where(inside, render.depth[rows, columns], 0.0).astype(np.float64)
+    points = camera.centre + camera.pixel_rays(pixels) * depth[:, None]
+    points[depth <= 0] = np.nan
+    return points
+
+
+def face_orientation(lifted: np.ndarray, canonical: np.ndarray) -> np.ndarray | None:
+    """The rotation from the canonical frame (+z out of the face, +y up) onto the scan's
+    face, from a similarity of the template's landmarks onto the lifted ones (refitted
+    without the ones far off: a landmark on a hole's rim or on the hair behind it).
+
+    Args:
+        lifted: (68, 3) scanner frame, NaN where off the surface.
+        canonical: (68, 3) the template's landmarks, canonical frame.
+
+    Returns:
+        (3, 3) rotation, or None with fewer than 8 of the used landmarks on the surface.
+    """
+    valid = LANDMARKS_USED[np.isfinite(lifted[LANDMARKS_USED]).all(axis=1)]
+    if len(valid) < 8:
+        return None
+    for _ in range(3):
+        fit = umeyama(canonical[valid], lifted[valid])
+        residual = np.linalg.norm(fit.apply(canonical[valid]) - lifted[valid], axis=1)
+        kept = valid[residual <= 3.0 * np.median(residual)]
+        if len(kept) == len(valid) or len(kept) < 8:
+            break
+        valid = kept
+    return fit.rotation
+
+
+def head_on_frame(face: FoundFace, canonical: np.ndarray | None) -> np.ndarray | None:
+    """The rotation that turns the face towards +z with its up along +y (rows: the face's
+    right, up and forward in the scanner frame) when the face is turned more than
+    :data:`AIM_DEG` from its view; None when it is not, or its orientation is unknown."""
+    if canonical is None:
+        return None
+    lifted = lift_on_view(face.detection, face.render, face.camera)
+    rotation = face_orientation(lifted, canonical)
+    if rotation is None:
+        return None
+    sight = face.camera.centre - np.nanmean(lifted[LANDMARKS_USED], axis=0)
+    angle = np.degrees(np.arccos(np.clip(rotation[:, 2] @ sight / np.linalg.norm(sight), -1.0, 1.0)))
+    return rotation.T if angle > AIM_DEG else None
+
+
+def aim_at_face(
+    scan: Scan,
+    face: FoundFace,
+    frame: np.ndarray,
+    params: RenderParams,
+    detector: str,
+    min_confidence: float,
+    confident: float,
+    raycaster: MeshRaycaster,
+) -> FoundFace | None:
+    """A confident detection on the view along ``frame`` (:func:`head_on_frame` of
+    ``face``), shaded as ``face``'s view was, or None."""
+    view = turned_camera(frontal_camera(scan.vertices @ frame.T, params), frame)
+    image = render_view(scan, view, face.colours, params, raycaster)
+    try:
+        detection = detect_landmarks(image.rgb, detector, min_confidence)
+    except ScanError:
+        return None
+    if detection.confidence < confident:
+        return None
+    return FoundFace(detection, image, view, "aimed", face.colours, 0, face.tried + 1, True)
+
+
+def render_view(scan: Scan, view: Camera, colours: bool, params: RenderParams, raycaster: MeshRaycaster) -> Render:
+    """The scan on ``view`` with its colours (the render stage's shading) or grey, fully shaded."""
+    if colours:
+        return render_scan(scan, view, params.shading, raycaster, params.key_light_deg)
+    return render_scan(Scan(vertices=scan.vertices, faces=scan.faces), view, SHADED, raycaster, params.key_light_deg)
+
+
 def find_face(
     load: Callable[[], Scan],
     first: tuple[Render, Camera],
@@ -126,19 +221,23 @@ def find_face(
     min_confidence: float,
     confident: float,
     retry: bool,
+    canonical: np.ndarray | None = None,
 ) -> FoundFace:
     """The detection on the render stage's view, or on the best retried view.
 
     Args:
-        load: gives the raw scan (scanner frame and units); called only for a retry, so
-            a confident first view never reads a large scan.
+        load: gives the raw scan (scanner frame and units); called only for a retry or
+            a head-on view, so a confident frontal first view never reads a large scan.
         first: the render stage's image and camera (frontal, the scan's colours).
         params: the render stage's image size and framing, for the retried views.
         detector: ``mediapipe`` or ``dlib``.
         min_confidence: the detector's own threshold.
         confident: keep the first view without retrying at this confidence or more; a
             retried view counts only at this confidence or more.
-        retry: try the other views when the first is not confident.
+        retry: try the other views when the first is not confident, and the head-on view
+            when the face is turned away from the one it was found on.
+        canonical: (68, 3) the template's landmarks (canonical frame), which tell how the
+            face is turned; without them no head-on view is tried.
 
     Raises:
         ScanError: no view shows a face.
@@ -150,32 +249,42 @@ def find_face(
         found.append(FoundFace(detection, render, camera, "+z", shows_colours(render), 0, 1, False))
     except ScanError:
         pass
-    if found and (found[0].detection.confidence >= confident or not retry):
+    if found and not retry:
         return found[0]
     if not retry:
         raise ScanError(f"no face found by {detector} (landmarks.retry is off)")
+    if found and found[0].detection.confidence >= confident:
+        frame = head_on_frame(found[0], canonical)
+        if frame is None:
+            return found[0]
+        scan = load()
+        aimed = aim_at_face(scan, found[0], frame, params, detector, min_confidence, confident, MeshRaycaster(scan.vertices, scan.faces))
+        return aimed or found[0]
     scan = load()
-    colourless = Scan(vertices=scan.vertices, faces=scan.faces)
     raycaster = MeshRaycaster(scan.vertices, scan.faces)
+    shadings = (False, True) if scan.vertex_colors is not None or scan.texture is not None else (False,)
     tried, best_unsure = 1, 0.0
     for facing, rotation in FACING.items():
         view = turned_camera(frontal_camera(scan.vertices @ rotation.T, params), rotation)
-        image = render_scan(colourless, view, SHADED, raycaster, params.key_light_deg)
-        tried += len(TURNS)
-        best = detect_turned(image.rgb, detector, min_confidence)
-        if best is None:
-            continue
-        if best[0].confidence >= confident:
-            found.append(FoundFace(best[0], image, view, facing, False, best[1], 0, True))
-        else:
-            best_unsure = max(best_unsure, best[0].confidence)
+        for colours in shadings:
+            image = render_view(scan, view, colours, params, raycaster)
+            tried += len(TURNS)
+            best = detect_turned(image.rgb, detector, min_confidence)
+            if best is None:
+                continue
+            if best[0].confidence >= confident:
+                found.append(FoundFace(best[0], image, view, facing, colours, best[1], 0, True))
+            else:
+                best_unsure = max(best_unsure, best[0].confidence)
     if not found:
         raise ScanError(
-            f"no face found by {detector} on the colour render nor on {tried - 1} colourless views "
-            f"({len(FACING)} directions x {len(TURNS)} turns; the best scored {best_unsure:.2f}, "
-            f"below landmarks.confident {confident})"
+            f"no face found by {detector} on the first render nor on {tried - 1} retried views "
+            f"({len(FACING)} directions x {len(TURNS)} turns, {' and '.join('colour' if c else 'grey' for c in shadings)}; "
+            f"the best scored {best_unsure:.2f}, below landmarks.confident {confident})"
         )
     retried = [face for face in found if face.retried]
     winner = max(retried, key=lambda face: face.detection.confidence) if retried else found[0]
     winner.tried = tried
-    return winner
+    frame = head_on_frame(winner, canonical)
+    aimed = None if frame is None else aim_at_face(scan, winner, frame, params, detector, min_confidence, confident, raycaster)
+    return aimed or winner
