@@ -291,14 +291,33 @@ def _obj_texture(path: Path, material: trimesh.visual.material.Material, assets:
         image = material.baseColorTexture
     else:
         image = getattr(material, "image", None)
-    if not read_material_library or image is None:
-        log.warning("%s: texture coordinates but no texture image (MTL or map_Kd file); the scan has no colour", path)
+    if not read_material_library:
+        log.warning("%s: texture coordinates but no material library (.mtl) beside it; the scan has no colour", path)
+        return None
+    if image is None:
+        named = _mtl_texture_names(path, assets)
+        missing = [name for name in named if not (path.parent / name).exists()]
+        if missing:
+            log.warning("%s: its material names the texture %s, which is not beside it; the scan has no colour", path, ", ".join(missing))
+        else:
+            log.warning("%s: its material library names no texture image (map_Kd); the scan has no colour", path)
         return None
     try:
         return _rgb_array(image)
     except OSError as error:
         log.warning("%s: texture image unreadable (%s); the scan has no colour", path, _one_line(error))
         return None
+
+
+def _mtl_texture_names(path: Path, assets: _AssetLog) -> list[str]:
+    """The image files the ``map_Kd`` lines of the material libraries read for ``path`` name."""
+    names = []
+    for library in (name for name in assets.read_names if name.lower().endswith(".mtl")):
+        for line in (path.parent / library).read_text(errors="replace").splitlines():
+            parts = line.split()
+            if len(parts) >= 2 and parts[0] == "map_Kd":
+                names.append(parts[-1])
+    return names
 
 
 def _rgb_array(image: PIL.Image.Image) -> np.ndarray:

@@ -182,7 +182,8 @@ def test_missing_obj_texture_image_warns_and_leaves_scan_uncoloured(tmp_path, ca
     with caplog.at_level(logging.WARNING, logger="nphm_core.core.scan_io"):
         scan = load_scan(obj_path)
     assert scan.texture is None and scan.vertex_colors is None
-    assert any("head.obj" in record.getMessage() for record in caplog.records if record.name == "nphm_core.core.scan_io")
+    messages = [record.getMessage() for record in caplog.records if record.name == "nphm_core.core.scan_io"]
+    assert any("head.obj" in message and "skin.png" in message and "not beside it" in message for message in messages)
 
 
 def test_obj_without_material_library_gets_no_placeholder_texture(tmp_path, caplog):
