@@ -13,10 +13,11 @@ retried view counts only when the detector is sure of it (``confident``): a plai
 ball scores about 0.5 on MediaPipe's face detector, a colourless face about 0.85.
 
 A face found turned far from its view (a head scanned in near profile, or at an angle
-between the axes) is then looked at head-on: the landmarks, lifted on the view's depth
-and matched to the template's, give the face's direction and its up, a view along them is rendered, and
-its detection replaces the oblique one when the detector is sure of it. Landmarks found
-on a face turned 70 deg away are ~10 deg off in rotation; head-on, they are not.
+between the axes) is then looked at head-on: its landmarks, lifted on the view's depth
+and matched to the template's, give the face's direction and up; a view along them is
+rendered, and its detection replaces the oblique one when the detector is sure of it. A
+synthetic head turned 72 deg from the camera, found at 0.84 on the frontal view, fitted
+4.1 mm off (FLAME fit, scan to model); from its head-on view, 0.16 mm.
 """
 from __future__ import annotations
 
