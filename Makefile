@@ -69,6 +69,7 @@ bench: setup
 	$(BIN)/python -m bench.fitting --out bench/results/fitting.json
 	$(BIN)/python -m bench.head_model --out bench/results/head_model.json
 	$(BIN)/python -m bench.identity_spread --out bench/results/identity_spread.json
+	$(BIN)/python -m bench.own_scans --out bench/results/own_scans.json
 	if [ -f $(ICT_NPZ) ]; then $(BIN)/python -m bench.frontend --source ict --out bench/results/frontend_ict.json && \
 	$(BIN)/python -m bench.kit_landmarks --out bench/results/kit_landmarks.json; \
 	else echo "ICT-FaceKit not found at $(ICT_NPZ): ICT benchmark skipped"; fi
