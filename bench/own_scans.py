@@ -134,17 +134,23 @@ def project(root: Path, data: dict) -> dict:
     return params
 
 
-def scan_figures(layout: Layout, scan_id: ScanId, truth: np.ndarray, subdivisions: int) -> dict:
+def read_reports(layout: Layout) -> tuple[dict[str, str], dict[str, dict]]:
+    """Each failed item's first failure (``stage: reason``) and each scan's acquire values."""
+    failures: dict[str, str] = {}
+    for stage in STAGES:
+        if layout.report(stage).exists():
+            for record in json.loads(layout.report(stage).read_text())["items"]:
+                if record["status"] == "failed":
+                    failures.setdefault(record["item"], f"{stage}: {record['reason']}")
+    acquired = {r["item"]: r.get("values", {}) for r in json.loads(layout.report("acquire").read_text())["items"]}
+    return failures, acquired
+
+
+def scan_figures(
+    layout: Layout, scan_id: ScanId, truth: np.ndarray, subdivisions: int, failures: dict[str, str], acquired: dict[str, dict]
+) -> dict:
     """One folder scan's outcome; ``truth``: (68, 3) true landmarks in its own frame and units."""
-    failures = {
-        record["item"]: f"{stage}: {record['reason']}"
-        for stage in STAGES
-        if layout.report(stage).exists()
-        for record in json.loads(layout.report(stage).read_text())["items"]
-        if record["status"] == "failed"
-    }
-    acquired = next(r for r in json.loads(layout.report("acquire").read_text())["items"] if r["item"] == str(scan_id))
-    figures = {"dropped": {k: v for k, v in acquired.get("values", {}).items() if k.endswith("_dropped")}}
+    figures = {"dropped": {k: v for k, v in acquired.get(str(scan_id), {}).items() if k.endswith("_dropped")}}
     if str(scan_id) in failures:
         return {**figures, "detected": False, "failed": failures[str(scan_id)]}
     found = json.loads(layout.landmarks_2d(scan_id).read_text())
@@ -192,9 +198,13 @@ def main() -> None:
         params = project(user, {"source": "folder", "root": str(folder), "scan_units": "auto"})
         run_stages(user)
         layout = Layout(user)
+        failures, acquired = read_reports(layout)
         cases = {
             case: {
-                subject: scan_figures(layout, ScanId(f"{case}_{subject}", "neutral_open"), truths[f"{case}_{subject}"], params["arap_refine"]["subdivisions"])
+                subject: scan_figures(
+                    layout, ScanId(f"{case}_{subject}", "neutral_open"), truths[f"{case}_{subject}"],
+                    params["arap_refine"]["subdivisions"], failures, acquired,
+                )  # fmt: skip
                 for subject in subjects
             }
             for case in CASES

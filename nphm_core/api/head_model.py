@@ -27,10 +27,11 @@ import numpy as np
 import torch
 import trimesh
 
-from nphm_core.api.observations import Observation, as_scan, observation_points
+from nphm_core.api.observations import Observation, as_scan, sample_points
 from nphm_core.core.atomic import atomic_path, write_json
 from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.layout import Layout
+from nphm_core.core.scan_io import Scan
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity, fit_jointly
 from nphm_core.frontend.alignment import align_landmarks
@@ -348,6 +349,10 @@ class HeadModel:
         scan = as_scan(observation)
         if scan is None:
             raise ScanError(f"{source}: a point cloud has no surface to find landmarks on; give its landmarks or a similarity")
+        return self._landmarks_on(scan, units, source)
+
+    def _landmarks_on(self, scan: Scan, units: str, source: str) -> ScanLandmarks:
+        """:meth:`find_landmarks` on a mesh :func:`as_scan` already gave."""
         if self.landmarks is None:
             raise ValueError("this model folder has no template landmarks to align to")
         return scan_landmarks(scan, units, self.landmarks, source)
@@ -403,19 +408,22 @@ class HeadModel:
         if mode != "identity" and len(items) > 1 and self.expression is None:
             raise ValueError("this model has no expression model: fit with mode='identity'")
         found = None
-        surface = as_scan(items[0]) if similarity is None and landmarks is None else None
-        if surface is not None:  # a mesh, or a depth map triangulated once here
-            found = self.find_landmarks(surface, units, "observation 0")
-            landmarks, units = found.points, found.units
+        # Each fitted mesh is cleaned once (as_scan), for its landmarks and its points alike.
+        items = items[:1] if mode == "identity" else items
+        items = [as_scan(item) if isinstance(item, (Scan, trimesh.Trimesh)) else item for item in items]
+        if similarity is None and landmarks is None:
+            surface = items[0] if isinstance(items[0], Scan) else as_scan(items[0])  # a depth map triangulated here
+            if surface is not None:
+                found = self._landmarks_on(surface, units, "observation 0")
+                landmarks, units = found.points, found.units
         if units == "auto":
             raise ValueError("units='auto' needs a mesh or depth map to find the landmarks on; declare the units")
         if similarity is None and landmarks is not None:
             similarity = self.similarity_from_landmarks(landmarks, units, "observation 0")
         similarity = similarity or Similarity(1.0, np.eye(3), np.zeros(3))
-        fitted = items[:1] if mode == "identity" else items
         canonical = [
-            similarity.apply(observation_points(item, points, seed + index)).astype(np.float32)
-            for index, item in enumerate(fitted)
+            similarity.apply(sample_points(item, points, seed + index)).astype(np.float32)
+            for index, item in enumerate(items)
         ]
         for index, cloud in enumerate(canonical):
             self._check_extent(cloud, f"observation {index}", units)

@@ -110,15 +110,21 @@ def observation_points(observation: Observation, count: int, seed: int) -> np.nd
     """(M, 3) float64 points to fit: a cloud's points, a depth map's pixels, or ``count``
     area-uniform samples of a mesh's surface (seeded; cleaned by :func:`as_scan`); clouds
     and depth maps of more than ``count`` points are subsampled to ``count``."""
+    is_mesh = isinstance(observation, (Scan, trimesh.Trimesh))
+    return sample_points(as_scan(observation) if is_mesh else observation, count, seed)
+
+
+def sample_points(observation: Observation, count: int, seed: int) -> np.ndarray:
+    """:func:`observation_points` of an observation whose mesh, if it is one, is already a
+    cleaned :class:`Scan` (from :func:`as_scan`): it is sampled as it is."""
     rng = np.random.default_rng(seed)
     if isinstance(observation, DepthMap):
         points = observation.points()
-    elif isinstance(observation, (Scan, trimesh.Trimesh)):
-        scan = as_scan(observation)
-        if len(scan.faces) == 0:
-            points = np.asarray(scan.vertices, dtype=np.float64)
+    elif isinstance(observation, Scan):
+        if len(observation.faces) == 0:
+            points = np.asarray(observation.vertices, dtype=np.float64)
         else:
-            mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)
+            mesh = trimesh.Trimesh(observation.vertices, observation.faces, process=False)
             points = np.asarray(trimesh.sample.sample_surface(mesh, count, seed=int(rng.integers(2**31)))[0])
     else:
         points = np.asarray(observation, dtype=np.float64)
