@@ -56,6 +56,7 @@ stages:
       - data/acquire
       - data/render
     params:
+      - base.seed
       - landmarks
       - render
     outs:

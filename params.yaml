@@ -44,6 +44,8 @@ landmarks:
   min_confidence: 0.5
   retry: true                # no confident face on the colour render: colourless views, 6 directions x 4 turns
   confident: 0.75
+  mirror: true               # average each view's landmarks with its mirror image's
+  calibration_heads: 8       # template heads that measure the detector's offset from the template's landmarks; 0 = none
 
 backproject:
   max_incidence_deg: 80.0

@@ -23,7 +23,13 @@ from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.render import RenderParams, cast_image, frontal_camera, render_scan
 from nphm_core.core.scan_io import load_scan
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
-from nphm_core.frontend.steps import BackprojectStep, LandmarkStep, RenderStep, RigidAlignStep
+from nphm_core.frontend.steps import (
+    BackprojectStep,
+    LandmarkStep,
+    RenderStep,
+    RigidAlignStep,
+    write_landmark_calibration,
+)
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.sources.acquire import SimulatedAcquisition, build_template_model
 from nphm_core.sources.config import DataParams, ScannerParams
@@ -37,9 +43,9 @@ def run(vertices: int, scans: int, source: str, workdir: Path) -> dict:
     steps = {
         "acquire": SimulatedAcquisition(layout, data, seed=0),
         "render": RenderStep(layout, RenderParams()),
-        "landmarks": LandmarkStep(layout, LandmarksParams().detector, LandmarksParams().min_confidence),
-        "backproject": BackprojectStep(layout, BackprojectParams(), "mm"),
-        "rigid_align": RigidAlignStep(layout, RigidAlignParams(), "mm"),
+        "landmarks": LandmarkStep(layout, LandmarksParams(), RenderParams()),
+        "backproject": BackprojectStep(layout, BackprojectParams(), "mm", write_landmark_calibration(layout, LandmarksParams(), RenderParams(), seed=0)),
+        "rigid_align": RigidAlignStep(layout, RigidAlignParams()),
     }
     seconds: dict[str, list[float]] = {name: [] for name in steps}
     sizes = []

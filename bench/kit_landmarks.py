@@ -8,7 +8,8 @@ gives the canonical landmarks the units are estimated against). The kit's landma
 compact npz's vertices (neutral plus the mesh's identity or expression delta) at its
 ``landmarks68`` ids. Reported per mesh: the units found, the view, the detector's
 confidence, and the distance (mm) of the inner 51 iBUG landmarks to the kit's, with the
-median per group. Issue 11's bar for scans of other origins: every scan detected, inner-51
+median per group; with the synthetic template's landmark calibration (what the folder
+source's backproject applies) and without it. Issue 11's bar for scans of other origins: every scan detected, inner-51
 median <= 3 mm.
 
     python -m bench.kit_landmarks --out bench/results/kit_landmarks.json [--kit ../shared/data/ict-facekit]
@@ -26,8 +27,11 @@ import numpy as np
 
 from nphm_core.core.atomic import write_json
 from nphm_core.core.errors import ScanError
+from nphm_core.core.render import RenderParams
 from nphm_core.core.scan_io import load_observation
 from nphm_core.frontend.backproject import MM_PER_UNIT
+from nphm_core.frontend.config import LandmarksParams
+from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, calibrate_landmarks
 from nphm_core.frontend.scan_landmarks import scan_landmarks
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
@@ -59,42 +63,53 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     template = build_synthetic_head_model(seed=0)
     canonical = NPHM_UNITS_PER_METRE * template.landmarks(template.v_template)
+    calibration = calibrate_landmarks(template, RenderParams(), LandmarksParams(), seed=0)
+    results = {}
     with np.load(args.kit / "ict_facekit_light.npz") as kit:
-        meshes = {}
-        for path in sorted((args.kit / "original").glob("*.obj")):
-            truth = kit_landmarks(kit, path.stem)
-            try:
-                found = scan_landmarks(load_observation(path), "auto", canonical, path.name)
-            except ScanError as error:
-                meshes[path.stem] = {"detected": False, "error": str(error)}
-                continue
-            distance = np.linalg.norm(found.points - truth, axis=1) * MM_PER_UNIT[found.units]
-            inner = distance[INNER][np.isfinite(distance[INNER])]
-            meshes[path.stem] = {
-                "detected": True,
-                "units": found.units,
-                "mm_per_unit_estimate": found.mm_per_unit_estimate,
-                "view": found.view.describe(),
-                "confidence": found.view.detection.confidence,
-                "inner51_kept": int(len(inner)),
-                "inner51_mm_median": float(np.median(inner)),
-                "inner51_mm_p90": float(np.percentile(inner, 90)),
-                "group_mm_median": {group: float(np.nanmedian(distance[list(ids)])) for group, ids in GROUPS.items()},
+        for name, used in (("calibrated", calibration), ("as_detected", None)):
+            meshes = {}
+            for path in sorted((args.kit / "original").glob("*.obj")):
+                meshes[path.stem] = measure(path, kit_landmarks(kit, path.stem), canonical, used)
+                logger.info("%s %s: %s", name, path.stem, meshes[path.stem])
+            medians = [mesh["inner51_mm_median"] for mesh in meshes.values() if mesh["detected"]]
+            results[name] = {
+                "meshes": meshes,
+                "detected": f"{len(medians)} of {len(meshes)}",
+                "inner51_mm_median_of_medians": float(np.median(medians)) if medians else None,
+                "target_met": bool(medians) and len(medians) == len(meshes) and max(medians) <= TARGET_MEDIAN_MM,
             }
-            logger.info("%s: %s", path.stem, meshes[path.stem])
-    medians = [mesh["inner51_mm_median"] for mesh in meshes.values() if mesh["detected"]]
     write_json(
         args.out,
         {
             "benchmark": "front half on ICT-FaceKit's own OBJ files (colourless, cm) against the kit's landmark vertices",
-            "meshes": meshes,
-            "detected": f"{len(medians)} of {len(meshes)}",
-            "inner51_mm_median_of_medians": float(np.median(medians)) if medians else None,
+            "calibrated": "landmarks moved by the synthetic template's calibration (the folder source's), as backproject does",
+            "as_detected": "the same without the calibration",
+            **results,
             "target_inner51_mm_median": TARGET_MEDIAN_MM,
-            "target_met": bool(medians) and len(medians) == len(meshes) and max(medians) <= TARGET_MEDIAN_MM,
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
         },
     )
+
+
+def measure(path: Path, truth: np.ndarray, canonical: np.ndarray, calibration: LandmarkCalibration | None) -> dict:
+    """One mesh's front half against the kit's landmarks (mm)."""
+    try:
+        found = scan_landmarks(load_observation(path), "auto", canonical, path.name, calibration=calibration)
+    except ScanError as error:
+        return {"detected": False, "error": str(error)}
+    distance = np.linalg.norm(found.points - truth, axis=1) * MM_PER_UNIT[found.units]
+    inner = distance[INNER][np.isfinite(distance[INNER])]
+    return {
+        "detected": True,
+        "units": found.units,
+        "mm_per_unit_estimate": found.mm_per_unit_estimate,
+        "view": found.view.describe(),
+        "confidence": found.view.detection.confidence,
+        "inner51_kept": int(len(inner)),
+        "inner51_mm_median": float(np.median(inner)),
+        "inner51_mm_p90": float(np.percentile(inner, 90)),
+        "group_mm_median": {group: float(np.nanmedian(distance[list(ids)])) for group, ids in GROUPS.items()},
+    }
 
 
 if __name__ == "__main__":

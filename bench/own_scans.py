@@ -8,7 +8,8 @@ neutral expression); the second reads them as a folder, with no ground truth. Re
 per case and scan: whether the face was found, on which view, what ``acquire`` dropped,
 the figures from the scan alone (FLAME-fit scan to model, registration scan to
 registration) and, from the first project's truth moved by the case's own transform, the
-back-projected landmarks' distance to the true ones (median of the 48 used, mm).
+back-projected landmarks' distance to the true ones (median of the 48 used, mm), as the
+registration uses them (on the template's landmark convention) and as detected.
 
     python -m bench.own_scans --out bench/results/own_scans.json [--subjects 2] [--work DIR]
 
@@ -154,8 +155,10 @@ def scan_figures(
     if str(scan_id) in failures:
         return {**figures, "detected": False, "failed": failures[str(scan_id)]}
     found = json.loads(layout.landmarks_2d(scan_id).read_text())
-    lifted, units = read_lifted(layout, scan_id)
-    error = np.linalg.norm(lifted[LANDMARKS_USED] - truth[LANDMARKS_USED], axis=1) * MM_PER_UNIT[units]
+    errors = {}
+    for name, detected in (("landmark_error_mm_median", False), ("detected_landmark_error_mm_median", True)):
+        lifted, units = read_lifted(layout, scan_id, detected)
+        errors[name] = float(np.nanmedian(np.linalg.norm(lifted[LANDMARKS_USED] - truth[LANDMARKS_USED], axis=1) * MM_PER_UNIT[units]))
     quality = scan_quality(layout, scan_id, subdivisions)
     return {
         **figures,
@@ -163,7 +166,7 @@ def scan_figures(
         "view": found["view"],
         "confidence": found["confidence"],
         "units": units,
-        "landmark_error_mm_median": float(np.nanmedian(error)),
+        **errors,
         "flame_scan_to_model_mm_median": quality.get("flame_fit", {}).get("scan_to_model_mm_median"),
         "scan_to_registration_mm_median": quality.get("arap_refine", {}).get("scan_to_registration_mm_median"),
         "scan_to_registration_mm_p95": quality.get("arap_refine", {}).get("scan_to_registration_mm_p95"),

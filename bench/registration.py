@@ -23,7 +23,13 @@ from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.morphable import template_model
 from nphm_core.core.render import RenderParams
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
-from nphm_core.frontend.steps import BackprojectStep, LandmarkStep, RenderStep, RigidAlignStep
+from nphm_core.frontend.steps import (
+    BackprojectStep,
+    LandmarkStep,
+    RenderStep,
+    RigidAlignStep,
+    write_landmark_calibration,
+)
 from nphm_core.registration.arap_refine import ArapRefineStep, registration_topology
 from nphm_core.registration.config import ArapRefineParams, FlameFitParams
 from nphm_core.registration.flame_fit import FlameFitStep
@@ -40,9 +46,9 @@ def run(source: str, arap_scans: int, workdir: Path) -> dict:
     front = [
         SimulatedAcquisition(layout, data, seed=0),
         RenderStep(layout, RenderParams()),
-        LandmarkStep(layout, LandmarksParams().detector, LandmarksParams().min_confidence),
-        BackprojectStep(layout, BackprojectParams(), "mm"),
-        RigidAlignStep(layout, RigidAlignParams(), "mm"),
+        LandmarkStep(layout, LandmarksParams(), RenderParams()),
+        BackprojectStep(layout, BackprojectParams(), "mm", write_landmark_calibration(layout, LandmarksParams(), RenderParams(), seed=0)),
+        RigidAlignStep(layout, RigidAlignParams()),
     ]
     scans = [ScanId("000", name) for name in EXPRESSIONS]
     for scan_id in scans:

@@ -1,11 +1,12 @@
-"""Stage ``landmarks``: 2D face landmarks on each render (MediaPipe or dlib), as iBUG-68."""
+"""Stage ``landmarks``: 2D face landmarks on each render (MediaPipe or dlib), as iBUG-68, and the
+detector's offsets from the template's own landmarks, measured on the template's heads."""
 from __future__ import annotations
 
 from nphm_core.core.render import RenderParams
 from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.metrics import landmark_metrics
-from nphm_core.frontend.steps import LandmarkStep
+from nphm_core.frontend.steps import LandmarkStep, write_landmark_calibration
 from stages._common import finish, stage_main, start
 
 SECTIONS = {"landmarks": LandmarksParams, "render": RenderParams}
@@ -20,6 +21,9 @@ def main(argv: list[str] | None = None) -> None:
         "landmarks", context.layout, LandmarkStep(context.layout, params, render),
         fingerprint(params, render, context.code), context.base.executor, upstream="render",
     )
+    # After the scans: the detector must not start in this process before the runner forks
+    # its workers (MediaPipe's threads do not survive a fork).
+    write_landmark_calibration(context.layout, params, render, context.base.seed)
     finish(context, report, landmark_metrics(report))
 
 

@@ -254,7 +254,7 @@ def _api_front_half_matches_the_stages(model, layout: Layout, scan: ScanId, tran
     no landmarks or similarity, find their own: the similarity is rigid_align's."""
     raw = load_scan(layout.scan_mesh(scan))
     from_mesh = model.fit(raw, units="auto", mode="identity", params=params, resolution=33)
-    assert _angle_deg(from_mesh.similarity.rotation, transform.rotation) < 1e-6
+    assert _angle_deg(from_mesh.similarity.rotation, transform.rotation) < 1e-4  # arccos resolves ~1e-6 deg near 0
     assert from_mesh.similarity.scale == pytest.approx(transform.scale, rel=1e-6)
     depth = DepthMap(np.load(layout.render_depth(scan)), Camera.load(layout.camera(scan)), read_rgb(layout.render_rgb(scan)))
     from_depth = model.fit(depth, units="auto", mode="identity", params=params, resolution=33)

@@ -37,8 +37,9 @@ from nphm_core.evaluation.fit_neural import fit_expression, fit_identity, fit_jo
 from nphm_core.frontend.alignment import align_landmarks
 from nphm_core.frontend.backproject import MM_PER_UNIT, check_units
 from nphm_core.frontend.config import RigidAlignParams
+from nphm_core.frontend.landmarks.calibration import LandmarkCalibration
 from nphm_core.frontend.scan_landmarks import ScanLandmarks, scan_landmarks
-from nphm_core.frontend.steps import canonical_landmarks
+from nphm_core.frontend.steps import canonical_landmarks, read_landmark_calibration
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
@@ -139,6 +140,8 @@ class HeadModel:
         card: what the model was trained on and how (data, params, code version, metrics).
         landmarks: (68, 3) the template's iBUG-68 landmarks, canonical frame (what a
             similarity from an observation's landmarks aligns to), or None.
+        landmark_calibration: the detector's offsets from the template's landmarks that the
+            pipeline's landmarks stage measured (found landmarks are moved by them), or None.
     """
 
     def __init__(
@@ -152,6 +155,7 @@ class HeadModel:
         scans: list[str] | None = None,
         card: dict | None = None,
         landmarks: np.ndarray | None = None,
+        landmark_calibration: LandmarkCalibration | None = None,
     ):
         self.identity = identity.eval()
         self.identity_codes = identity_codes.detach().float()
@@ -164,6 +168,7 @@ class HeadModel:
         self.scans = list(scans or [])
         self.card = dict(card or {})
         self.landmarks = None if landmarks is None else np.asarray(landmarks, dtype=np.float64)
+        self.landmark_calibration = landmark_calibration
 
     # loading and saving -------------------------------------------------------------------
     @classmethod
@@ -192,10 +197,11 @@ class HeadModel:
             expression = None
         card = _card_from_project(layout, model)
         landmarks = canonical_landmarks(layout) if layout.template_model().exists() else None
+        calibration = read_landmark_calibration(layout) if layout.landmark_calibration().exists() else None
         return cls(
             identity.network, identity.codes, identity.subjects, identity.bounds,
             expression.network if expression else None, expression.codes if expression else None,
-            expression.scans if expression else None, card, landmarks,
+            expression.scans if expression else None, card, landmarks, calibration,
         )  # fmt: skip
 
     @classmethod
@@ -228,6 +234,7 @@ class HeadModel:
             identity, weights["identity_codes"], description["identity"]["subjects"], np.asarray(description["bounds"]),
             expression, weights.get("expression_codes"), description.get("expression", {}).get("scans"),
             description.get("card"), description.get("landmarks"),
+            LandmarkCalibration.from_json(description["landmark_calibration"]) if "landmark_calibration" in description else None,
         )  # fmt: skip
 
     def save(self, folder: Path | str) -> Path:
@@ -250,6 +257,8 @@ class HeadModel:
         }
         if self.landmarks is not None:
             description["landmarks"] = self.landmarks.tolist()
+        if self.landmark_calibration is not None:
+            description["landmark_calibration"] = self.landmark_calibration.to_json()
         if self.expression is not None:
             weights.update(expression=self.expression.state_dict(), expression_codes=self.expression_codes)
             description["expression"] = {
@@ -355,7 +364,7 @@ class HeadModel:
         """:meth:`find_landmarks` on a mesh :func:`as_scan` already gave."""
         if self.landmarks is None:
             raise ValueError("this model folder has no template landmarks to align to")
-        return scan_landmarks(scan, units, self.landmarks, source)
+        return scan_landmarks(scan, units, self.landmarks, source, calibration=self.landmark_calibration)
 
     def fit(
         self,

@@ -147,6 +147,10 @@ class Layout:
         (``part``: ``rgb.png``, ``depth.npy`` or ``camera.json``, as in ``data/render``)."""
         return self.scan_dir("landmarks", scan) / f"view_{part}"
 
+    def landmark_calibration(self) -> Path:
+        """The detector's offsets from the template's landmarks (``landmarks`` stage)."""
+        return self.stage_dir("landmarks") / "calibration.json"
+
     def landmarks_3d(self, scan: ScanId) -> Path:
         return self.scan_dir("backproject", scan) / "landmarks3d.json"
 

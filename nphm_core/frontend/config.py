@@ -20,6 +20,19 @@ class LandmarksParams(Section):
     confident: float = Field(
         0.75, ge=0.0, le=1.0, description="Keep the frontal colour detection without retrying at this confidence or more."
     )
+    mirror: bool = Field(
+        True,
+        description="Also detect on each view mirrored left to right and average every landmark with its "
+        "mirror partner's: the detector's leaning to one side of the face cancels.",
+    )
+    calibration_heads: int = Field(
+        8,
+        ge=0,
+        le=64,
+        description="Heads of the template (its mean face, then identities drawn at N(0, 1)) rendered with and "
+        "without colours to measure the detector's offset from the template's own landmarks; backproject takes "
+        "it off every scan's landmarks. 0 = no correction.",
+    )
 
 
 class BackprojectParams(Section):

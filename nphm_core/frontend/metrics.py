@@ -47,8 +47,9 @@ def landmark_metrics(report: StageReport) -> dict:
 
 def backproject_metrics(layout: Layout, report: StageReport) -> dict:
     """Landmarks kept on the scan and why the others were dropped, the units chosen for each
-    scan; where ground truth exists, the distance of the back-projected landmarks (48 used
-    ids, where kept) to the true ones, mm."""
+    scan, how far the calibration moved them (median over scans of each scan's median, mm);
+    where ground truth exists, the distance of the back-projected landmarks (48 used ids,
+    where kept) to the true ones, mm, as calibrated and as detected (``detected_``)."""
     found = [record.values for record in report.records if record.ok]
     dropped: Counter = Counter()
     for values in found:
@@ -59,17 +60,21 @@ def backproject_metrics(layout: Layout, report: StageReport) -> dict:
         "dropped": dict(sorted(dropped.items())),
         "units": dict(sorted(Counter(values["units"] for values in found).items())),
     }
-    errors: list[float] = []
-    for scan_id in ok_scans(report):
-        truth = read_truth(layout, scan_id)
-        if truth is None:
-            continue
-        points, units = read_lifted(layout, scan_id)
-        used = LANDMARKS_USED[np.isfinite(points[LANDMARKS_USED]).all(axis=1)]
-        distance = np.linalg.norm(points[used] * MM_PER_UNIT[units] - truth["landmarks"][used] * TRUTH_UNITS_MM, axis=1)
-        errors.extend(distance.tolist())
-    if errors:
-        metrics.update(landmark_error_mm_median=percentile(errors, 50), landmark_error_mm_p95=percentile(errors, 95))
+    shifts = [values["calibration_shift_mm_median"] for values in found if values.get("calibration_shift_mm_median") is not None]
+    metrics["calibration_shift_mm_median"] = percentile(shifts, 50)
+    for prefix, detected in (("", False), ("detected_", True)):
+        errors: list[float] = []
+        for scan_id in ok_scans(report):
+            truth = read_truth(layout, scan_id)
+            if truth is None:
+                continue
+            points, units = read_lifted(layout, scan_id, detected)
+            used = LANDMARKS_USED[np.isfinite(points[LANDMARKS_USED]).all(axis=1)]
+            distance = np.linalg.norm(points[used] * MM_PER_UNIT[units] - truth["landmarks"][used] * TRUTH_UNITS_MM, axis=1)
+            errors.extend(distance.tolist())
+        if errors:
+            metrics[f"{prefix}landmark_error_mm_median"] = percentile(errors, 50)
+            metrics[f"{prefix}landmark_error_mm_p95"] = percentile(errors, 95)
     return {**metrics, "seconds_per_scan": report.seconds_per_item()}
 
 

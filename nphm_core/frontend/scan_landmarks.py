@@ -2,8 +2,8 @@
 
 What the ``render``, ``landmarks`` and ``backproject`` stages do to a scan on disk, for a
 scan a caller holds (the model's API fitting a mesh or a depth map): the same frontal
-view, the same retries on colourless views when the detector is unsure, and the same
-tests for dropping a landmark.
+view, the same retries on colourless views when the detector is unsure, the same tests for
+dropping a landmark and the same calibration onto the template's landmarks.
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.backproject import lift_landmarks
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams
+from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, apply_calibration
 from nphm_core.frontend.landmarks.views import FoundFace, find_face
 from nphm_core.geometry.raycast import MeshRaycaster
 
@@ -25,7 +26,9 @@ class ScanLandmarks:
     """iBUG-68 landmarks of one scan.
 
     Attributes:
-        points: (68, 3) float64 scanner frame and units, NaN where dropped.
+        points: (68, 3) float64 scanner frame and units, NaN where dropped; moved onto the
+            template's landmark convention when a calibration was given.
+        detected: (68, 3) the same as the detector placed them.
         status: (68,) str, why each was kept or dropped (``ok``, ``missed``, ...).
         units: the scan's units (the declared ones, or the estimate under ``auto``).
         mm_per_unit_estimate: the estimate under ``auto``, else None.
@@ -33,6 +36,7 @@ class ScanLandmarks:
     """
 
     points: np.ndarray
+    detected: np.ndarray
     status: np.ndarray
     units: str
     mm_per_unit_estimate: float | None
@@ -47,6 +51,7 @@ def scan_landmarks(
     render: RenderParams | None = None,
     landmarks: LandmarksParams | None = None,
     backproject_params: BackprojectParams | None = None,
+    calibration: LandmarkCalibration | None = None,
 ) -> ScanLandmarks:
     """Landmarks of a scan the way the front-half stages find them.
 
@@ -56,6 +61,8 @@ def scan_landmarks(
         canonical: (68, 3) the template's mean-face landmarks (NPHM units), for ``auto``.
         source: what the scan is, for messages.
         render, landmarks, backproject_params: the stages' sections (defaults when None).
+        calibration: the detector's offsets from the template's landmarks (the landmarks
+            stage's); None lifts them as detected.
 
     Raises:
         ScanError: no face on any view, the render shows nothing, or ambiguous units (one line).
@@ -71,12 +78,16 @@ def scan_landmarks(
     try:
         face = find_face(
             lambda: scan, (image, camera), render, landmarks.detector, landmarks.min_confidence,
-            landmarks.confident, landmarks.retry, canonical,
+            landmarks.confident, landmarks.retry, canonical, landmarks.mirror,
         )  # fmt: skip
     except ScanError as error:
         raise ScanError(f"{source}: {error}") from None
+    raycaster = MeshRaycaster(scan.vertices, scan.faces)
     lifted, units, estimate = lift_landmarks(
-        MeshRaycaster(scan.vertices, scan.faces), face.camera, face.render.depth, face.detection.ibug68,
+        raycaster, face.camera, face.render.depth, face.detection.ibug68,
         backproject_params or BackprojectParams(), units, canonical, source,
     )  # fmt: skip
-    return ScanLandmarks(lifted.points, lifted.status, units, estimate, face)
+    detected = lifted.points
+    if calibration is not None:
+        lifted.points = apply_calibration(detected, canonical, calibration.offsets(face.colours), raycaster)
+    return ScanLandmarks(lifted.points, detected, lifted.status, units, estimate, face)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 
 import cv2
 import numpy as np
@@ -21,12 +22,15 @@ from nphm_core.core.previews import depth_to_rgb, draw_points, save_png, side_by
 from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, render_scan
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.frontend.alignment import align_landmarks
-from nphm_core.frontend.backproject import check_units, lift_landmarks
+from nphm_core.frontend.backproject import MM_PER_UNIT, check_units, lift_landmarks
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
+from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, apply_calibration, calibrate_landmarks
 from nphm_core.frontend.landmarks.views import find_face
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
+
+logger = logging.getLogger(__name__)
 
 
 def read_rgb(path) -> np.ndarray:
@@ -71,7 +75,7 @@ class LandmarkStep:
         try:
             face = find_face(
                 functools.partial(load_scan, self.layout.scan_mesh(scan_id)), first, self.render, params.detector,
-                params.min_confidence, params.confident, params.retry, canonical_landmarks(self.layout),
+                params.min_confidence, params.confident, params.retry, canonical_landmarks(self.layout), params.mirror,
             )
         except ScanError as error:
             raise ScanError(f"{self.layout.scan_mesh(scan_id)}: {error}") from None
@@ -103,6 +107,22 @@ class LandmarkStep:
 VIEW_PARTS = ("rgb.png", "depth.npy", "camera.json")
 
 
+def write_landmark_calibration(layout: Layout, params: LandmarksParams, render: RenderParams, seed: int) -> LandmarkCalibration:
+    """Measure the detector's offsets on the template's heads and save them for backproject."""
+    calibration = calibrate_landmarks(load_model_cached(layout.template_model()), render, params, seed)
+    write_json(layout.landmark_calibration(), calibration.to_json())
+    return calibration
+
+
+def read_landmark_calibration(layout: Layout) -> LandmarkCalibration:
+    """The ``landmarks`` stage's calibration; none (with a warning) where an older run wrote none."""
+    path = layout.landmark_calibration()
+    if not path.exists():
+        logger.warning("%s is missing: landmarks are lifted without the template calibration (rerun the landmarks stage)", path)
+        return LandmarkCalibration.none()
+    return LandmarkCalibration.from_json(json.loads(path.read_text()))
+
+
 @dataclasses.dataclass
 class LandmarkView:
     """The view the landmarks were found on: rgb (H, W, 3) uint8, depth (H, W) float32 scan
@@ -129,23 +149,31 @@ class BackprojectStep:
     layout: Layout
     params: BackprojectParams
     scan_units: str
+    calibration: LandmarkCalibration
 
     def __call__(self, scan_id: ScanId) -> dict:
         scan = load_scan(self.layout.scan_mesh(scan_id))
         view = read_view(self.layout, scan_id)
         pixels = np.asarray(json.loads(self.layout.landmarks_2d(scan_id).read_text())["ibug68_px"], dtype=np.float64)
         raycaster = MeshRaycaster(scan.vertices, scan.faces)
+        canonical = canonical_landmarks(self.layout)
         lifted, units, estimate = lift_landmarks(
-            raycaster, view.camera, view.depth, pixels, self.params, self.scan_units, canonical_landmarks(self.layout),
+            raycaster, view.camera, view.depth, pixels, self.params, self.scan_units, canonical,
             str(self.layout.scan_mesh(scan_id)),
         )  # fmt: skip
+        offsets = self.calibration.offsets(view.colours)
+        detected = lifted.points
+        lifted.points = apply_calibration(detected, canonical, offsets, raycaster)
+        shift_mm = np.linalg.norm(lifted.points - detected, axis=1)[LANDMARKS_USED] * MM_PER_UNIT[units]
         write_json(
             self.layout.landmarks_3d(scan_id),
             {
                 "units": units,
                 "declared_units": self.scan_units,
                 "mm_per_unit_estimate": estimate,
+                "calibrated": "colour" if offsets is not None and view.colours else "grey" if offsets is not None else None,
                 "points": np.where(np.isnan(lifted.points), None, lifted.points).tolist(),
+                "detected": np.where(np.isnan(detected), None, detected).tolist(),
                 "status": lifted.status,
             },
         )
@@ -153,15 +181,23 @@ class BackprojectStep:
         save_png(self.layout.preview("backproject", scan_id), draw_points(view.rgb, pixels_kept, (0, 255, 0)))
         counts = lifted.counts()
         used = lifted.valid[LANDMARKS_USED]
-        values = {"used_valid": int(used.sum()), "dropped": {k: v for k, v in counts.items() if k != "ok"}, "units": units}
+        values = {
+            "used_valid": int(used.sum()), "dropped": {k: v for k, v in counts.items() if k != "ok"}, "units": units,
+            "calibration_shift_mm_median": float(np.nanmedian(shift_mm)) if np.isfinite(shift_mm).any() else None,
+        }  # fmt: skip
         return values if estimate is None else {**values, "mm_per_unit_estimate": estimate}
 
 
-def read_lifted(layout: Layout, scan_id: ScanId) -> tuple[np.ndarray, str]:
+def read_lifted(layout: Layout, scan_id: ScanId, detected: bool = False) -> tuple[np.ndarray, str]:
     """(68, 3) back-projected landmarks (NaN where dropped) and their units (the declared
-    ``data.scan_units``, or the one estimated for ``auto``)."""
+    ``data.scan_units``, or the one estimated for ``auto``).
+
+    The landmarks on the template's convention (moved by the landmarks stage's calibration:
+    what the registration fits the template's landmarks to), or with ``detected`` the
+    detector's own (iBUG-68 as MediaPipe's published mapping places them)."""
     data = json.loads(layout.landmarks_3d(scan_id).read_text())
-    points = np.array([[np.nan] * 3 if p is None else p for p in data["points"]], dtype=np.float64)
+    rows = data.get("detected", data["points"]) if detected else data["points"]
+    points = np.array([[np.nan] * 3 if p is None else p for p in rows], dtype=np.float64)
     return points, data["units"]
 
 

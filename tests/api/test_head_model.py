@@ -7,6 +7,7 @@ expression network is a small untrained one (its deformation is small and smooth
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 
@@ -24,6 +25,7 @@ from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.core.scan_io import Scan, load_scan
 from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.frontend.landmarks.calibration import LandmarkCalibration
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.surface_metrics import sample_surface
@@ -87,6 +89,16 @@ def test_a_model_folder_travels_and_loads_to_the_same_model(toy_model, tmp_path)
     assert np.array_equal(loaded.sdf(points, identity, expression), toy_model.sdf(points, identity, expression))
     assert torch.equal(loaded.identity_codes, toy_model.identity_codes) and loaded.subjects == toy_model.subjects
     assert loaded.card == {"model": "toy"} and loaded.scans == toy_model.scans
+    assert loaded.landmark_calibration is None
+
+
+def test_a_model_folder_keeps_the_landmark_calibration_it_finds_landmarks_with(toy_model, tmp_path):
+    offsets = np.random.default_rng(0).normal(0.0, 0.01, (68, 3))
+    calibrated = copy.copy(toy_model)
+    calibrated.landmark_calibration = LandmarkCalibration(None, offsets, {"colour": 0, "grey": 8})
+    loaded = HeadModel.load(calibrated.save(tmp_path / "model"))
+    assert loaded.landmark_calibration.colour is None and loaded.landmark_calibration.heads == {"colour": 0, "grey": 8}
+    np.testing.assert_array_equal(loaded.landmark_calibration.grey, offsets)
 
 
 def test_samples_follow_the_training_codes_gaussian_and_the_seed(toy_model):

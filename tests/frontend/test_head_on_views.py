@@ -62,8 +62,8 @@ def test_retried_views_show_the_scans_colours(head, monkeypatch):
     turned = type(scan)(vertices=scan.vertices @ turn.T, faces=scan.faces, vertex_colors=scan.vertex_colors)
     real = views.detect_landmarks
 
-    def sure_only_of_colours(rgb, detector, min_confidence):
-        detection = real(rgb, detector, min_confidence)
+    def sure_only_of_colours(rgb, detector, min_confidence, mirror=False):
+        detection = real(rgb, detector, min_confidence, mirror)
         grey = np.ptp(rgb.reshape(-1, 3).astype(int), axis=1).max() <= 2
         return Detection(detection.ibug68, detection.raw, detection.detector, min(detection.confidence, 0.6) if grey else detection.confidence)
 

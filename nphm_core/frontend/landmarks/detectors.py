@@ -91,9 +91,41 @@ def detect_dlib(rgb: np.ndarray, min_confidence: float) -> Detection:
 
 DETECTORS = {"mediapipe": detect_mediapipe, "dlib": detect_dlib}
 
+IBUG68_MIRROR = (
+    *range(16, -1, -1),  # jaw contour
+    *range(26, 16, -1),  # brows
+    27, 28, 29, 30, 35, 34, 33, 32, 31,  # nose
+    45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40,  # eyes
+    54, 53, 52, 51, 50, 49, 48, 59, 58, 57, 56, 55,  # outer lips
+    64, 63, 62, 61, 60, 67, 66, 65,  # inner lips
+)  # fmt: skip
+"""The iBUG-68 id of each landmark's mirror image (the face's left and right swapped)."""
 
-def detect_landmarks(rgb: np.ndarray, detector: str, min_confidence: float) -> Detection:
-    """Run ``detector`` on an (H, W, 3) uint8 RGB image; ScanError when no face is found."""
+MIRROR_AGREEMENT = 0.25
+"""The mirrored image's landmarks count only when their median distance to the image's own
+is below this share of the outer eye-corner distance (else it found another face)."""
+
+
+def detect_landmarks(rgb: np.ndarray, detector: str, min_confidence: float, mirror: bool = False) -> Detection:
+    """Run ``detector`` on an (H, W, 3) uint8 RGB image; ScanError when no face is found.
+
+    With ``mirror``, the detector also runs on the image flipped left to right, and each
+    landmark is the mean of its own position and its mirror partner's, flipped back: a
+    detector's leaning to one side of the face cancels. ``raw`` and the confidence stay
+    the image's own.
+    """
     if detector not in DETECTORS:
         raise ScanError(f"unknown landmark detector {detector!r}; choose from {', '.join(DETECTORS)}")
-    return DETECTORS[detector](rgb, min_confidence)
+    detection = DETECTORS[detector](rgb, min_confidence)
+    if not mirror:
+        return detection
+    try:
+        flipped = DETECTORS[detector](np.ascontiguousarray(rgb[:, ::-1]), min_confidence)
+    except ScanError:
+        return detection
+    # Pixel centres sit at integers, so x in a W-wide image mirrors to W - 1 - x.
+    partner = flipped.ibug68[list(IBUG68_MIRROR)] * [-1.0, 1.0] + [rgb.shape[1] - 1, 0.0]
+    eyes = np.linalg.norm(detection.ibug68[36] - detection.ibug68[45])
+    if np.median(np.linalg.norm(partner - detection.ibug68, axis=1)) > MIRROR_AGREEMENT * eyes:
+        return detection
+    return dataclasses.replace(detection, ibug68=0.5 * (detection.ibug68 + partner))

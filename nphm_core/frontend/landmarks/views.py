@@ -32,7 +32,7 @@ from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, 
 from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.landmarks.detectors import Detection, detect_landmarks
 from nphm_core.geometry.raycast import MeshRaycaster
-from nphm_core.geometry.similarity import umeyama
+from nphm_core.geometry.similarity import Similarity, umeyama
 
 FACING = {
     "+z": np.eye(3),
@@ -116,13 +116,13 @@ def unturn_pixels(pixels: np.ndarray, turns: int, width: int, height: int) -> np
     return points
 
 
-def detect_turned(rgb: np.ndarray, detector: str, min_confidence: float) -> tuple[Detection, int] | None:
+def detect_turned(rgb: np.ndarray, detector: str, min_confidence: float, mirror: bool = False) -> tuple[Detection, int] | None:
     """The most confident detection over the quarter turns of ``rgb``, pixels unturned."""
     height, width = rgb.shape[:2]
     best = None
     for turns in TURNS:
         try:
-            detection = detect_landmarks(np.rot90(rgb, turns), detector, min_confidence)
+            detection = detect_landmarks(np.ascontiguousarray(np.rot90(rgb, turns)), detector, min_confidence, mirror)
         except ScanError:
             continue
         if best is None or detection.confidence > best[0].confidence:
@@ -144,17 +144,18 @@ def lift_on_view(detection: Detection, render: Render, camera: Camera) -> np.nda
     return points
 
 
-def face_orientation(lifted: np.ndarray, canonical: np.ndarray) -> np.ndarray | None:
-    """The rotation from the canonical frame (+z out of the face, +y up) onto the scan's
-    face, from a similarity of the template's landmarks onto the lifted ones (refitted
-    without the ones far off: a landmark on a hole's rim or on the hair behind it).
+def face_similarity(lifted: np.ndarray, canonical: np.ndarray) -> Similarity | None:
+    """The similarity from the canonical frame (+z out of the face, +y up) onto the scan's
+    face: the template's landmarks fitted onto the lifted ones, refitted without the ones
+    far off (a landmark on a hole's rim or on the hair behind it).
 
     Args:
-        lifted: (68, 3) scanner frame, NaN where off the surface.
+        lifted: (68, 3) scanner frame and units, NaN where off the surface.
         canonical: (68, 3) the template's landmarks, canonical frame.
 
     Returns:
-        (3, 3) rotation, or None with fewer than 8 of the used landmarks on the surface.
+        canonical -> scanner frame, or None with fewer than 8 of the used landmarks on the
+        surface.
     """
     valid = LANDMARKS_USED[np.isfinite(lifted[LANDMARKS_USED]).all(axis=1)]
     if len(valid) < 8:
@@ -166,7 +167,13 @@ def face_orientation(lifted: np.ndarray, canonical: np.ndarray) -> np.ndarray | 
         if len(kept) == len(valid) or len(kept) < 8:
             break
         valid = kept
-    return fit.rotation
+    return fit
+
+
+def face_orientation(lifted: np.ndarray, canonical: np.ndarray) -> np.ndarray | None:
+    """(3, 3) the rotation of :func:`face_similarity`, or None where it has none."""
+    fit = face_similarity(lifted, canonical)
+    return None if fit is None else fit.rotation
 
 
 def head_on_frame(face: FoundFace, canonical: np.ndarray | None) -> np.ndarray | None:
@@ -193,13 +200,14 @@ def aim_at_face(
     min_confidence: float,
     confident: float,
     raycaster: MeshRaycaster,
+    mirror: bool = False,
 ) -> FoundFace | None:
     """A confident detection on the view along ``frame`` (:func:`head_on_frame` of
     ``face``), shaded as ``face``'s view was, or None."""
     view = turned_camera(frontal_camera(scan.vertices @ frame.T, params), frame)
     image = render_view(scan, view, face.colours, params, raycaster)
     try:
-        detection = detect_landmarks(image.rgb, detector, min_confidence)
+        detection = detect_landmarks(image.rgb, detector, min_confidence, mirror)
     except ScanError:
         return None
     if detection.confidence < confident:
@@ -223,6 +231,7 @@ def find_face(
     confident: float,
     retry: bool,
     canonical: np.ndarray | None = None,
+    mirror: bool = False,
 ) -> FoundFace:
     """The detection on the render stage's view, or on the best retried view.
 
@@ -239,6 +248,8 @@ def find_face(
             when the face is turned away from the one it was found on.
         canonical: (68, 3) the template's landmarks (canonical frame), which tell how the
             face is turned; without them no head-on view is tried.
+        mirror: average each detection with the one on its mirrored image
+            (:func:`~nphm_core.frontend.landmarks.detectors.detect_landmarks`).
 
     Raises:
         ScanError: no view shows a face.
@@ -246,7 +257,7 @@ def find_face(
     render, camera = first
     found = []
     try:
-        detection = detect_landmarks(render.rgb, detector, min_confidence)
+        detection = detect_landmarks(render.rgb, detector, min_confidence, mirror)
         found.append(FoundFace(detection, render, camera, "+z", shows_colours(render), 0, 1, False))
     except ScanError:
         pass
@@ -259,7 +270,9 @@ def find_face(
         if frame is None:
             return found[0]
         scan = load()
-        aimed = aim_at_face(scan, found[0], frame, params, detector, min_confidence, confident, MeshRaycaster(scan.vertices, scan.faces))
+        aimed = aim_at_face(
+            scan, found[0], frame, params, detector, min_confidence, confident, MeshRaycaster(scan.vertices, scan.faces), mirror
+        )
         return aimed or found[0]
     scan = load()
     raycaster = MeshRaycaster(scan.vertices, scan.faces)
@@ -270,7 +283,7 @@ def find_face(
         for colours in shadings:
             image = render_view(scan, view, colours, params, raycaster)
             tried += len(TURNS)
-            best = detect_turned(image.rgb, detector, min_confidence)
+            best = detect_turned(image.rgb, detector, min_confidence, mirror)
             if best is None:
                 continue
             if best[0].confidence >= confident:
@@ -287,5 +300,5 @@ def find_face(
     winner = max(retried, key=lambda face: face.detection.confidence) if retried else found[0]
     winner.tried = tried
     frame = head_on_frame(winner, canonical)
-    aimed = None if frame is None else aim_at_face(scan, winner, frame, params, detector, min_confidence, confident, raycaster)
+    aimed = None if frame is None else aim_at_face(scan, winner, frame, params, detector, min_confidence, confident, raycaster, mirror)
     return aimed or winner
