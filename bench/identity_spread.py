@@ -40,24 +40,27 @@ logger = logging.getLogger("bench.identity_spread")
 REPO = Path(__file__).resolve().parents[1]
 STAGES = ("acquire", "render", "landmarks", "backproject", "rigid_align", "flame_fit", "arap_refine")
 FIGURES = {
-    "backproject_mm": ("backproject", "landmark_error_mm_median"),
+    "backproject_mm": ("backproject", "template_landmark_error_mm_median"),
+    "backproject_detected_mm": ("backproject", "landmark_error_mm_median"),
     "rotation_deg": ("rigid_align", "rotation_error_deg_median"),
     "flame_correspondence_mm": ("flame_fit", "correspondence_error_mm_median"),
     "arap_correspondence_mm": ("arap_refine", "correspondence_error_mm_median"),
     "rotation_vs_ideal_landmarks_deg": ("rigid_align", "rotation_vs_ideal_landmarks_deg_median"),
     "canonical_rotation_deg": ("flame_fit", "canonical_rotation_error_deg_median"),
 }
-"""figure -> (stage, key of its metrics). Of the rotations against the scanner's pose:
+"""figure -> (stage, key of its metrics). The back-projected landmarks are on the template's
+convention (``backproject_mm``: calibrated, what the registration fits; the simulated
+sources' truth is the template's own landmarks) and as detected. Of the rotations against the scanner's pose:
 ``rotation_deg`` is rigid_align's landmark frame, ``rotation_vs_ideal_landmarks_deg`` that
 frame against the same fit on the true landmarks (the detector's share), and
 ``canonical_rotation_deg`` the canonical frame every later stage uses (the landmark frame
 refined by the FLAME fit, which knows the identity)."""
 BARS = {
-    "backproject_mm": 3.0, "rotation_deg": 2.0, "flame_correspondence_mm": 3.0, "arap_correspondence_mm": 2.5,
+    "backproject_mm": 3.0, "backproject_detected_mm": 3.0, "rotation_deg": 2.0, "flame_correspondence_mm": 3.0, "arap_correspondence_mm": 2.5,
     "rotation_vs_ideal_landmarks_deg": 2.0, "canonical_rotation_deg": 2.0,
 }  # fmt: skip
-"""Issue 14's bars at twice the default spread on ICT, drawn on the plot (the rotation bar
-on both parts of the split)."""
+"""Issue 14's bars at twice the default spread on ICT, drawn on the plot (the back-projection
+bar on both conventions, the rotation bar on both parts of the split)."""
 
 
 def run_point(work: Path, source: str, spread: float, seed: int, args: argparse.Namespace) -> dict:

@@ -64,20 +64,20 @@ def main() -> None:
     template = build_synthetic_head_model(seed=0)
     canonical = NPHM_UNITS_PER_METRE * template.landmarks(template.v_template)
     calibration = calibrate_landmarks(template, RenderParams(), LandmarksParams(), seed=0)
-    results = {}
+    results: dict[str, dict] = {"as_detected": {}, "calibrated": {}}
     with np.load(args.kit / "ict_facekit_light.npz") as kit:
-        for name, used in (("calibrated", calibration), ("as_detected", None)):
-            meshes = {}
-            for path in sorted((args.kit / "original").glob("*.obj")):
-                meshes[path.stem] = measure(path, kit_landmarks(kit, path.stem), canonical, used)
-                logger.info("%s %s: %s", name, path.stem, meshes[path.stem])
-            medians = [mesh["inner51_mm_median"] for mesh in meshes.values() if mesh["detected"]]
-            results[name] = {
-                "meshes": meshes,
-                "detected": f"{len(medians)} of {len(meshes)}",
-                "inner51_mm_median_of_medians": float(np.median(medians)) if medians else None,
-                "target_met": bool(medians) and len(medians) == len(meshes) and max(medians) <= TARGET_MEDIAN_MM,
-            }
+        for path in sorted((args.kit / "original").glob("*.obj")):
+            for name, figures in measure(path, kit_landmarks(kit, path.stem), canonical, calibration).items():
+                results[name][path.stem] = figures
+                logger.info("%s %s: %s", name, path.stem, figures)
+    for name, meshes in results.items():
+        medians = [mesh["inner51_mm_median"] for mesh in meshes.values() if mesh["detected"]]
+        results[name] = {
+            "meshes": meshes,
+            "detected": f"{len(medians)} of {len(meshes)}",
+            "inner51_mm_median_of_medians": float(np.median(medians)) if medians else None,
+            "target_met": bool(medians) and len(medians) == len(meshes) and max(medians) <= TARGET_MEDIAN_MM,
+        }
     write_json(
         args.out,
         {
@@ -91,25 +91,29 @@ def main() -> None:
     )
 
 
-def measure(path: Path, truth: np.ndarray, canonical: np.ndarray, calibration: LandmarkCalibration | None) -> dict:
-    """One mesh's front half against the kit's landmarks (mm)."""
+def measure(path: Path, truth: np.ndarray, canonical: np.ndarray, calibration: LandmarkCalibration) -> dict[str, dict]:
+    """One mesh's front half against the kit's landmarks (mm): as detected, and moved onto
+    the template's convention by ``calibration``."""
     try:
         found = scan_landmarks(load_observation(path), "auto", canonical, path.name, calibration=calibration)
     except ScanError as error:
-        return {"detected": False, "error": str(error)}
-    distance = np.linalg.norm(found.points - truth, axis=1) * MM_PER_UNIT[found.units]
-    inner = distance[INNER][np.isfinite(distance[INNER])]
-    return {
-        "detected": True,
-        "units": found.units,
-        "mm_per_unit_estimate": found.mm_per_unit_estimate,
-        "view": found.view.describe(),
-        "confidence": found.view.detection.confidence,
-        "inner51_kept": int(len(inner)),
-        "inner51_mm_median": float(np.median(inner)),
-        "inner51_mm_p90": float(np.percentile(inner, 90)),
-        "group_mm_median": {group: float(np.nanmedian(distance[list(ids)])) for group, ids in GROUPS.items()},
-    }
+        return {name: {"detected": False, "error": str(error)} for name in ("as_detected", "calibrated")}
+    figures = {}
+    for name, points in (("as_detected", found.points), ("calibrated", found.template_points)):
+        distance = np.linalg.norm(points - truth, axis=1) * MM_PER_UNIT[found.units]
+        inner = distance[INNER][np.isfinite(distance[INNER])]
+        figures[name] = {
+            "detected": True,
+            "units": found.units,
+            "mm_per_unit_estimate": found.mm_per_unit_estimate,
+            "view": found.view.describe(),
+            "confidence": found.view.detection.confidence,
+            "inner51_kept": int(len(inner)),
+            "inner51_mm_median": float(np.median(inner)),
+            "inner51_mm_p90": float(np.percentile(inner, 90)),
+            "group_mm_median": {group: float(np.nanmedian(distance[list(ids)])) for group, ids in GROUPS.items()},
+        }
+    return figures
 
 
 if __name__ == "__main__":

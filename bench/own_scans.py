@@ -8,8 +8,9 @@ neutral expression); the second reads them as a folder, with no ground truth. Re
 per case and scan: whether the face was found, on which view, what ``acquire`` dropped,
 the figures from the scan alone (FLAME-fit scan to model, registration scan to
 registration) and, from the first project's truth moved by the case's own transform, the
-back-projected landmarks' distance to the true ones (median of the 48 used, mm), as the
-registration uses them (on the template's landmark convention) and as detected.
+back-projected landmarks' distance to the true ones (median of the 48 used, mm), as
+detected and on the template's landmark convention (``template_``: what the registration
+fits).
 
     python -m bench.own_scans --out bench/results/own_scans.json [--subjects 2] [--work DIR]
 
@@ -156,7 +157,7 @@ def scan_figures(
         return {**figures, "detected": False, "failed": failures[str(scan_id)]}
     found = json.loads(layout.landmarks_2d(scan_id).read_text())
     errors = {}
-    for name, detected in (("landmark_error_mm_median", False), ("detected_landmark_error_mm_median", True)):
+    for name, detected in (("landmark_error_mm_median", True), ("template_landmark_error_mm_median", False)):
         lifted, units = read_lifted(layout, scan_id, detected)
         errors[name] = float(np.nanmedian(np.linalg.norm(lifted[LANDMARKS_USED] - truth[LANDMARKS_USED], axis=1) * MM_PER_UNIT[units]))
     quality = scan_quality(layout, scan_id, subdivisions)

@@ -424,7 +424,7 @@ class HeadModel:
             surface = items[0] if isinstance(items[0], Scan) else as_scan(items[0])  # a depth map triangulated here
             if surface is not None:
                 found = self._landmarks_on(surface, units, "observation 0")
-                landmarks, units = found.points, found.units
+                landmarks, units = found.template_points, found.units
         if units == "auto":
             raise ValueError("units='auto' needs a mesh or depth map to find the landmarks on; declare the units")
         if similarity is None and landmarks is not None:

@@ -49,7 +49,8 @@ def backproject_metrics(layout: Layout, report: StageReport) -> dict:
     """Landmarks kept on the scan and why the others were dropped, the units chosen for each
     scan, how far the calibration moved them (median over scans of each scan's median, mm);
     where ground truth exists, the distance of the back-projected landmarks (48 used ids,
-    where kept) to the true ones, mm, as calibrated and as detected (``detected_``)."""
+    where kept) to the true ones, mm, as detected and on the template's convention
+    (``template_``: what the registration uses)."""
     found = [record.values for record in report.records if record.ok]
     dropped: Counter = Counter()
     for values in found:
@@ -62,7 +63,7 @@ def backproject_metrics(layout: Layout, report: StageReport) -> dict:
     }
     shifts = [values["calibration_shift_mm_median"] for values in found if values.get("calibration_shift_mm_median") is not None]
     metrics["calibration_shift_mm_median"] = percentile(shifts, 50)
-    for prefix, detected in (("", False), ("detected_", True)):
+    for prefix, detected in (("", True), ("template_", False)):
         errors: list[float] = []
         for scan_id in ok_scans(report):
             truth = read_truth(layout, scan_id)

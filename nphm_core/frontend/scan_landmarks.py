@@ -26,9 +26,11 @@ class ScanLandmarks:
     """iBUG-68 landmarks of one scan.
 
     Attributes:
-        points: (68, 3) float64 scanner frame and units, NaN where dropped; moved onto the
-            template's landmark convention when a calibration was given.
-        detected: (68, 3) the same as the detector placed them.
+        points: (68, 3) float64 scanner frame and units, NaN where dropped, as the detector
+            placed them (iBUG-68 by MediaPipe's published mapping).
+        template_points: (68, 3) the same moved onto the template's landmark convention by
+            the calibration (what a similarity or fit to the template uses); ``points``
+            without one.
         status: (68,) str, why each was kept or dropped (``ok``, ``missed``, ...).
         units: the scan's units (the declared ones, or the estimate under ``auto``).
         mm_per_unit_estimate: the estimate under ``auto``, else None.
@@ -36,7 +38,7 @@ class ScanLandmarks:
     """
 
     points: np.ndarray
-    detected: np.ndarray
+    template_points: np.ndarray
     status: np.ndarray
     units: str
     mm_per_unit_estimate: float | None
@@ -87,7 +89,7 @@ def scan_landmarks(
         raycaster, face.camera, face.render.depth, face.detection.ibug68,
         backproject_params or BackprojectParams(), units, canonical, source,
     )  # fmt: skip
-    detected = lifted.points
+    template = lifted.points
     if calibration is not None:
-        lifted.points = apply_calibration(detected, canonical, calibration.offsets(face.colours), raycaster)
-    return ScanLandmarks(lifted.points, detected, lifted.status, units, estimate, face)
+        template = apply_calibration(lifted.points, canonical, calibration.offsets(face.colours), raycaster)
+    return ScanLandmarks(lifted.points, template, lifted.status, units, estimate, face)

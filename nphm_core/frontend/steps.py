@@ -162,9 +162,8 @@ class BackprojectStep:
             str(self.layout.scan_mesh(scan_id)),
         )  # fmt: skip
         offsets = self.calibration.offsets(view.colours)
-        detected = lifted.points
-        lifted.points = apply_calibration(detected, canonical, offsets, raycaster)
-        shift_mm = np.linalg.norm(lifted.points - detected, axis=1)[LANDMARKS_USED] * MM_PER_UNIT[units]
+        template = apply_calibration(lifted.points, canonical, offsets, raycaster)
+        shift_mm = np.linalg.norm(template - lifted.points, axis=1)[LANDMARKS_USED] * MM_PER_UNIT[units]
         write_json(
             self.layout.landmarks_3d(scan_id),
             {
@@ -173,7 +172,7 @@ class BackprojectStep:
                 "mm_per_unit_estimate": estimate,
                 "calibrated": "colour" if offsets is not None and view.colours else "grey" if offsets is not None else None,
                 "points": np.where(np.isnan(lifted.points), None, lifted.points).tolist(),
-                "detected": np.where(np.isnan(detected), None, detected).tolist(),
+                "template_points": np.where(np.isnan(template), None, template).tolist(),
                 "status": lifted.status,
             },
         )
@@ -192,11 +191,12 @@ def read_lifted(layout: Layout, scan_id: ScanId, detected: bool = False) -> tupl
     """(68, 3) back-projected landmarks (NaN where dropped) and their units (the declared
     ``data.scan_units``, or the one estimated for ``auto``).
 
-    The landmarks on the template's convention (moved by the landmarks stage's calibration:
-    what the registration fits the template's landmarks to), or with ``detected`` the
-    detector's own (iBUG-68 as MediaPipe's published mapping places them)."""
+    The landmarks on the template's convention (``template_points``: moved by the landmarks
+    stage's calibration; what the registration fits the template's landmarks to), or with
+    ``detected`` the detector's own (``points``: iBUG-68 as MediaPipe's published mapping
+    places them)."""
     data = json.loads(layout.landmarks_3d(scan_id).read_text())
-    rows = data.get("detected", data["points"]) if detected else data["points"]
+    rows = data["points"] if detected else data.get("template_points", data["points"])
     points = np.array([[np.nan] * 3 if p is None else p for p in rows], dtype=np.float64)
     return points, data["units"]
 

@@ -84,9 +84,13 @@ def test_the_calibration_brings_a_colourless_scan_of_another_head_nearer_its_lan
     )
     grey = Scan(vertices=scan.vertices, faces=scan.faces)
     canonical = NPHM_UNITS_PER_METRE * template.landmarks(template.v_template)
-    errors = {}
-    for name, used in (("raw", None), ("calibrated", calibration)):
-        found = scan_landmarks(grey, "mm", canonical, "grey head", calibration=used)
-        assert not found.view.colours
-        errors[name] = np.nanmedian(np.linalg.norm(found.points - truth.landmarks, axis=1)[LANDMARKS_USED])
-    assert errors["calibrated"] < 0.85 * errors["raw"], errors  # measured: 3.49 -> 2.62 mm
+    found = scan_landmarks(grey, "mm", canonical, "grey head", calibration=calibration)
+    assert not found.view.colours
+    errors = {
+        name: np.nanmedian(np.linalg.norm(points - truth.landmarks, axis=1)[LANDMARKS_USED])
+        for name, points in (("detected", found.points), ("calibrated", found.template_points))
+    }
+    assert errors["calibrated"] < 0.85 * errors["detected"], errors
+    uncalibrated = scan_landmarks(grey, "mm", canonical, "grey head")
+    np.testing.assert_array_equal(uncalibrated.template_points, uncalibrated.points)
+    np.testing.assert_array_equal(uncalibrated.points, found.points)
