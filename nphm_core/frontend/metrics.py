@@ -63,19 +63,21 @@ def backproject_metrics(layout: Layout, report: StageReport) -> dict:
     }
     shifts = [values["calibration_shift_mm_median"] for values in found if values.get("calibration_shift_mm_median") is not None]
     metrics["calibration_shift_mm_median"] = percentile(shifts, 50)
-    for prefix, detected in (("", True), ("template_", False)):
-        errors: list[float] = []
-        for scan_id in ok_scans(report):
-            truth = read_truth(layout, scan_id)
-            if truth is None:
-                continue
+    conventions = {"": True, "template_": False}  # metric prefix -> read_lifted's ``detected``
+    errors: dict[str, list[float]] = {prefix: [] for prefix in conventions}
+    for scan_id in ok_scans(report):
+        truth = read_truth(layout, scan_id)
+        if truth is None:
+            continue
+        for prefix, detected in conventions.items():
             points, units = read_lifted(layout, scan_id, detected)
             used = LANDMARKS_USED[np.isfinite(points[LANDMARKS_USED]).all(axis=1)]
             distance = np.linalg.norm(points[used] * MM_PER_UNIT[units] - truth["landmarks"][used] * TRUTH_UNITS_MM, axis=1)
-            errors.extend(distance.tolist())
-        if errors:
-            metrics[f"{prefix}landmark_error_mm_median"] = percentile(errors, 50)
-            metrics[f"{prefix}landmark_error_mm_p95"] = percentile(errors, 95)
+            errors[prefix].extend(distance.tolist())
+    for prefix, values in errors.items():
+        if values:
+            metrics[f"{prefix}landmark_error_mm_median"] = percentile(values, 50)
+            metrics[f"{prefix}landmark_error_mm_p95"] = percentile(values, 95)
     return {**metrics, "seconds_per_scan": report.seconds_per_item()}
 
 

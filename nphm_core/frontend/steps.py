@@ -170,7 +170,7 @@ class BackprojectStep:
                 "units": units,
                 "declared_units": self.scan_units,
                 "mm_per_unit_estimate": estimate,
-                "calibrated": "colour" if offsets is not None and view.colours else "grey" if offsets is not None else None,
+                "calibrated": None if offsets is None else "colour" if view.colours else "grey",
                 "points": np.where(np.isnan(lifted.points), None, lifted.points).tolist(),
                 "template_points": np.where(np.isnan(template), None, template).tolist(),
                 "status": lifted.status,

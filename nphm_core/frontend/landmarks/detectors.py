@@ -117,8 +117,13 @@ def detect_landmarks(rgb: np.ndarray, detector: str, min_confidence: float, mirr
     if detector not in DETECTORS:
         raise ScanError(f"unknown landmark detector {detector!r}; choose from {', '.join(DETECTORS)}")
     detection = DETECTORS[detector](rgb, min_confidence)
-    if not mirror:
-        return detection
+    return with_mirror(detection, rgb, detector, min_confidence) if mirror else detection
+
+
+def with_mirror(detection: Detection, rgb: np.ndarray, detector: str, min_confidence: float) -> Detection:
+    """``detection`` (made on ``rgb``) averaged with the detection on ``rgb`` mirrored, as
+    :func:`detect_landmarks` does with ``mirror``; unchanged when the mirror shows no face
+    or another one."""
     try:
         flipped = DETECTORS[detector](np.ascontiguousarray(rgb[:, ::-1]), min_confidence)
     except ScanError:

@@ -30,7 +30,7 @@ from nphm_core.core.errors import ScanError
 from nphm_core.core.morphable import LANDMARKS_USED
 from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, render_scan
 from nphm_core.core.scan_io import Scan
-from nphm_core.frontend.landmarks.detectors import Detection, detect_landmarks
+from nphm_core.frontend.landmarks.detectors import Detection, detect_landmarks, with_mirror
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.similarity import Similarity, umeyama
 
@@ -117,19 +117,27 @@ def unturn_pixels(pixels: np.ndarray, turns: int, width: int, height: int) -> np
 
 
 def detect_turned(rgb: np.ndarray, detector: str, min_confidence: float, mirror: bool = False) -> tuple[Detection, int] | None:
-    """The most confident detection over the quarter turns of ``rgb``, pixels unturned."""
+    """The most confident detection over the quarter turns of ``rgb``, pixels unturned; with
+    ``mirror`` only the chosen turn is also detected mirrored (mirroring keeps the
+    confidence, which alone chooses the turn)."""
     height, width = rgb.shape[:2]
     best = None
     for turns in TURNS:
+        image = np.ascontiguousarray(np.rot90(rgb, turns))
         try:
-            detection = detect_landmarks(np.ascontiguousarray(np.rot90(rgb, turns)), detector, min_confidence, mirror)
+            detection = detect_landmarks(image, detector, min_confidence)
         except ScanError:
             continue
         if best is None or detection.confidence > best[0].confidence:
-            detection.ibug68 = unturn_pixels(detection.ibug68, turns, width, height)
-            detection.raw = unturn_pixels(detection.raw, turns, width, height)
-            best = (detection, turns)
-    return best
+            best = (detection, turns, image)
+    if best is None:
+        return None
+    detection, turns, image = best
+    if mirror:
+        detection = with_mirror(detection, image, detector, min_confidence)
+    detection.ibug68 = unturn_pixels(detection.ibug68, turns, width, height)
+    detection.raw = unturn_pixels(detection.raw, turns, width, height)
+    return detection, turns
 
 
 def lift_on_view(detection: Detection, render: Render, camera: Camera) -> np.ndarray:
