@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import tempfile
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -107,11 +108,31 @@ def write_json(path: Path | str, data: Any) -> None:
         tmp.write_text(json.dumps(data, indent=2, default=_to_builtin) + "\n")
 
 
+ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
+"""The date every archive member is written with: ``np.savez`` stamps members with the
+time of writing, so equal arrays would give other bytes (and other DVC hashes) each run."""
+
+
 def write_npz(path: Path | str, **arrays: np.ndarray) -> None:
-    """Write a compressed ``.npz`` archive."""
+    """Write a compressed ``.npz`` archive that ``np.load`` reads; equal arrays give equal
+    bytes (members in the given order, each dated :data:`ZIP_EPOCH`)."""
+    with atomic_path(path) as tmp:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+            for name, array in arrays.items():
+                member = zipfile.ZipInfo(f"{name}.npy", date_time=ZIP_EPOCH)
+                member.compress_type = zipfile.ZIP_DEFLATED
+                with archive.open(member, "w", force_zip64=True) as handle:
+                    np.lib.format.write_array(handle, np.asanyarray(array), allow_pickle=False)
+
+
+def write_torch(path: Path | str, state: Any) -> None:
+    """Write a ``torch.save`` file; equal tensors give equal bytes (saved through a file
+    handle, so the archive's inner folder is not named after the random temporary file)."""
+    import torch  # here: most stages never write one
+
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as handle:
-            np.savez_compressed(handle, **arrays)
+            torch.save(state, handle)
 
 
 def write_npy(path: Path | str, array: np.ndarray) -> None:

@@ -29,7 +29,7 @@ def summarise(layout: Layout, scan: ScanId) -> list[StageSummary]:
     has no record of the scan's own, and shows its subject's."""
     summaries = []
     for stage in STAGES:
-        record = read_record(layout.record(stage, scan)) or read_record(layout.subject_record(stage, SubjectId(scan.subject)))
+        record = read_record(layout, layout.record(stage, scan)) or read_record(layout, layout.subject_record(stage, SubjectId(scan.subject)))
         folder = layout.scan_dir(stage, scan)
         artifacts = sorted((path, path.stat().st_size) for path in folder.glob("*") if path.is_file() and path.name != "record.json") if folder.is_dir() else []
         preview = layout.preview(stage, scan)

@@ -2,6 +2,7 @@
 
     data/<stage>/<subject>/<expression>/<artifact>   per-scan artifacts
     data/<stage>/report.json                         per-item status of a stage
+    runs/<stage>/...                                  this machine's wall times and file times of those records
     data/ground_truth/<subject>/<expression>/...      simulated-scanner truth (metrics only)
     metrics/<stage>.json                              DVC metrics
     previews/<stage>/<subject>_<expression>.png       pictures to look at
@@ -93,6 +94,13 @@ class Layout:
 
     def report(self, stage: str) -> Path:
         return self.stage_dir(stage) / "report.json"
+
+    def run_log(self, artifact: Path) -> Path:
+        """Where this machine's measurements of a record or report under ``data/`` go (its
+        wall times and its outputs' modification times): the same path under ``runs/``,
+        which neither git nor DVC tracks, so that ``data/`` holds only what the inputs
+        determine and its DVC hashes repeat from run to run."""
+        return self.root / "runs" / Path(artifact).relative_to(self.root / "data")
 
     def metrics(self, stage: str) -> Path:
         return self.root / "metrics" / f"{stage}.json"

@@ -40,29 +40,75 @@ full, permission): a fault of the machine, not of the item, so the stage does no
 done (:func:`run_stage` raises once every other item has run)."""
 
 
+TIMING_SUFFIXES = ("seconds", "per_second")
+"""A value whose key ends so (``seconds``, ``seconds_per_fit``, ``points_per_second``;
+``seconds_per_scan`` too) is a timing: what the machine took, not what the inputs
+determine. Records keep timings apart from the results (:class:`ItemRecord`), and the
+reproducibility check does not compare them."""
+
+
+def is_timing_key(key: str) -> bool:
+    return key == "seconds" or key.startswith("seconds_") or key.endswith(TIMING_SUFFIXES)
+
+
+def split_timings(values: Any) -> tuple[Any, dict]:
+    """``values`` without its timing keys (at any depth), and those keys alone, nested as
+    they were (``{}`` where there are none)."""
+    if not isinstance(values, dict):
+        return values, {}
+    kept, timings = {}, {}
+    for key, value in values.items():
+        if is_timing_key(key):
+            timings[key] = value
+            continue
+        kept[key], inner = split_timings(value)
+        if inner:
+            timings[key] = inner
+    return kept, timings
+
+
+def merge_timings(values: Any, timings: dict) -> Any:
+    """The inverse of :func:`split_timings`."""
+    if not isinstance(values, dict) or not timings:
+        return values
+    merged = dict(values)
+    for key, value in timings.items():
+        merged[key] = merge_timings(merged[key], value) if key in merged and isinstance(value, dict) else value
+    return merged
+
+
 @dataclasses.dataclass
 class ItemRecord:
     """Outcome of one item of one stage.
+
+    Its results (:meth:`to_json`: status, values, fingerprint, outputs) are written inside
+    the stage's DVC output and depend only on the inputs; what this machine measured
+    (:meth:`run_json`: wall time, timing values, file modification times) is written apart,
+    under ``runs/`` (:meth:`~nphm_core.core.layout.Layout.run_log`), so that equal results
+    are equal bytes, and equal DVC hashes, on every run and in every clone.
 
     Attributes:
         item: ``subject/expression`` (or ``subject`` for per-subject stages).
         status: ``ok``, ``failed`` or ``skipped`` (an upstream stage failed it).
         reason: one line saying why it failed or was skipped; empty when ok.
-        seconds: wall time of the work function.
-        values: key numbers the work function returned (JSON types).
+        seconds: wall time of the work function; None where this machine has no log of it.
+        values: key numbers the work function returned (JSON types), timings included.
         fingerprint: what the result depends on; a rerun with the same one reuses it.
         outputs: the artifacts the work wrote (path relative to the project root ->
-            :class:`Output`); a rerun reuses the item only while every one of them is there
-            with its recorded content, and the items downstream count their content.
+            ``bytes`` and ``sha256``); a rerun reuses the item only while every one of them
+            is there with its recorded content, and the items downstream count their content.
+        mtime_ns: each output's modification time when it was recorded (a file untouched
+            since is not read again to check its content).
     """
 
     item: str
     status: str
     reason: str = ""
-    seconds: float = 0.0
+    seconds: float | None = None
     values: dict[str, Any] = dataclasses.field(default_factory=dict)
     fingerprint: str = ""
     outputs: dict[str, dict] = dataclasses.field(default_factory=dict)
+    mtime_ns: dict[str, int] = dataclasses.field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -73,11 +119,34 @@ class ItemRecord:
         """The item as an id: ``subject/expression`` or ``subject``."""
         return ScanId.parse(self.item) if "/" in self.item else SubjectId(self.item)
 
+    def to_json(self) -> dict:
+        """What the inputs determine: everything but the timings and modification times."""
+        values, _ = split_timings(self.values)
+        return {
+            "item": self.item, "status": self.status, "reason": self.reason, "values": values,
+            "fingerprint": self.fingerprint, "outputs": self.outputs,
+        }  # fmt: skip
+
+    def run_json(self) -> dict:
+        """What this machine measured: wall time, timing values, modification times."""
+        return {"seconds": self.seconds, "timings": split_timings(self.values)[1], "mtime_ns": self.mtime_ns}
+
+    @classmethod
+    def from_json(cls, data: dict, run: dict | None = None) -> ItemRecord:
+        """A record from its :meth:`to_json` and (where this machine has it) :meth:`run_json`."""
+        run = run or {}
+        return cls(
+            item=data["item"], status=data["status"], reason=data.get("reason", ""),
+            seconds=run.get("seconds"), values=merge_timings(data.get("values", {}), run.get("timings", {})),
+            fingerprint=data.get("fingerprint", ""),
+            outputs={path: {"bytes": o["bytes"], "sha256": o["sha256"]} for path, o in data.get("outputs", {}).items()},
+            mtime_ns=dict(run.get("mtime_ns", {})),
+        )  # fmt: skip
+
 
 def describe_output(path: Path) -> dict:
-    """What a record keeps of one artifact: ``bytes``, ``mtime_ns`` and ``sha256`` (hex, 16)."""
-    stat = path.stat()
-    return {"bytes": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": file_digest(path)}
+    """What a record keeps of one artifact: ``bytes`` and ``sha256`` (hex, 16)."""
+    return {"bytes": path.stat().st_size, "sha256": file_digest(path)}
 
 
 def file_digest(path: Path) -> str:
@@ -107,11 +176,15 @@ class StageReport:
         return counts
 
     def seconds_per_item(self) -> float | None:
-        times = [record.seconds for record in self.records if record.ok]
+        """Mean wall time of the finished items this machine has a time for."""
+        times = [record.seconds for record in self.records if record.ok and record.seconds is not None]
         return sum(times) / len(times) if times else None
 
     def to_json(self) -> dict:
-        return {"stage": self.stage, "summary": self.summary(), "items": [dataclasses.asdict(r) for r in self.records]}
+        return {"stage": self.stage, "summary": self.summary(), "items": [record.to_json() for record in self.records]}
+
+    def run_json(self) -> dict:
+        return {record.item: record.run_json() for record in self.records}
 
 
 def fingerprint(*parts: Any) -> str:
@@ -122,20 +195,43 @@ def fingerprint(*parts: Any) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
-def read_record(path: Path) -> ItemRecord | None:
+def _read_json(path: Path) -> Any:
     try:
-        return ItemRecord(**json.loads(path.read_text()))
-    except (OSError, ValueError, TypeError):
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
         return None
 
 
+def read_record(layout: Layout, path: Path) -> ItemRecord | None:
+    """The record at ``path`` with this machine's log of it; None where it is missing or
+    damaged (the item is then computed again)."""
+    data, run = _read_json(path), _read_json(layout.run_log(path))
+    try:
+        return ItemRecord.from_json(data, run if isinstance(run, dict) else None)
+    except (TypeError, KeyError, AttributeError):
+        return None
+
+
+def write_record(layout: Layout, path: Path, record: ItemRecord) -> None:
+    write_json(path, record.to_json())
+    write_json(layout.run_log(path), record.run_json())
+
+
 def read_report(layout: Layout, stage: str) -> StageReport:
-    """The report an earlier run of ``stage`` wrote; a missing report reads as empty."""
+    """The report an earlier run of ``stage`` wrote, with this machine's times where it has
+    them; a missing report reads as empty."""
     path = layout.report(stage)
     if not path.exists():
         return StageReport(stage, [])
     data = json.loads(path.read_text())
-    return StageReport(stage, [ItemRecord(**item) for item in data["items"]])
+    runs = _read_json(layout.run_log(path))
+    runs = runs if isinstance(runs, dict) else {}
+    return StageReport(stage, [ItemRecord.from_json(item, runs.get(item["item"])) for item in data["items"]])
+
+
+def write_report(layout: Layout, report: StageReport) -> None:
+    write_json(layout.report(report.stage), report.to_json())
+    write_json(layout.run_log(layout.report(report.stage)), report.run_json())
 
 
 def upstream_items(layout: Layout, upstream: str) -> tuple[dict[ScanId, str], list[ItemRecord]]:
@@ -203,13 +299,19 @@ def _run_one(work: Callable[[Any], dict | None], item: Any, item_fingerprint: st
         except Exception as error:  # noqa: BLE001 - one bad item must not stop thousands; logged with traceback
             logger.debug("item %s failed:\n%s", item, traceback.format_exc())
             values, status, reason = {}, FAILED, _one_line(f"{type(error).__name__}: {error}")
-    outputs = {str(path): describe_output(path) for path in dict.fromkeys(written) if path.exists()}
-    return ItemRecord(str(item), status, reason, time.perf_counter() - start, values, item_fingerprint, outputs)
+    paths = [path for path in dict.fromkeys(written) if path.exists()]
+    outputs = {str(path): describe_output(path) for path in paths}
+    mtimes = {str(path): path.stat().st_mtime_ns for path in paths}
+    return ItemRecord(str(item), status, reason, time.perf_counter() - start, values, item_fingerprint, outputs, mtimes)
 
 
-def _relative_outputs(layout: Layout, record: ItemRecord) -> ItemRecord:
+def _portable(layout: Layout, record: ItemRecord) -> ItemRecord:
+    """``record`` with paths relative to the project root (outputs, and a reason naming a
+    file of the project), so that two clones write the same record."""
     outputs = {os.path.relpath(path, layout.root): output for path, output in record.outputs.items()}
-    return dataclasses.replace(record, outputs=outputs)
+    mtimes = {os.path.relpath(path, layout.root): mtime for path, mtime in record.mtime_ns.items()}
+    reason = record.reason.replace(f"{layout.root}{os.sep}", "")
+    return dataclasses.replace(record, outputs=outputs, mtime_ns=mtimes, reason=reason)
 
 
 def _missing_output(layout: Layout, record: ItemRecord) -> str | None:
@@ -226,7 +328,7 @@ def _missing_output(layout: Layout, record: ItemRecord) -> str | None:
         stat = path.stat()
         if stat.st_size != output["bytes"]:
             return relative
-        if stat.st_mtime_ns != output["mtime_ns"] and file_digest(path) != output["sha256"]:
+        if stat.st_mtime_ns != record.mtime_ns.get(relative) and file_digest(path) != output["sha256"]:
             return relative
     return None
 
@@ -279,7 +381,7 @@ def run_stage(
     done: dict[str, ItemRecord] = {}
     todo: list[tuple[ScanId, str]] = []
     for item, item_fingerprint in wanted.items():
-        previous = read_record(record_path(item))
+        previous = read_record(layout, record_path(item))
         reusable = previous is not None and previous.ok and previous.fingerprint == item_fingerprint
         missing = _missing_output(layout, previous) if reusable else None
         if missing is not None:
@@ -292,8 +394,8 @@ def run_stage(
         logger.info("%s: reusing %d finished items, running %d", stage, len(done), len(todo))
 
     def finish(record: ItemRecord, item: ScanId) -> None:
-        record = _relative_outputs(layout, record)
-        write_json(record_path(item), dataclasses.asdict(record))
+        record = _portable(layout, record)
+        write_record(layout, record_path(item), record)
         if not record.ok:
             logger.warning("%s: %s failed: %s", stage, record.item, record.reason)
         done[record.item] = record
@@ -301,7 +403,7 @@ def run_stage(
     _dispatch(stage, todo, work, executor, finish)
     ordered = [done[str(item)] for item in wanted] + skipped
     report = StageReport(stage, sorted(ordered, key=lambda record: record.item))
-    write_json(layout.report(stage), report.to_json())
+    write_report(layout, report)
     unwritten = [record for record in report.records if not record.ok and record.values.get(CANNOT_WRITE)]
     if unwritten:
         raise WriteError(

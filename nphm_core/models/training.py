@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from nphm_core.core.atomic import atomic_path
+from nphm_core.core.atomic import write_torch
 from nphm_core.core.errors import ParamsError
 from nphm_core.models.config import OptimiserParams
 
@@ -213,8 +213,7 @@ class Trainer:
 
     def _save(self, step: int) -> None:
         if self.context.is_main:
-            with atomic_path(self.checkpoint) as tmp:
-                torch.save(self._state(step), tmp)
+            write_torch(self.checkpoint, self._state(step))
         self.last_checkpoint_step = step
         self.context.barrier()
 
@@ -228,7 +227,7 @@ class Trainer:
         if not self.checkpoint.exists():
             return 0
         try:
-            state = torch.load(self.checkpoint, map_location=self.context.device, weights_only=False)
+            state = torch.load(self.checkpoint, map_location=self.context.device, weights_only=True)
         except Exception as error:  # noqa: BLE001 - torch raises many types for a damaged file
             raise TrainingError(
                 f"{self.checkpoint}: unreadable checkpoint ({' '.join(str(error).split())[:200]}); delete it to start over"
@@ -346,6 +345,6 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
     if not Path(path).exists():
         raise TrainingError(f"{path}: checkpoint missing (run the training stage first)")
     try:
-        return torch.load(path, map_location=device, weights_only=False)
+        return torch.load(path, map_location=device, weights_only=True)
     except Exception as error:  # noqa: BLE001 - torch raises many types for a damaged file
         raise TrainingError(f"{path}: unreadable checkpoint ({' '.join(str(error).split())[:200]})") from None

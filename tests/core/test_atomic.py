@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from nphm_core.core import atomic
-from nphm_core.core.atomic import atomic_path, write_json, write_npz
+from nphm_core.core.atomic import atomic_path, write_json, write_npz, write_torch
 from nphm_core.core.errors import WriteError
 
 
@@ -75,3 +75,25 @@ def test_an_unwritable_folder_is_one_line_naming_the_file(tmp_path, monkeypatch)
     with pytest.raises(WriteError, match=rf"^{target}: cannot write \(permission denied\)$"):
         write_json(target, {})
 
+
+
+def test_equal_arrays_and_tensors_give_equal_bytes(tmp_path, monkeypatch):
+    """An archive written later, under another temporary name, has the same bytes (np.savez
+    would date its members; torch.save would name its folder after the temporary file)."""
+    import time
+
+    import torch
+
+    arrays = {"points": np.arange(12, dtype=np.float32).reshape(4, 3), "ids": np.array([3, 1, 2])}
+    write_npz(tmp_path / "a.npz", **arrays)
+    write_torch(tmp_path / "a.pt", {"weight": torch.arange(6.0), "step": 3})
+    clock = time.time()
+    monkeypatch.setattr(time, "time", lambda: clock + 86400.0)
+    write_npz(tmp_path / "b.npz", **arrays)
+    write_torch(tmp_path / "b.pt", {"weight": torch.arange(6.0), "step": 3})
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "b.pt").read_bytes()
+    with np.load(tmp_path / "b.npz") as loaded:
+        assert sorted(loaded.files) == ["ids", "points"]
+        np.testing.assert_array_equal(loaded["points"], arrays["points"])
+    assert torch.load(tmp_path / "b.pt", weights_only=True)["step"] == 3

@@ -15,8 +15,11 @@ from nphm_core.core.runner import (
     SKIPPED,
     file_digest,
     fingerprint,
+    is_timing_key,
+    merge_timings,
     read_report,
     run_stage,
+    split_timings,
 )
 
 ITEMS = [ScanId(f"{i:03d}", "neutral_open") for i in range(6)]
@@ -201,3 +204,57 @@ def test_an_item_that_cannot_be_written_fails_the_stage_after_the_others_are_don
     assert [record.ok for record in report.records] == [True, False, True]
     rerun = run_stage("toy", layout, FullDiskOn(layout, "none"), "fp", ExecutorParams(workers=1), items=ITEMS[:3])
     assert all(record.ok for record in rerun.records)
+
+
+@dataclasses.dataclass(frozen=True)
+class TimedWrite:
+    """Writes one artifact and returns a result and timings (nested, as evaluate's are)."""
+
+    layout: Layout
+
+    def __call__(self, scan: ScanId) -> dict:
+        write_json(self.layout.scan_dir("toy", scan) / "out.json", {"subject": scan.subject})
+        return {"square": int(scan.subject) ** 2, "fits": {"nphm": {"chamfer_mm": 1.5, "seconds_per_fit": 0.1 + int(scan.subject)}}}
+
+
+def _tree_bytes(folder: Path) -> dict[str, bytes]:
+    return {str(path.relative_to(folder)): path.read_bytes() for path in sorted(folder.rglob("*")) if path.is_file()}
+
+
+def test_records_under_data_depend_only_on_the_inputs(tmp_path):
+    """Two runs in two roots, at other times, write the same bytes under data/; wall times,
+    timing values and file times go to runs/, and read back with the records."""
+    trees = []
+    for name in ("one", "two"):
+        layout = Layout(tmp_path / name)
+        report = run_stage("toy", layout, TimedWrite(layout), "fp", ExecutorParams(workers=1), items=ITEMS[:3])
+        assert all(record.seconds is not None and record.seconds >= 0 for record in report.records)
+        trees.append(_tree_bytes(layout.stage_dir("toy")))
+        for scan in ITEMS[:3]:
+            text = layout.record("toy", scan).read_text()
+            assert "seconds" not in text and "mtime" not in text and str(tmp_path) not in text
+        again = read_report(layout, "toy").records[1]
+        assert again.values["fits"]["nphm"] == {"chamfer_mm": 1.5, "seconds_per_fit": 1.1}
+        assert again.seconds is not None and again.mtime_ns
+    assert trees[0] == trees[1] and len(trees[0]) == 7  # 3 artifacts, 3 records, the report
+
+
+def test_records_without_this_machines_log_still_reuse_their_items(tmp_path):
+    """A data/ folder from elsewhere (``dvc pull``, a copied cache) has no runs/: its items
+    are reused after their outputs' hashes are checked, and have no wall time."""
+    layout, calls = Layout(tmp_path), tmp_path / "calls"
+    calls.mkdir()
+    run_stage("toy", layout, WriteArtifact(layout, calls), "fp", ExecutorParams(workers=1), items=ITEMS[:2])
+    for path in (tmp_path / "runs").rglob("*.json"):
+        path.unlink()
+    report = run_stage("toy", layout, WriteArtifact(layout, calls), "fp", ExecutorParams(workers=1), items=ITEMS[:2])
+    assert _calls(calls) == 2 and report.seconds_per_item() is None
+
+
+def test_timing_keys_are_split_off_and_merged_back():
+    values = {"a": 1, "seconds_per_scan": 2.0, "b": {"points_per_second": 3.0, "c": {"seconds": 4.0, "d": 5}}}
+    kept, timings = split_timings(values)
+    assert kept == {"a": 1, "b": {"c": {"d": 5}}}
+    assert timings == {"seconds_per_scan": 2.0, "b": {"points_per_second": 3.0, "c": {"seconds": 4.0}}}
+    assert merge_timings(kept, timings) == values
+    assert not is_timing_key("second_moment") and not is_timing_key("chamfer_mm")
