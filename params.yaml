@@ -3,6 +3,7 @@
 base:
   seed: 0
   device: auto
+  threads: 1                 # per item, whatever the machine: results repeat to the bit for a fixed count
   executor:
     workers: 2
     scheduler: null

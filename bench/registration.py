@@ -56,13 +56,13 @@ def run(source: str, arap_scans: int, workdir: Path) -> dict:
             step(scan_id)
     threads = os.cpu_count() or 1
     start = time.perf_counter()
-    fitted = FlameFitStep(layout, FlameFitParams(), {"000": tuple(EXPRESSIONS)}, seed=0, torch_threads=threads)(SubjectId("000"))
+    fitted = FlameFitStep(layout, FlameFitParams(), {"000": tuple(EXPRESSIONS)}, seed=0, threads=threads)(SubjectId("000"))
     flame_seconds = time.perf_counter() - start
     arap_params = ArapRefineParams()
     arap_seconds = []
     for scan_id in scans[:arap_scans]:
         start = time.perf_counter()
-        ArapRefineStep(layout, arap_params, seed=0, torch_threads=threads)(scan_id)
+        ArapRefineStep(layout, arap_params, seed=0, threads=threads)(scan_id)
         arap_seconds.append(time.perf_counter() - start)
     topology = registration_topology(template_model(layout), arap_params.subdivisions)
     return {

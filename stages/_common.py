@@ -6,7 +6,6 @@ import argparse
 import dataclasses
 import functools
 import logging
-import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -16,7 +15,8 @@ from nphm_core.core.errors import ParamsError, WriteError
 from nphm_core.core.layout import Layout
 from nphm_core.core.params import BaseParams, Section, describe_section, load_params_file, parse_section
 from nphm_core.core.pipeline import code_deps, code_fingerprint, params_keys
-from nphm_core.core.runner import FAILED, StageReport
+from nphm_core.core.runner import FAILED, StageReport, fingerprint
+from nphm_core.core.threads import pin_threads
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,14 +24,15 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 @dataclasses.dataclass
 class StageContext:
     """What a stage's ``main`` works with: its name, the artifact layout, ``base``, its
-    validated sections (``model``: the ``--model`` one), the hash of the code it runs
-    (its code deps in ``dvc.yaml``) and the chosen model's name."""
+    validated sections (``model``: the ``--model`` one), the hash of how it computes (the
+    code it runs, its code deps in ``dvc.yaml``, and ``base.threads``) and the chosen
+    model's name."""
 
     stage: str
     layout: Layout
     base: BaseParams
     sections: dict[str, Section]
-    code: str
+    computation: str
     model: str = ""
 
     def declared(self, section: str) -> list[str]:
@@ -80,8 +81,13 @@ def start(
     except ParamsError as error:
         print(f"{stage}: {error}", file=sys.stderr)
         raise SystemExit(2) from None
+    base = parsed.pop("base")
+    pin_threads(base.threads)
     code = code_fingerprint(PROJECT_ROOT, code_deps(PROJECT_ROOT / "dvc.yaml", f"stages.{stage}"))
-    return StageContext(stage, Layout(args.root.resolve()), parsed.pop("base"), parsed, code, args.model if model_sections else "")
+    computation = fingerprint(code, base.threads)
+    return StageContext(
+        stage, Layout(args.root.resolve()), base, parsed, computation, args.model if model_sections else ""
+    )
 
 
 def stage_main(main: Callable[[list[str] | None], None]) -> Callable[[list[str] | None], None]:
@@ -100,15 +106,6 @@ def stage_main(main: Callable[[list[str] | None], None]) -> Callable[[list[str] 
             raise SystemExit(2 if isinstance(error, ParamsError) else 1) from None
 
     return run
-
-
-def torch_threads_per_worker(context: StageContext, items: int) -> int:
-    """Torch threads for each local worker, so that parallel workers share the cores
-    instead of oversubscribing them (a Dask cluster's workers get one each)."""
-    if context.base.executor.scheduler:
-        return 1
-    workers = min(context.base.executor.workers, max(1, items))
-    return max(1, (os.cpu_count() or 1) // workers)
 
 
 def finish(context: StageContext, report: StageReport, metrics: dict) -> None:

@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> None:
     build_template_model(data, layout.root, seed).save(layout.template_model())
     reset_ground_truth(layout, data)
     report = run_stage(
-        "acquire", layout, work, fingerprint(data, seed, context.code), context.base.executor, items=items, skipped=skipped
+        "acquire", layout, work, fingerprint(data, seed, context.computation), context.base.executor, items=items, skipped=skipped
     )
     metrics = basic_metrics(report)
     if data.source == "folder":

@@ -6,7 +6,7 @@ from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.registration.arap_refine import ArapRefineStep, refinement_items, registration_topology, write_topology
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.metrics import arap_refine_metrics
-from stages._common import finish, stage_main, start, torch_threads_per_worker
+from stages._common import finish, stage_main, start
 
 SECTIONS = {"arap_refine": ArapRefineParams}
 """The params sections this stage validates (besides ``base``)."""
@@ -20,8 +20,8 @@ def main(argv: list[str] | None = None) -> None:
     if items:
         write_topology(layout, registration_topology(template_model(layout), params.subdivisions))
     report = run_stage(
-        "arap_refine", layout, ArapRefineStep(layout, params, context.base.seed, torch_threads_per_worker(context, len(items))),
-        fingerprint(params, context.base.seed, context.code), context.base.executor, items=items, skipped=skipped,
+        "arap_refine", layout, ArapRefineStep(layout, params, context.base.seed, context.base.threads),
+        fingerprint(params, context.base.seed, context.computation), context.base.executor, items=items, skipped=skipped,
     )
     finish(context, report, arap_refine_metrics(layout, report, params.subdivisions))
 

@@ -20,7 +20,7 @@ def main(argv: list[str] | None = None) -> None:
     calibration = read_landmark_calibration(context.layout)
     report = run_stage(
         "backproject", context.layout, BackprojectStep(context.layout, params, units, calibration),
-        fingerprint(params, units, calibration.to_json(), context.code), context.base.executor, upstream="landmarks",
+        fingerprint(params, units, calibration.to_json(), context.computation), context.base.executor, upstream="landmarks",
     )
     finish(context, report, backproject_metrics(context.layout, report))
 

@@ -15,7 +15,7 @@ from nphm_core.evaluation.tune_pca import read_regularisation
 from nphm_core.models.config import SampleSdfParams
 from nphm_core.models.sample_sdf import canonical_expressions
 from nphm_core.registration.config import FlameFitParams
-from stages._common import finish, stage_main, start, torch_threads_per_worker
+from stages._common import finish, stage_main, start
 
 SECTIONS = {"evaluate": EvaluateParams, "split": SplitParams, "sample_sdf": SampleSdfParams, "flame_fit": FlameFitParams}
 """The params sections this stage validates (besides ``base``)."""
@@ -51,14 +51,14 @@ def main(argv: list[str] | None = None) -> None:
         context.base.seed,
         ordered,
         regularisation,
-        torch_threads_per_worker(context, len(items)),
+        context.base.threads,
     )
     stage_fingerprint = fingerprint(
         params,
         context.sections["flame_fit"],
         canonical_value,
         context.base.seed,
-        context.code,
+        context.computation,
         model_artifacts_fingerprint(layout, params.methods),
     )
     report = run_stage(

@@ -5,7 +5,7 @@ from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.registration.config import FlameFitParams
 from nphm_core.registration.flame_fit import FlameFitStep, subject_items
 from nphm_core.registration.metrics import flame_fit_metrics
-from stages._common import finish, stage_main, start, torch_threads_per_worker
+from stages._common import finish, stage_main, start
 
 SECTIONS = {"flame_fit": FlameFitParams}
 """The params sections this stage validates (besides ``base``)."""
@@ -17,8 +17,8 @@ def main(argv: list[str] | None = None) -> None:
     params, layout = context.sections["flame_fit"], context.layout
     items, skipped, expressions = subject_items(layout)
     report = run_stage(
-        "flame_fit", layout, FlameFitStep(layout, params, expressions, context.base.seed, torch_threads_per_worker(context, len(items))),
-        fingerprint(params, context.base.seed, context.code), context.base.executor,
+        "flame_fit", layout, FlameFitStep(layout, params, expressions, context.base.seed, context.base.threads),
+        fingerprint(params, context.base.seed, context.computation), context.base.executor,
         items=items, skipped=skipped, record_path=lambda subject: layout.subject_record("flame_fit", subject),
     )
     finish(context, report, flame_fit_metrics(layout, report))

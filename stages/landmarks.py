@@ -19,7 +19,7 @@ def main(argv: list[str] | None = None) -> None:
     params, render = context.sections["landmarks"], context.sections["render"]
     report = run_stage(
         "landmarks", context.layout, LandmarkStep(context.layout, params, render),
-        fingerprint(params, render, context.code), context.base.executor, upstream="render",
+        fingerprint(params, render, context.computation), context.base.executor, upstream="render",
     )
     # After the scans: the detector must not start in this process before the runner forks
     # its workers (MediaPipe's threads do not survive a fork).

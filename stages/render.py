@@ -17,7 +17,7 @@ def main(argv: list[str] | None = None) -> None:
     params = context.sections["render"]
     report = run_stage(
         "render", context.layout, RenderStep(context.layout, params),
-        fingerprint(params, context.code), context.base.executor, upstream="acquire",
+        fingerprint(params, context.computation), context.base.executor, upstream="acquire",
     )
     finish(context, report, basic_metrics(report))
 

@@ -17,7 +17,7 @@ def main(argv: list[str] | None = None) -> None:
     params = context.sections["rigid_align"]
     report = run_stage(
         "rigid_align", context.layout, RigidAlignStep(context.layout, params),
-        fingerprint(params, context.code), context.base.executor, upstream="backproject",
+        fingerprint(params, context.computation), context.base.executor, upstream="backproject",
     )
     finish(context, report, rigid_align_metrics(context.layout, report, params))
 

@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> None:
         "sample_sdf",
         layout,
         step,
-        fingerprint(params, context.base.seed, context.code),
+        fingerprint(params, context.base.seed, context.computation),
         context.base.executor,
         items=items,
         skipped=skipped + unresolved,

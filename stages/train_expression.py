@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> None:
     with training_session("train_expression", context, layout.training_dir("expression", model)) as distributed:
         identity = load_identity_model(layout, model, distributed.device)
         run = fingerprint(
-            params.result_dump(run_identity=True), context.sections["model"].expression, context.base.seed, context.code, identity.fingerprint
+            params.result_dump(run_identity=True), context.sections["model"].expression, context.base.seed, context.computation, identity.fingerprint
         )
         network, codes, data, result = train_expression_model(
             layout, model, context.sections["model"].expression, params, identity, context.base.seed, distributed, run

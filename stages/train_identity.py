@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> None:
         print("train_identity: no sampled training subject; see data/sample_sdf/report.json", file=sys.stderr)
         raise SystemExit(1)
     run = fingerprint(
-        params.result_dump(run_identity=True), context.sections["model"].identity, context.base.seed, context.code, [r.fingerprint for r in records]
+        params.result_dump(run_identity=True), context.sections["model"].identity, context.base.seed, context.computation, [r.fingerprint for r in records]
     )
     with training_session("train_identity", context, layout.training_dir("identity", model)) as distributed:
         network, codes, data, result = train_identity_model(

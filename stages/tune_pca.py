@@ -13,7 +13,7 @@ from nphm_core.evaluation.config import EvaluateParams, TunePcaParams
 from nphm_core.evaluation.tune_pca import TunePcaStep, choose_regularisation, split_validation
 from nphm_core.models.config import ModelParams, TrainPcaParams
 from nphm_core.models.train_pca import PCA_MODELS, fit_baselines
-from stages._common import finish, stage_main, start, torch_threads_per_worker
+from stages._common import finish, stage_main, start
 
 SECTIONS = {"tune_pca": TunePcaParams, "train_pca": TrainPcaParams, "nphm": ModelParams, "evaluate": EvaluateParams}
 """The params sections this stage validates (besides ``base``)."""
@@ -45,12 +45,12 @@ def main(argv: list[str] | None = None) -> None:
         context.base.seed,
         {subject: tuple(sorted(expressions)) for subject, expressions in registered.expressions.items()},
         available,
-        torch_threads_per_worker(context, len(items)),
+        context.base.threads,
     )
     evaluate_inputs = select(context.sections["evaluate"], context.declared("evaluate"))  # the keys dvc.yaml lists
     report = run_stage(
         "tune_pca", layout, step,
-        fingerprint(params, evaluate_inputs, context.base.seed, context.code, models.hexdigest()),
+        fingerprint(params, evaluate_inputs, context.base.seed, context.computation, models.hexdigest()),
         context.base.executor, items=items, skipped=skipped,
         record_path=lambda subject: layout.subject_record("tune_pca", subject),
     )  # fmt: skip

@@ -94,6 +94,14 @@ class ExecutorParams(Section):
 class BaseParams(Section):
     seed: int = Field(0, ge=0, description="Seed for every random choice in the pipeline.")
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="Torch device; auto picks CUDA when present.")
+    threads: int = Field(
+        1,
+        ge=1,
+        le=256,
+        description="Threads each item's computation uses (torch, BLAS, OpenMP), whatever the machine's cores: a "
+        "float result repeats to the bit only for the same count. Per-scan stages run executor.workers items at "
+        "once with this many each; training uses it per process.",
+    )
     executor: ExecutorParams = Field(
         default_factory=ExecutorParams, description="Where per-scan work runs.", json_schema_extra=NOT_A_RESULT
     )

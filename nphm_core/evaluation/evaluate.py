@@ -33,6 +33,7 @@ from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.morphable import Region, template_model
 from nphm_core.core.render import RenderParams, cast_image, frontal_camera
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
+from nphm_core.core.threads import pin_threads
 from nphm_core.evaluation.config import EvaluateFitParams, EvaluateParams
 from nphm_core.evaluation.fit_linear import PointObservation, fit_linear_model
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
@@ -198,7 +199,7 @@ class EvaluateStep:
     seed: int
     expressions: dict[str, tuple[str, ...]]
     linear_regularisation: dict[str, float]
-    torch_threads: int = 1
+    threads: int = 1
 
     def _neural(self, model: str, scans: dict[ScanId, DepthInput]) -> dict[ScanId, Reconstruction]:
         """Identity from the canonical scan, then an expression code per scan."""
@@ -254,7 +255,7 @@ class EvaluateStep:
         return Reconstruction(fit.vertices[0], model.faces, outer, time.perf_counter() - started, codes)
 
     def __call__(self, subject: SubjectId) -> dict:
-        torch.set_num_threads(self.torch_threads)
+        pin_threads(self.threads)
         layout, params = self.layout, self.params
         scan_ids = [ScanId(subject.subject, expression) for expression in self.expressions[subject.subject]]
         rng = np.random.default_rng([self.seed, int.from_bytes(subject.subject.encode(), "little") % 2**32])

@@ -19,12 +19,12 @@ import json
 import logging
 
 import numpy as np
-import torch
 
 from nphm_core.core.canonical import load_canonical_scan
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.runner import StageReport
+from nphm_core.core.threads import pin_threads
 from nphm_core.evaluation.config import EvaluateParams
 from nphm_core.evaluation.evaluate import (
     compare,
@@ -67,10 +67,10 @@ class TunePcaStep:
     seed: int
     expressions: dict[str, tuple[str, ...]]
     models: tuple[str, ...] = PCA_MODELS  # the baselines the refit could make
-    torch_threads: int = 1
+    threads: int = 1
 
     def __call__(self, subject: SubjectId) -> dict:
-        torch.set_num_threads(self.torch_threads)
+        pin_threads(self.threads)
         layout = self.layout
         topology = registration_topology(layout)
         models = {name: HeadPCA.load(layout.validation_pca_model(name)) for name in self.models}

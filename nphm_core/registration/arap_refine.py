@@ -27,6 +27,7 @@ from nphm_core.core.morphable import LANDMARKS_USED, MorphableModel, Region, tem
 from nphm_core.core.previews import save_png
 from nphm_core.core.runner import SKIPPED, ItemRecord, fingerprint, read_report
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
+from nphm_core.core.threads import pin_threads
 from nphm_core.geometry.subdivide import midpoint_subdivide
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.registration.arap import arap_energy, best_rotations, directed_edges
@@ -195,10 +196,10 @@ class ArapRefineStep:
     layout: Layout
     params: ArapRefineParams
     seed: int
-    torch_threads: int = 1
+    threads: int = 1
 
     def __call__(self, scan_id: ScanId) -> dict:
-        torch.set_num_threads(self.torch_threads)
+        pin_threads(self.threads)
         model = template_model(self.layout)
         topology = registration_topology(model, self.params.subdivisions)
         initial = topology.upsample(load_scan(self.layout.flame_mesh(scan_id)).vertices, model)

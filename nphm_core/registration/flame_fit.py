@@ -36,6 +36,7 @@ from nphm_core.core.previews import colour_bar, distance_colours, save_png, side
 from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.core.runner import ItemRecord, fingerprint, upstream_items
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
+from nphm_core.core.threads import pin_threads
 from nphm_core.frontend.steps import read_lifted, read_transform, read_view
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
@@ -272,10 +273,10 @@ class FlameFitStep:
     params: FlameFitParams
     expressions: dict[str, tuple[str, ...]]  # subject -> its scans that reached rigid_align
     seed: int
-    torch_threads: int = 1  # per worker: parallel workers must not oversubscribe the cores
+    threads: int = 1
 
     def __call__(self, subject: SubjectId) -> dict:
-        torch.set_num_threads(self.torch_threads)
+        pin_threads(self.threads)
         model = template_model(self.layout)
         scan_ids = [ScanId(subject.subject, expression) for expression in self.expressions[subject.subject]]
         scans = [load_scan(self.layout.aligned_scan(scan_id)) for scan_id in scan_ids]

@@ -166,6 +166,37 @@ def test_two_torchrun_processes_give_the_one_process_loss_curve(spheres, tmp_pat
     assert single[-1] < single[0]
 
 
+PINNED_SCRIPT = Path(__file__).parents[1] / "pinned_training_run.py"
+BUSY_LOOP = "import time\nend = time.monotonic() + 120\nwhile time.monotonic() < end:\n    pass"
+
+
+def _pinned_training(root: Path, out: Path, threads: int) -> dict[str, bytes]:
+    """A training run in a process of its own: its checkpoint's and log's bytes."""
+    env = dict(os.environ, PYTHONPATH=f"{PROJECT_ROOT}{os.pathsep}{PINNED_SCRIPT.parent}")
+    result = subprocess.run([sys.executable, str(PINNED_SCRIPT), str(root), str(out), str(threads)], env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return {str(path.relative_to(out)): path.read_bytes() for path in sorted(out.rglob("*")) if path.is_file()}
+
+
+def test_training_writes_the_same_bytes_twice_and_beside_a_busy_machine(spheres, tmp_path):
+    """With base.threads pinned (2 here, so that sums do split over threads), a run alone, a
+    second run, and a run while two busy loops take every core write the same checkpoint
+    and the same log, byte for byte."""
+    layout, _ = spheres
+    alone = _pinned_training(layout.root, tmp_path / "alone", 2)
+    again = _pinned_training(layout.root, tmp_path / "again", 2)
+    busy = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(2)]
+    try:
+        loaded = _pinned_training(layout.root, tmp_path / "loaded", 2)
+    finally:
+        for process in busy:
+            process.kill()
+            process.wait()
+    assert "checkpoint.pt" in alone and any(name.endswith(".tsv") for name in alone)
+    assert again == alone
+    assert loaded == alone
+
+
 def test_a_training_stage_without_its_identity_model_exits_with_one_line(tmp_path):
     """train_expression on an empty project root: status 1 and one stderr line naming the
     missing identity model (the training session's error path)."""
