@@ -37,6 +37,7 @@ from nphm_core.core.runner import read_report
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.frontend.landmarks.views import FACING
 from nphm_core.frontend.steps import read_transform
+from nphm_core.geometry.angles import rotation_angle_deg
 from nphm_core.sources.acquire import folder_scan_ids
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
@@ -215,7 +216,7 @@ def test_a_scan_in_other_axes_is_found_on_a_retried_view_and_aligned_like_the_up
     upright = read_transform(folder_run, ScanId("good", "neutral_open"))
     turned = read_transform(folder_run, ScanId("zup", "neutral_open"))
     relative = turned.rotation @ (upright.rotation @ FACING["-y"]).T
-    angle = np.degrees(np.arccos(np.clip((np.trace(relative) - 1) / 2, -1, 1)))
+    angle = rotation_angle_deg(relative)
     # Without colours the smooth synthetic brows and eyelids place those landmarks closer
     # together (scale +11 % on this head): the axes are recovered, the size less well.
     assert angle < 2.0 and turned.scale == pytest.approx(upright.scale, rel=0.15)

@@ -18,6 +18,7 @@ from nphm_core.frontend.alignment import align_landmarks
 from nphm_core.frontend.backproject import MM_PER_UNIT
 from nphm_core.frontend.config import RigidAlignParams
 from nphm_core.frontend.steps import canonical_landmarks, read_lifted, read_transform
+from nphm_core.geometry.angles import rotation_angle_deg
 from nphm_core.geometry.similarity import umeyama
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
 
@@ -79,11 +80,6 @@ def backproject_metrics(layout: Layout, report: StageReport) -> dict:
             metrics[f"{prefix}landmark_error_mm_median"] = percentile(values, 50)
             metrics[f"{prefix}landmark_error_mm_p95"] = percentile(values, 95)
     return {**metrics, "seconds_per_scan": report.seconds_per_item()}
-
-
-def rotation_angle_deg(rotation: np.ndarray) -> float:
-    """The angle (deg) of a (3, 3) rotation matrix."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 RIGID_ERRORS = ("rotation_error_deg", "translation_error_mm", "scale_error_pct")

@@ -12,6 +12,7 @@ from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.frontend.landmarks import views
 from nphm_core.frontend.landmarks.detectors import Detection
 from nphm_core.frontend.scan_landmarks import scan_landmarks
+from nphm_core.geometry.angles import rotation_angle_deg
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan
@@ -36,7 +37,7 @@ def test_the_face_orientation_recovers_a_known_turn_despite_stray_landmarks(rng)
     lifted[LANDMARKS_USED[:4]] += [0.0, 0.0, 200.0]  # on the wall behind a hole's rim
     lifted[LANDMARKS_USED[4:6]] = np.nan
     found = views.face_orientation(lifted, canonical)
-    assert np.degrees(np.arccos((np.trace(found.T @ rotation) - 1) / 2)) < 0.5
+    assert rotation_angle_deg(found.T @ rotation) < 0.5
     assert views.face_orientation(np.full((68, 3), np.nan), canonical) is None
 
 

@@ -5,7 +5,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from nphm_core.frontend.config import RigidAlignParams
-from nphm_core.frontend.metrics import pose_rotations, rotation_angle_deg
+from nphm_core.frontend.metrics import pose_rotations
+from nphm_core.geometry.angles import rotation_angle_deg
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 

@@ -5,6 +5,7 @@ import numpy as np
 import trimesh
 
 from nphm_core.core.scan_io import Scan, submesh
+from nphm_core.geometry.angles import angle_between_deg
 from nphm_core.geometry.exterior import exterior_vertices, sphere_directions
 from nphm_core.geometry.normals import vertex_normals
 
@@ -35,7 +36,8 @@ def test_sphere_directions_are_unit_and_spread_over_the_sphere():
     assert np.linalg.norm(directions.mean(axis=0)) < 0.01
     # Every point of the sphere has a direction within ~15 deg.
     probes = trimesh.creation.icosphere(subdivisions=3).vertices
-    assert np.degrees(np.arccos((probes @ directions.T).max(axis=1).min())) < 15.0
+    nearest = directions[np.argmax(probes @ directions.T, axis=1)]
+    assert angle_between_deg(probes, nearest).max() < 15.0
 
 
 def test_a_shell_inside_a_closed_head_is_interior_and_the_head_exterior():

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from conftest import random_rotation
 
+from nphm_core.geometry.angles import rotation_angle_deg
 from nphm_core.geometry.similarity import Similarity, robust_umeyama, umeyama
 
 
@@ -46,10 +47,10 @@ def test_robust_umeyama_rejects_gross_outliers(rng):
     fit = robust_umeyama(source, target, inlier_distance=0.01, iterations=20, min_inliers=8)
     assert not fit.inliers[outliers].any()
     assert fit.inliers.sum() == 40
-    angle = np.degrees(np.arccos(np.clip((np.trace(fit.transform.rotation @ truth.rotation.T) - 1) / 2, -1, 1)))
+    angle = rotation_angle_deg(fit.transform.rotation @ truth.rotation.T)
     assert angle < 0.05
     plain = umeyama(source, target)
-    plain_angle = np.degrees(np.arccos(np.clip((np.trace(plain.rotation @ truth.rotation.T) - 1) / 2, -1, 1)))
+    plain_angle = rotation_angle_deg(plain.rotation @ truth.rotation.T)
     assert plain_angle > 5 * angle
 
 

@@ -31,6 +31,7 @@ from nphm_core.core.morphable import LANDMARKS_USED
 from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, render_scan
 from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.landmarks.detectors import Detection, detect_landmarks, with_mirror
+from nphm_core.geometry.angles import angle_between_deg
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.similarity import Similarity, umeyama
 
@@ -195,7 +196,7 @@ def head_on_frame(face: FoundFace, canonical: np.ndarray | None) -> np.ndarray |
     if rotation is None:
         return None
     sight = face.camera.centre - np.nanmean(lifted[LANDMARKS_USED], axis=0)
-    angle = np.degrees(np.arccos(np.clip(rotation[:, 2] @ sight / np.linalg.norm(sight), -1.0, 1.0)))
+    angle = angle_between_deg(rotation[:, 2], sight)
     return rotation.T if angle > AIM_DEG else None
 
 
