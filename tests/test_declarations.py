@@ -10,7 +10,7 @@ import pytest
 import yaml
 from conftest import PROJECT_ROOT
 
-from nphm_core.core.params import BaseParams, Section, result_keys
+from nphm_core.core.params import SECTION_NAMES, BaseParams, Section, result_keys
 from nphm_core.core.pipeline import code_deps, entry_module, import_closure, stage_entries
 from nphm_core.models.config import (
     MODEL_SECTIONS,
@@ -55,7 +55,7 @@ def test_params_yaml_is_the_schema_key_by_key():
     """Every key, and every default, of params.yaml is the schema's: ``--help`` shows what runs."""
     given = yaml.safe_load((PROJECT_ROOT / "params.yaml").read_text())
     sections = schema()
-    assert sorted(given) == sorted(sections)
+    assert sorted(given) == sorted(sections) == sorted(SECTION_NAMES)
     for name, model in sections.items():
         expected = leaves(model().model_dump(mode="json"), f"{name}.")
         actual = leaves(given[name], f"{name}.")

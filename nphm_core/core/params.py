@@ -8,6 +8,7 @@ descriptions double as the stages' ``--help`` text.
 
 from __future__ import annotations
 
+import difflib
 from pathlib import Path
 from typing import Literal, TypeVar
 
@@ -119,8 +120,17 @@ def select(section: Section, keys: list[str]) -> dict:
     return out
 
 
+SECTION_NAMES = (
+    "base", "data", "render", "landmarks", "backproject", "rigid_align", "flame_fit", "arap_refine", "split",
+    "sample_sdf", "nphm", "npm", "train_pca", "tune_pca", "train_identity", "train_expression", "evaluate",
+)  # fmt: skip
+"""Every top-level section of ``params.yaml`` (``tests/test_declarations.py`` checks it
+against the stages' schemas): a section of another name is a typo, not one to ignore."""
+
+
 def load_params_file(path: Path | str) -> dict:
-    """Read ``params.yaml`` into a plain dict, with a one-line error on YAML problems."""
+    """Read ``params.yaml`` into a plain dict, with a one-line error on YAML problems and on
+    a section no stage reads (``splt``: a typo that would silently run on the defaults)."""
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text())
@@ -128,6 +138,11 @@ def load_params_file(path: Path | str) -> dict:
         raise ParamsError(f"{path}: cannot read params ({' '.join(str(error).split())})") from error
     if not isinstance(data, dict):
         raise ParamsError(f"{path}: expected a mapping of sections at the top level")
+    for name in data:
+        if name not in SECTION_NAMES:
+            near = difflib.get_close_matches(str(name), SECTION_NAMES, n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else f"; the sections are {', '.join(SECTION_NAMES)}"
+            raise ParamsError(f"{path}: unknown section {name!r}{hint}")
     return data
 
 

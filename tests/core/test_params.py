@@ -1,3 +1,6 @@
+import subprocess
+import sys
+
 import pytest
 import yaml
 from conftest import PROJECT_ROOT
@@ -58,3 +61,21 @@ def test_params_file_keys_match_the_models():
     assert set(params["render"]) == set(RenderParams.model_fields)
     assert set(params["data"]) == set(DataParams.model_fields)
     assert set(params["data"]["scanner"]) == set(DataParams.model_fields["scanner"].default_factory().model_fields)
+
+
+def test_an_unknown_section_names_itself_and_the_nearest_one(tmp_path):
+    """A typo in a section's name would otherwise run on that section's defaults."""
+    params = yaml.safe_load((PROJECT_ROOT / "params.yaml").read_text())
+    params["splt"] = params.pop("split")
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(params))
+    with pytest.raises(ParamsError, match=r"params.yaml: unknown section 'splt'; did you mean 'split'\?"):
+        load_params_file(path)
+    for stage in ("acquire", "evaluate"):
+        result = subprocess.run(
+            [sys.executable, "-m", f"stages.{stage}", "--params", str(path), "--root", str(tmp_path)],
+            cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        lines = [line for line in result.stderr.splitlines() if line.startswith(f"{stage}:")]
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+        assert len(lines) == 1 and "unknown section 'splt'" in lines[0]
