@@ -1,9 +1,10 @@
 # The pipeline DAG. Per-scan outputs persist between runs: each stage's runner reuses a
 # scan's result when its params, code and upstream result are unchanged, so a killed or
-# partly failed run redoes only what is missing (see nphm_core/core/runner.py).
+# partly failed run redoes only what is missing (see nphm_core/core/runner.py). Every
+# command runs the project's interpreter through tools/python, whichever `dvc` started it.
 stages:
   acquire:
-    cmd: python -m stages.acquire
+    cmd: tools/python -m stages.acquire
     deps:
       - stages/acquire.py
       - stages/_common.py
@@ -14,6 +15,7 @@ stages:
       # README until a user puts scans there or points data.root elsewhere).
       - ${data.root}
     params:
+      - base.threads
       - base.seed
       - data
     outs:
@@ -26,7 +28,7 @@ stages:
           cache: false
 
   render:
-    cmd: python -m stages.render
+    cmd: tools/python -m stages.render
     deps:
       - stages/render.py
       - stages/_common.py
@@ -35,6 +37,7 @@ stages:
       - nphm_core/geometry
       - data/acquire
     params:
+      - base.threads
       - render
     outs:
       - data/render:
@@ -46,7 +49,7 @@ stages:
           cache: false
 
   landmarks:
-    cmd: python -m stages.landmarks
+    cmd: tools/python -m stages.landmarks
     deps:
       - stages/landmarks.py
       - stages/_common.py
@@ -56,6 +59,7 @@ stages:
       - data/acquire
       - data/render
     params:
+      - base.threads
       - base.seed
       - landmarks
       - render
@@ -69,7 +73,7 @@ stages:
           cache: false
 
   backproject:
-    cmd: python -m stages.backproject
+    cmd: tools/python -m stages.backproject
     deps:
       - stages/backproject.py
       - stages/_common.py
@@ -82,6 +86,7 @@ stages:
       - data/landmarks
       - data/ground_truth
     params:
+      - base.threads
       - backproject
       - data.scan_units
     outs:
@@ -94,7 +99,7 @@ stages:
           cache: false
 
   rigid_align:
-    cmd: python -m stages.rigid_align
+    cmd: tools/python -m stages.rigid_align
     deps:
       - stages/rigid_align.py
       - stages/_common.py
@@ -107,6 +112,7 @@ stages:
       - data/backproject
       - data/ground_truth
     params:
+      - base.threads
       - rigid_align
     outs:
       - data/rigid_align:
@@ -118,7 +124,7 @@ stages:
           cache: false
 
   flame_fit:
-    cmd: python -m stages.flame_fit
+    cmd: tools/python -m stages.flame_fit
     deps:
       - stages/flame_fit.py
       - stages/_common.py
@@ -133,6 +139,7 @@ stages:
       - data/rigid_align
       - data/ground_truth
     params:
+      - base.threads
       - base.seed
       - flame_fit
     outs:
@@ -145,7 +152,7 @@ stages:
           cache: false
 
   arap_refine:
-    cmd: python -m stages.arap_refine
+    cmd: tools/python -m stages.arap_refine
     deps:
       - stages/arap_refine.py
       - stages/_common.py
@@ -158,6 +165,7 @@ stages:
       - data/flame_fit
       - data/ground_truth
     params:
+      - base.threads
       - base.seed
       - arap_refine
     outs:
@@ -170,7 +178,7 @@ stages:
           cache: false
 
   sample_sdf:
-    cmd: python -m stages.sample_sdf
+    cmd: tools/python -m stages.sample_sdf
     deps:
       - stages/sample_sdf.py
       - stages/_common.py
@@ -181,6 +189,7 @@ stages:
       - data/flame_fit
       - data/arap_refine
     params:
+      - base.threads
       - base.seed
       - split
       - sample_sdf
@@ -192,7 +201,7 @@ stages:
           cache: false
 
   train_pca:
-    cmd: python -m stages.train_pca
+    cmd: tools/python -m stages.train_pca
     deps:
       - stages/train_pca.py
       - stages/_common.py
@@ -203,6 +212,7 @@ stages:
       - data/arap_refine
       - data/sample_sdf
     params:
+      - base.threads
       - train_pca
       - nphm.identity.anchors
       - nphm.identity.symmetric
@@ -216,7 +226,7 @@ stages:
           cache: false
 
   tune_pca:
-    cmd: python -m stages.tune_pca
+    cmd: tools/python -m stages.tune_pca
     deps:
       - stages/tune_pca.py
       - stages/_common.py
@@ -232,6 +242,7 @@ stages:
       - data/arap_refine
       - data/sample_sdf
     params:
+      - base.threads
       - base.seed
       - tune_pca
       - train_pca
@@ -259,7 +270,7 @@ stages:
   # The identity and expression stages run under torchrun: set
   # train_*.optimiser.processes for several processes (DDP over gloo on CPU, NCCL on GPU).
   train_identity:
-    cmd: torchrun --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model nphm
+    cmd: tools/python -m torch.distributed.run --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model nphm
     deps: &identity_deps
       - stages/train_identity.py
       - stages/_common.py
@@ -273,6 +284,7 @@ stages:
       - data/sample_sdf
       - data/train_pca
     params:
+      - base.threads
       - base.seed
       - base.device
       - train_identity.optimiser.steps
@@ -302,15 +314,15 @@ stages:
           persist: true
       - dvclive/train_identity:
           persist: true
-          cache: false
     metrics:
       - metrics/train_identity.json:
           cache: false
 
   train_identity_npm:
-    cmd: torchrun --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model npm
+    cmd: tools/python -m torch.distributed.run --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model npm
     deps: *identity_deps
     params:
+      - base.threads
       - base.seed
       - base.device
       - train_identity.optimiser.steps
@@ -340,13 +352,12 @@ stages:
           persist: true
       - dvclive/train_identity_npm:
           persist: true
-          cache: false
     metrics:
       - metrics/train_identity_npm.json:
           cache: false
 
   train_expression:
-    cmd: torchrun --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model nphm
+    cmd: tools/python -m torch.distributed.run --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model nphm
     deps:
       - stages/train_expression.py
       - stages/_common.py
@@ -357,6 +368,7 @@ stages:
       - data/sample_sdf
       - data/train_identity
     params:
+      - base.threads
       - base.seed
       - base.device
       - train_expression.optimiser.steps
@@ -378,13 +390,12 @@ stages:
           persist: true
       - dvclive/train_expression:
           persist: true
-          cache: false
     metrics:
       - metrics/train_expression.json:
           cache: false
 
   train_expression_npm:
-    cmd: torchrun --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model npm
+    cmd: tools/python -m torch.distributed.run --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model npm
     deps:
       - stages/train_expression.py
       - stages/_common.py
@@ -395,6 +406,7 @@ stages:
       - data/sample_sdf
       - data/train_identity_npm
     params:
+      - base.threads
       - base.seed
       - base.device
       - train_expression.optimiser.steps
@@ -416,13 +428,12 @@ stages:
           persist: true
       - dvclive/train_expression_npm:
           persist: true
-          cache: false
     metrics:
       - metrics/train_expression_npm.json:
           cache: false
 
   evaluate:
-    cmd: python -m stages.evaluate
+    cmd: tools/python -m stages.evaluate
     deps:
       - stages/evaluate.py
       - stages/_common.py
@@ -443,6 +454,7 @@ stages:
       - data/train_expression
       - data/train_expression_npm
     params:
+      - base.threads
       - base.seed
       - split
       - sample_sdf.canonical_expression

@@ -25,6 +25,7 @@ from nphm_core.core.render import Camera
 from nphm_core.core.scan_io import load_scan, save_scan
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.frontend.steps import read_lifted, read_rgb, read_transform
+from nphm_core.geometry.angles import rotation_angle_deg
 from nphm_core.geometry.surface_metrics import sample_surface
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.sources.acquire import build_template_model
@@ -44,13 +45,20 @@ def _project_copy(tmp_path: Path, overrides: dict) -> Path:
         shutil.copytree(PROJECT_ROOT / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
     for name in ("dvc.yaml", ".dvcignore"):
         shutil.copy(PROJECT_ROOT / name, root / name)
+    (root / "tools").mkdir()
+    shutil.copy(PROJECT_ROOT / "tools" / "python", root / "tools" / "python")
+    (root / ".venv").symlink_to(Path(sys.prefix), target_is_directory=True)  # the project's own, as `make setup` makes it
     shutil.copy(PROJECT_ROOT / "params.yaml", root / "params.yaml")
     _set_params(root, overrides)
     return root
 
 
 def _run(root: Path, *args: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
+    """``.venv/bin/dvc ARGS`` from a fresh shell: the venv is not on ``PATH`` (the stages'
+    ``tools/python`` finds the project's interpreter)."""
+    venv_bin = str(Path(sys.executable).parent)
+    env = dict(os.environ, PATH=os.pathsep.join(p for p in os.environ["PATH"].split(os.pathsep) if p != venv_bin))
+    env.pop("VIRTUAL_ENV", None)
     return subprocess.run(
         [str(Path(sys.executable).parent / "dvc"), *args],
         cwd=root,
@@ -138,6 +146,15 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     assert flame["correspondence_error_mm_median"] < 3.0
     assert arap["scan_to_registration_mm_median"] < flame["scan_to_model_mm_median"]
     assert (root / "data/arap_refine/topology.npz").exists()
+
+    # A second copy of the project, run later in another folder, writes the same bytes:
+    # every output has the same DVC hash (what a shared cache and `dvc pull` rely on).
+    (tmp_path / "twin").mkdir()
+    twin = _project_copy(tmp_path / "twin", TINY)
+    assert _run(twin, "init", "--no-scm", "-q").returncode == 0
+    twin_run = _run(twin, "repro", "arap_refine")
+    assert twin_run.returncode == 0, twin_run.stderr[-3000:]
+    assert _output_hashes(twin) == _output_hashes(root) and len(_output_hashes(root)) == 2 * len(STAGES)
 
     # Nothing changed: DVC runs nothing.
     again = _run(root, "repro", "arap_refine")
@@ -246,7 +263,7 @@ def _api_fit_matches_evaluate(root: Path, scan: ScanId) -> None:
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(a @ b.T) - 1.0) / 2.0, -1.0, 1.0))))
+    return rotation_angle_deg(a @ b.T)
 
 
 def _api_front_half_matches_the_stages(model, layout: Layout, scan: ScanId, transform, params) -> None:
@@ -254,7 +271,7 @@ def _api_front_half_matches_the_stages(model, layout: Layout, scan: ScanId, tran
     no landmarks or similarity, find their own: the similarity is rigid_align's."""
     raw = load_scan(layout.scan_mesh(scan))
     from_mesh = model.fit(raw, units="auto", mode="identity", params=params, resolution=33)
-    assert _angle_deg(from_mesh.similarity.rotation, transform.rotation) < 1e-4  # arccos resolves ~1e-6 deg near 0
+    assert _angle_deg(from_mesh.similarity.rotation, transform.rotation) < 1e-4
     assert from_mesh.similarity.scale == pytest.approx(transform.scale, rel=1e-6)
     depth = DepthMap(np.load(layout.render_depth(scan)), Camera.load(layout.camera(scan)), read_rgb(layout.render_rgb(scan)))
     from_depth = model.fit(depth, units="auto", mode="identity", params=params, resolution=33)
@@ -356,6 +373,27 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     # the scan's own landmarks, as evaluate did: the same surface, the same Chamfer.
     _api_fit_matches_evaluate(root, ScanId("person_3", "000"))
 
+    # Shared the DVC way: pushed to a remote and pulled into a fresh copy of the project (with
+    # what git would bring: dvc.lock, metrics, reports), every output comes back, the
+    # training logs too; nothing is out of date and nothing is recomputed.
+    store = tmp_path / "store"
+    assert _run(root, "remote", "add", "-d", "store", str(store)).returncode == 0
+    pushed = _run(root, "push")
+    assert pushed.returncode == 0, pushed.stderr[-2000:]
+    (tmp_path / "clone").mkdir()
+    clone = _project_copy(tmp_path / "clone", {**FOLDER, "data.root": str(scans)})
+    shutil.copy(root / "dvc.lock", clone / "dvc.lock")
+    for name in ("metrics", "reports"):
+        shutil.copytree(root / name, clone / name)
+    assert _run(clone, "init", "--no-scm", "-q").returncode == 0
+    assert _run(clone, "remote", "add", "-d", "store", str(store)).returncode == 0
+    pulled = _run(clone, "pull")
+    assert pulled.returncode == 0, pulled.stderr[-2000:]
+    assert (clone / "dvclive/train_identity/plots/metrics/loss/total.tsv").exists()
+    assert _changed_stages(clone) == set()
+    rerun = _run(clone, "repro", "evaluate")
+    assert rerun.returncode == 0 and "Running stage" not in rerun.stdout, rerun.stdout[-2000:]
+
     # A docstring edited in the evaluation code: only the stages that run it are out of date.
     evaluation_code = root / "nphm_core/evaluation/metrics.py"
     evaluation_code.write_text(evaluation_code.read_text().replace('"""', '"""Edited. ', 1))
@@ -376,6 +414,12 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     assert longer.returncode == 0, longer.stderr[-2000:]
     assert "at step 6" in longer.stdout + longer.stderr
     assert json.loads((root / "metrics/train_identity.json").read_text())["steps"] == 8
+
+
+def _output_hashes(root: Path) -> dict[str, str]:
+    """Every DVC-cached output of ``dvc.lock`` (path -> md5)."""
+    lock = yaml.safe_load((root / "dvc.lock").read_text())["stages"]
+    return {out["path"]: out["md5"] for entry in lock.values() for out in entry.get("outs", []) if out["path"].startswith(("data/", "previews/", "dvclive/"))}
 
 
 def _set_params(root: Path, values: dict) -> None:
