@@ -7,7 +7,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup lint test repro repro-ict ablations bench clean-data
+.PHONY: setup lint test repro check-repro repro-ict ablations bench clean-data
 
 setup: $(STAMP)
 
@@ -27,8 +27,17 @@ lint: setup
 test: setup lint
 	$(BIN)/python -m pytest -q tests
 
+# Every result goes to the DVC remote `store` too (.dvc/config: ~/.cache/nphm-pipeline/dvc-store;
+# point it elsewhere with `dvc remote modify --local store url DIR`), from which `dvc pull`
+# restores it in another clone.
 repro: setup
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
+	$(BIN)/dvc push --quiet
+
+# The pipeline (all of it on a fresh clone), then every metric against the committed one
+# within the tolerances of reproducibility.yaml.
+check-repro: repro
+	$(BIN)/python -m tools.check_repro
 
 ICT_NPZ := ../shared/data/ict-facekit/ict_facekit_light.npz
 

@@ -34,6 +34,7 @@ class StageContext:
     sections: dict[str, Section]
     computation: str
     model: str = ""
+    params_path: Path = Path("params.yaml")
 
     def declared(self, section: str) -> list[str]:
         """The keys of ``section`` this stage lists as DVC params (its result depends on those)."""
@@ -86,7 +87,7 @@ def start(
     code = code_fingerprint(PROJECT_ROOT, code_deps(PROJECT_ROOT / "dvc.yaml", f"stages.{stage}"))
     computation = fingerprint(code, base.threads)
     return StageContext(
-        stage, Layout(args.root.resolve()), base, parsed, computation, args.model if model_sections else ""
+        stage, Layout(args.root.resolve()), base, parsed, computation, args.model if model_sections else "", args.params
     )
 
 

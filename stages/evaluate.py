@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import sys
 
+from nphm_core.core.provenance import provenance
 from nphm_core.core.runner import fingerprint, run_stage, scans_by_subject
 from nphm_core.core.split import SplitParams, split_subjects
 from nphm_core.evaluation.config import EvaluateParams
@@ -66,7 +67,8 @@ def main(argv: list[str] | None = None) -> None:
         items=items, skipped=skipped + unresolved, record_path=lambda subject: layout.subject_record("evaluate", subject),
     )  # fmt: skip
     metrics = evaluate_metrics(report, params.methods)
-    write_report(layout, metrics, report, params.methods, [s.subject for s in held_out], regularisation)
+    origin = provenance(layout.root, context.params_path, context.base.threads)
+    write_report(layout, metrics, report, params.methods, [s.subject for s in held_out], regularisation, origin)
     finish(context, report, metrics)
 
 

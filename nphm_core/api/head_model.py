@@ -20,7 +20,6 @@ import dataclasses
 import datetime
 import json
 import logging
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +27,10 @@ import torch
 import trimesh
 
 from nphm_core.api.observations import Observation, as_scan, sample_points
-from nphm_core.core.atomic import atomic_path, write_json
+from nphm_core.core.atomic import write_json, write_torch
 from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.layout import Layout
+from nphm_core.core.provenance import provenance
 from nphm_core.core.scan_io import Scan
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity, fit_jointly
@@ -268,8 +268,7 @@ class HeadModel:
                 "code_mean": self.expression_codes.mean(dim=0).tolist(),
                 "code_std": self.expression_codes.std(dim=0).tolist(),
             }
-        with atomic_path(folder / "weights.pt") as tmp:
-            torch.save(weights, tmp)
+        write_torch(folder / "weights.pt", weights)
         self.identity.layout.save(folder / "anchors.npz")
         write_json(folder / "model.json", description)
         return folder
@@ -484,7 +483,8 @@ class HeadModel:
 
 def _card_from_project(layout: Layout, model: str) -> dict:
     """What a model folder says of its origin: the params the stages ran with, the code
-    version, the training metrics."""
+    version and the machine (:func:`~nphm_core.core.provenance.provenance`), the training
+    metrics."""
 
     def read(path: Path):
         try:
@@ -492,17 +492,13 @@ def _card_from_project(layout: Layout, model: str) -> dict:
         except (OSError, ValueError):
             return None
 
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=layout.root, capture_output=True, text=True, timeout=10
-        ).stdout.strip()
-    except OSError:
-        commit = ""
     params = layout.root / "params.yaml"
+    origin = provenance(layout.root, params, torch.get_num_threads())
     return {
         "model": model,
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "code_version": commit or None,
+        "code_version": origin["commit"],
+        "provenance": origin,
         "params": params.read_text() if params.exists() else None,
         "identity_training": read(layout.metrics(layout.training_stage("identity", model))),
         "expression_training": read(layout.metrics(layout.training_stage("expression", model))),

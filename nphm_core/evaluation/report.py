@@ -12,6 +12,7 @@ from nphm_core.core.atomic import write_bytes
 from nphm_core.core.canonical import load_canonical_scan
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.previews import grid, render_mesh, save_png, splat_points
+from nphm_core.core.provenance import provenance_lines
 from nphm_core.core.render import RenderParams, frontal_camera
 from nphm_core.core.runner import StageReport
 from nphm_core.core.scan_io import load_scan
@@ -117,9 +118,12 @@ def write_report(
     methods: list[str],
     held_out: list[str],
     linear_regularisation: dict[str, float],
+    origin: dict,
 ) -> None:
     """``reports/evaluation.md`` and its figure; ``linear_regularisation``: the PCA fits'
-    ridge weight per model, as chosen by ``tune_pca``."""
+    ridge weight per model, as chosen by ``tune_pca``; ``origin``: the run's
+    :func:`~nphm_core.core.provenance.provenance`. Wall times stay in the metrics, so that a
+    rerun on the same machine writes the same report."""
     rows = evaluation_rows(report)
     failures = [
         (task, method, row["scan"], row["error"])
@@ -173,16 +177,13 @@ def write_report(
         "",
         "Identity ablations over K and symmetry (paper Table 4): `make ablations` writes `ablations.md`.",
         "",
-        "## Fitting time per scan (s)",
+        "## Fits",
         "",
-        "| method | identity | expression | fits (identity / expression) |",
-        "|---|---|---|---|",
-        *[
-            f"| {NAMES[m]} | {_cell(metrics['identity'][m]['seconds_per_fit'], 1)} | {_cell(metrics['expression'][m]['seconds_per_fit'], 1)} | "
-            f"{counts['identity'][m]} / {counts['expression'][m]} |"
-            for m in ORDER
-            if m in methods
-        ],
+        "Fitting times per scan are `seconds_per_fit` in `metrics/evaluate.json`.",
+        "",
+        "| method | fits (identity / expression) |",
+        "|---|---|",
+        *[f"| {NAMES[m]} | {counts['identity'][m]} / {counts['expression'][m]} |" for m in ORDER if m in methods],
         "",
         "## Failures",
         "",
@@ -193,6 +194,8 @@ def write_report(
         *[f"- subject {item}: {reason}" for item, reason in skipped],
         "",
         "![input points, FLAME, Global PCA, Local PCA, NPM, NPHM, scan](evaluation.png)",
+        "",
+        *provenance_lines(origin),
         "",
     ]
     write_bytes(layout.evaluation_report(), "\n".join(lines).encode())
