@@ -5,6 +5,10 @@ sometimes other arrays) as chumpy objects. Unpickling maps every ``chumpy`` clas
 that keeps the pickled state, whose ``x`` entry is the plain array, so chumpy is never
 imported. FLAME 2023 files hold plain arrays. Landmark embeddings come with this
 project's files, or from FLAME's separate ``landmark_embedding.npy``.
+
+These files come from elsewhere, and a pickle can name any function to call while it
+loads. Both readers resolve only the names an array, a sparse matrix or a chumpy value
+needs (:data:`ALLOWED_GLOBALS`); any other name refuses the file, before anything runs.
 """
 from __future__ import annotations
 
@@ -38,11 +42,39 @@ class ChumpyStub:
         raise ValueError("a chumpy object without an 'x' array")
 
 
-class _NoChumpyUnpickler(pickle.Unpickler):
+ALLOWED_GLOBALS = frozenset(
+    {
+        *((numpy, name) for numpy in ("numpy.core.multiarray", "numpy._core.multiarray") for name in ("_reconstruct", "scalar")),
+        *((numeric, "_frombuffer") for numeric in ("numpy.core.numeric", "numpy._core.numeric")),
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("copyreg", "_reconstructor"),
+        ("_codecs", "encode"),
+        ("builtins", "object"),
+        ("collections", "OrderedDict"),
+    }
+)
+"""The globals a FLAME pickle may name: numpy's array and scalar reconstructors, the
+plain-object reconstructor that scipy's sparse matrices and chumpy values are pickled
+with, and the text-to-bytes call by which protocol 2 writes an array's bytes (their own classes are resolved apart: :data:`SPARSE_CLASSES`, chumpy's to
+:class:`ChumpyStub`)."""
+
+SPARSE_CLASSES = frozenset({"csc_matrix", "csr_matrix", "coo_matrix"})
+"""The scipy.sparse classes a FLAME pickle may hold (``J_regressor``), from any of the
+module paths scipy has kept them under (``scipy.sparse.csc``, ``scipy.sparse._csc``)."""
+
+
+class _SafeUnpickler(pickle.Unpickler):
+    """Resolves :data:`ALLOWED_GLOBALS`, :data:`SPARSE_CLASSES` and chumpy's classes (to
+    the stub); refuses every other name, so no pickled call outside them runs."""
+
     def find_class(self, module: str, name: str) -> Any:
         if module == "chumpy" or module.startswith("chumpy."):
             return ChumpyStub
-        return super().find_class(module, name)
+        sparse = (module == "scipy.sparse" or module.startswith("scipy.sparse.")) and name in SPARSE_CLASSES
+        if sparse or (module, name) in ALLOWED_GLOBALS:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"refused to load {module}.{name}: not an array, sparse matrix or chumpy value")
 
 
 def _plain(value: Any) -> Any:
@@ -58,9 +90,9 @@ def read_flame_pickle(path: Path | str) -> dict[str, Any]:
     path = Path(path)
     try:
         with open(path, "rb") as handle:
-            data = _NoChumpyUnpickler(handle, encoding="latin1").load()
+            data = _SafeUnpickler(handle, encoding="latin1").load()
     except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ModuleNotFoundError, ValueError) as error:
-        raise ValueError(f"{path}: cannot read FLAME pickle ({type(error).__name__}: {error})") from error
+        raise ValueError(f"{path}: cannot read FLAME pickle ({type(error).__name__}: {' '.join(str(error).split())})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a dict of arrays, got {type(data).__name__}")
     return {key: _plain(value) for key, value in data.items()}
@@ -92,8 +124,25 @@ def check_flame_arrays(path: Path | str, data: dict[str, Any]) -> None:
 
 
 def read_landmark_embedding(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
-    """(68,) face ids and (68, 3) barycentric weights from FLAME's ``landmark_embedding.npy``."""
-    embedding = np.load(path, allow_pickle=True, encoding="latin1").item()
+    """(68,) face ids and (68, 3) barycentric weights from FLAME's ``landmark_embedding.npy``
+    (a dict saved as a 0-d object array, read through the same allow-list as the pickles).
+
+    Raises:
+        ValueError: unreadable or refused file, or not an embedding (one line naming the file).
+    """
+    try:
+        with open(path, "rb") as handle:
+            version = np.lib.format.read_magic(handle)
+            header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            _, _, dtype = header(handle)
+            if not dtype.hasobject:
+                raise ValueError(f"an array of {dtype}, not a dict")
+            embedding = _SafeUnpickler(handle, encoding="latin1").load()
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ModuleNotFoundError, ValueError) as error:
+        raise ValueError(f"{path}: cannot read landmark embedding ({type(error).__name__}: {' '.join(str(error).split())})") from None
+    embedding = embedding.item() if isinstance(embedding, np.ndarray) and embedding.shape == () else embedding
+    if not isinstance(embedding, dict):
+        raise ValueError(f"{path}: expected a landmark embedding dict, got {type(embedding).__name__}")
     return _full_embedding(path, embedding)
 
 
