@@ -32,6 +32,7 @@ import torch
 import trimesh
 
 from nphm_core.api import HeadModel
+from nphm_core.api.head_model import check_count, check_resolution
 from nphm_core.core.atomic import atomic_path, write_json
 from nphm_core.core.errors import ParamsError, ScanError, WriteError
 from nphm_core.core.previews import grid, label, render_mesh, save_png
@@ -200,21 +201,18 @@ def main(argv: list[str] | None = None) -> None:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
+        if args.command != "save":
+            check_resolution(args.resolution)
+            for option in ("count", "steps"):
+                check_count(getattr(args, option, 1), f"--{option}")
         model = HeadModel.load(args.model_dir) if args.model_dir else HeadModel.from_project(args.root.resolve(), args.model)
         if args.command == "save":
             print(f"head_model: model folder {model.save(args.out)}")
             return
         if args.command == "fit":
-            if args.resolution < 2:
-                raise ParamsError(f"--resolution must be at least 2, got {args.resolution}")
             count = _fit(model, args)
             print(f"head_model: {count} fitted meshes (scan frame and canonical), codes.json and sheet.png in {args.out}")
             return
-        if args.resolution < 2:
-            raise ParamsError(f"--resolution must be at least 2, got {args.resolution}")
-        for option in ("count", "steps"):
-            if getattr(args, option, 1) < 1:
-                raise ParamsError(f"--{option} must be at least 1, got {getattr(args, option)}")
         renders, codes = [], {}
         for name, (identity, expression) in _heads(model, args).items():
             mesh = model.mesh(identity, expression, args.resolution)

@@ -20,9 +20,11 @@ import dataclasses
 import datetime
 import json
 import logging
+import zipfile
 from pathlib import Path
 
 import numpy as np
+import pydantic
 import torch
 import trimesh
 
@@ -55,6 +57,44 @@ from nphm_core.models.training import TrainingError
 logger = logging.getLogger(__name__)
 
 FORMAT = "nphm-head-model/1"
+
+MAX_RESOLUTION = 1024
+"""The finest marching-cubes lattice a mesh is asked for: 1024^3 is ~1e9 points, hours of
+network evaluations on a CPU and a ~4 GB float32 grid; beyond, a typo allocates what no
+machine has (100000 would be ~4 PB) before it could fail."""
+
+MAX_COUNT = 10_000
+"""The most heads one call samples or interpolates: each is a marched mesh (seconds each)."""
+
+MAX_BOUND = 4.0
+"""The largest |coordinate| of a model's bounding box, canonical NPHM units (1 m from the
+canonical origin at 250 mm per unit, four head widths): a box far larger marches a head
+into a few cells."""
+
+
+def check_resolution(resolution: int) -> int:
+    if not 2 <= int(resolution) <= MAX_RESOLUTION:
+        raise ParamsError(f"resolution must be 2 to {MAX_RESOLUTION} lattice points per axis, got {resolution}")
+    return int(resolution)
+
+
+def check_count(count: int, name: str) -> int:
+    if not 1 <= int(count) <= MAX_COUNT:
+        raise ParamsError(f"{name} must be 1 to {MAX_COUNT:,} heads, got {count}")
+    return int(count)
+
+
+def check_bounds(bounds: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """``bounds`` as (2, 3) [lower, upper], finite, within :data:`MAX_BOUND`, holding every
+    anchor (the template's face); ValueError otherwise."""
+    if bounds.shape != (2, 3) or not np.isfinite(bounds).all():
+        raise ValueError(f"bounds must be finite [[x, y, z], [x, y, z]], got shape {bounds.shape}")
+    if np.abs(bounds).max() > MAX_BOUND:
+        raise ValueError(f"bounds reach {np.abs(bounds).max():g} canonical units, beyond the {MAX_BOUND:g} a head fits in")
+    inside = np.all((anchors >= bounds[0]) & (anchors <= bounds[1]), axis=1)
+    if not inside.all():
+        raise ValueError(f"bounds {bounds.tolist()} leave out {int((~inside).sum())} of the template's {len(anchors)} anchors")
+    return bounds
 """``model.json``'s format tag; :meth:`HeadModel.load` refuses others."""
 
 COARSEST_LATTICE = 17
@@ -209,7 +249,8 @@ class HeadModel:
         """A model folder written by :meth:`save`, on any machine (no project needed).
 
         Raises:
-            ParamsError: no model folder there, or one of another format (one line).
+            ParamsError: no model folder there, one of another format, or weights that are
+                not plain tensors (refused before anything in them runs; one line).
         """
         folder = Path(folder)
         if not (folder / "model.json").exists():
@@ -217,25 +258,40 @@ class HeadModel:
                 f"{folder}: no model folder (no model.json); `python -m stages.head_model save <folder>` makes one "
                 "from a trained project (HeadModel.from_project loads a project's model directly)"
             )
-        description = json.loads((folder / "model.json").read_text())
-        if description.get("format") != FORMAT:
-            raise ParamsError(f"{folder / 'model.json'}: format {description.get('format')!r}, expected {FORMAT!r}")
-        weights = torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
-        anchors = AnchorLayout.load(folder / "anchors.npz")
-        identity_config = IdentityModelParams.model_validate(description["identity"]["network"])
-        identity = IdentityNetwork(identity_config, anchors, np.zeros((anchors.count, 3), np.float32))
-        identity.load_state_dict(weights["identity"])
-        expression = None
-        if "expression" in description:
-            expression_config = ExpressionModelParams.model_validate(description["expression"]["network"])
-            expression = ExpressionNetwork(expression_config, description["expression"]["identity_features"])
-            expression.load_state_dict(weights["expression"])
-        return cls(
-            identity, weights["identity_codes"], description["identity"]["subjects"], np.asarray(description["bounds"]),
-            expression, weights.get("expression_codes"), description.get("expression", {}).get("scans"),
-            description.get("card"), description.get("landmarks"),
-            LandmarkCalibration.from_json(description["landmark_calibration"]) if "landmark_calibration" in description else None,
-        )  # fmt: skip
+        card_path = folder / "model.json"
+        try:
+            description = json.loads(card_path.read_text())
+        except (OSError, ValueError) as error:
+            raise ParamsError(f"{card_path}: not a model card ({' '.join(str(error).split())[:200]})") from None
+        if not isinstance(description, dict) or description.get("format") != FORMAT:
+            found = description.get("format") if isinstance(description, dict) else type(description).__name__
+            raise ParamsError(f"{card_path}: format {found!r}, expected {FORMAT!r}")
+        try:
+            weights = torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
+        except Exception as error:  # noqa: BLE001 - torch raises many types for a damaged or refused file
+            raise ParamsError(f"{folder / 'weights.pt'}: not a weights file ({' '.join(str(error).split())[:200]})") from None
+        try:
+            anchors = AnchorLayout.load(folder / "anchors.npz")
+            identity_config = IdentityModelParams.model_validate(description["identity"]["network"])
+            subjects = [str(name) for name in description["identity"]["subjects"]]
+            bounds = check_bounds(np.asarray(description["bounds"], dtype=np.float64), anchors.template_positions)
+            identity = IdentityNetwork(identity_config, anchors, np.zeros((anchors.count, 3), np.float32))
+            identity.load_state_dict(weights["identity"])
+            expression = None
+            if "expression" in description:
+                expression_config = ExpressionModelParams.model_validate(description["expression"]["network"])
+                expression = ExpressionNetwork(expression_config, description["expression"]["identity_features"])
+                expression.load_state_dict(weights["expression"])
+            return cls(
+                identity, weights["identity_codes"], subjects, bounds,
+                expression, weights.get("expression_codes"), description.get("expression", {}).get("scans"),
+                description.get("card"), description.get("landmarks"),
+                LandmarkCalibration.from_json(description["landmark_calibration"]) if "landmark_calibration" in description else None,
+            )  # fmt: skip
+        except KeyError as error:
+            raise ParamsError(f"{folder}: the model folder has no {error}") from None
+        except (OSError, TypeError, ValueError, RuntimeError, zipfile.BadZipFile, pydantic.ValidationError) as error:
+            raise ParamsError(f"{folder}: not a usable model folder ({' '.join(str(error).split())[:300]})") from None
 
     def save(self, folder: Path | str) -> Path:
         """Write a model folder that :meth:`load` reads anywhere, without the pipeline's data:
@@ -277,12 +333,12 @@ class HeadModel:
     def sample_identity(self, count: int, seed: int = 0) -> torch.Tensor:
         """(count, D) identity codes from the training codes' Gaussian (as the training
         stage's sample previews draw them)."""
-        return sample_codes(self.identity_codes, count, seed)
+        return sample_codes(self.identity_codes, check_count(count, "count"), seed)
 
     def sample_expression(self, count: int, seed: int = 0) -> torch.Tensor:
         """(count, d) expression codes from the training codes' Gaussian."""
         self._expression_network()
-        return sample_codes(self.expression_codes, count, seed)
+        return sample_codes(self.expression_codes, check_count(count, "count"), seed)
 
     @staticmethod
     def interpolate(a: torch.Tensor, b: torch.Tensor, t: float | np.ndarray) -> torch.Tensor:
@@ -309,8 +365,12 @@ class HeadModel:
     def mesh(self, identity: torch.Tensor, expression: torch.Tensor | None = None, resolution: int = 128) -> trimesh.Trimesh:
         """The head's surface: marching cubes of the identity SDF, coarse to fine, at a
         lattice of at least ``resolution`` points per axis (:func:`lattice_for`), its vertices
-        carried by the forward deformation when ``expression`` is given."""
-        fine, coarse = lattice_for(resolution)
+        carried by the forward deformation when ``expression`` is given.
+
+        Raises:
+            ParamsError: ``resolution`` outside 2 .. :data:`MAX_RESOLUTION`.
+        """
+        fine, coarse = lattice_for(check_resolution(resolution))
         extracted = extract_mesh(
             sdf_function(self.identity, identity.float()), self.bounds[0], self.bounds[1], fine, coarse_resolution=coarse
         )

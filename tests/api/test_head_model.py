@@ -92,6 +92,26 @@ def test_a_model_folder_travels_and_loads_to_the_same_model(toy_model, tmp_path)
     assert loaded.landmark_calibration is None
 
 
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda card: card["bounds"].__setitem__(0, [-1e9, -1e9, -1e9]), "beyond the 4 a head fits in"),
+        (lambda card: card["bounds"].__setitem__(1, [float("nan")] * 3), "bounds must be finite"),
+        (lambda card: card["bounds"].__setitem__(1, [0.0, 0.0, 0.0]), "leave out"),
+        (lambda card: card["identity"].pop("subjects"), "the model folder has no 'subjects'"),
+        (lambda card: card["identity"]["network"].__setitem__("hidden", -3), "not a usable model folder"),
+    ],
+)
+def test_a_hostile_model_card_is_refused_in_one_line(toy_model, tmp_path, change, message):
+    folder = toy_model.save(tmp_path / "model")
+    card = json.loads((folder / "model.json").read_text())
+    change(card)
+    (folder / "model.json").write_text(json.dumps(card))
+    with pytest.raises(ParamsError, match=message) as error:
+        HeadModel.load(folder)
+    assert "\n" not in str(error.value)
+
+
 def test_a_model_folder_keeps_the_landmark_calibration_it_finds_landmarks_with(toy_model, tmp_path):
     offsets = np.random.default_rng(0).normal(0.0, 0.01, (68, 3))
     calibrated = copy.copy(toy_model)
@@ -153,7 +173,12 @@ def test_the_cli_round_trips_a_model_folder_copied_elsewhere(toy_model, tmp_path
     for bad in (["sample", str(out / "none"), "--count", "0"], ["interpolate", str(out / "none"), "--identity", "0", "--to", "1", "--steps", "0"]):
         with pytest.raises(SystemExit) as stopped:
             head_model.main(["--model-dir", str(moved), *bad])
-        assert stopped.value.code == 2 and "must be at least 1" in capsys.readouterr().err
+        assert stopped.value.code == 2 and "must be 1 to 10,000 heads, got 0" in capsys.readouterr().err
+    for bad in (["sample", str(out / "none"), "--count", "20000"], ["sample", str(out / "none"), "--resolution", "100000"]):
+        with pytest.raises(SystemExit) as stopped:
+            head_model.main(["--model-dir", str(moved), *bad])
+        err = capsys.readouterr().err
+        assert stopped.value.code == 2 and err.count("\n") == 1 and ("10,000 heads" in err or "2 to 1024 lattice points" in err)
     with pytest.raises(SystemExit) as stopped:
         head_model.main(["--model-dir", str(tmp_path / "no_model"), "sample", str(out / "none")])
     assert stopped.value.code == 2 and "`python -m stages.head_model save <folder>` makes one" in capsys.readouterr().err
