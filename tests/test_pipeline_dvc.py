@@ -190,6 +190,15 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     other = _run(root, "exp", "run", "-n", "theirs", "-S", "data.source=folder", "-S", f"data.root={folder}", "arap_refine")
     assert other.returncode == 0, other.stderr[-3000:]
     assert json.loads((root / "metrics/acquire.json").read_text())["scans"] == 3
+    # The five scans (one whole subject's expression set) the folder lacks left every
+    # stage's output: no file of theirs stays to be hashed, read by a metric or passed on.
+    theirs = ["000/neutral_open", "000/smile", "001/neutral_open"]
+    for stage in STAGES:
+        kept = sorted(str(p.parent.relative_to(root / "data" / stage)) for p in (root / "data" / stage).rglob("record.json"))
+        assert kept == (["000", "001"] if stage == "flame_fit" else theirs), (stage, kept)
+    fitted = sorted(str(p.parent.relative_to(root / "data/flame_fit")) for p in (root / "data/flame_fit").glob("*/*/flame.ply"))
+    assert fitted == theirs, fitted
+    assert json.loads((root / "metrics/flame_fit.json").read_text())["fitted_scans"] == 3
     back = subprocess.run(
         ["git", "checkout", "params.yaml", "dvc.lock", "metrics"], cwd=root, env=GIT_IDENTITY, capture_output=True, timeout=120
     )

@@ -378,6 +378,7 @@ def run_stage(
         ready, upstream_skipped = upstream_items(layout, upstream)
         wanted.update({item: fingerprint(stage_fingerprint, upstream_fp) for item, upstream_fp in ready.items()})
         skipped += upstream_skipped
+    previous_report = read_report(layout, stage)
     done: dict[str, ItemRecord] = {}
     todo: list[tuple[ScanId, str]] = []
     for item, item_fingerprint in wanted.items():
@@ -404,6 +405,7 @@ def run_stage(
     ordered = [done[str(item)] for item in wanted] + skipped
     report = StageReport(stage, sorted(ordered, key=lambda record: record.item))
     write_report(layout, report)
+    _remove_stale(layout, previous_report, report, [record_path(item) for item in wanted], record_path)
     unwritten = [record for record in report.records if not record.ok and record.values.get(CANNOT_WRITE)]
     if unwritten:
         raise WriteError(
@@ -411,6 +413,38 @@ def run_stage(
             f"(the other items are kept; free space or fix permissions and rerun)"
         )
     return report
+
+
+def _remove_stale(
+    layout: Layout, previous: StageReport, current: StageReport, current_records: list[Path], record_path: Callable
+) -> None:
+    """Delete what the last run of the stage wrote and this one no longer has: the outputs
+    and records of items that left the source, and outputs a recomputed item did not write
+    again (a subject's expression that was removed). Only files a record names are touched,
+    so a stage's folder keeps nothing that a metric or a later stage could read by mistake
+    and its DVC hash covers the current items alone."""
+    kept = {layout.root / path for record in current.records for path in record.outputs} | set(current_records)
+    stale = {layout.root / path for record in previous.records for path in record.outputs}
+    for record in previous.records:
+        try:
+            stale.add(record_path(record.item_id))
+        except ValueError:  # a placeholder name of an item that failed before it had one: no record file
+            continue
+    data = (layout.root / "data").resolve()
+    removed = 0
+    for path in sorted(stale - kept):
+        if not path.is_file() or path.is_symlink() or not path.resolve().is_relative_to(layout.root.resolve()):
+            continue
+        path.unlink()
+        removed += 1
+        if path.resolve().is_relative_to(data):
+            layout.run_log(path).unlink(missing_ok=True)
+        for folder in path.parents:
+            if folder == layout.root or not folder.is_relative_to(layout.root) or any(folder.iterdir()):
+                break
+            folder.rmdir()
+    if removed:
+        logger.info("%s: removed %d files of items that are no longer in it", current.stage, removed)
 
 
 Todo = list[tuple[ScanId, str]]

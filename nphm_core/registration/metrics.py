@@ -65,13 +65,17 @@ class ScanFrame:
 
 
 def fitted_scans(layout: Layout, report: StageReport) -> list[ScanId]:
-    """Every scan of every subject flame_fit fitted."""
-    return [
-        ScanId(subject, path.name)
-        for subject in report.ok_items
-        for path in sorted(layout.subject_dir("flame_fit", SubjectId(subject)).iterdir())
-        if path.is_dir()
-    ]
+    """Every scan of every subject flame_fit fitted: those whose fitted mesh the subject's
+    record names (not the folders on disk, which may hold a scan that has left the source)."""
+    scans = []
+    for record in report.records:
+        if not record.ok:
+            continue
+        subject_dir = layout.subject_dir("flame_fit", SubjectId(record.item))
+        written = {layout.root / path for path in record.outputs}
+        expressions = sorted({path.parent.name for path in written if path.parent.parent == subject_dir})
+        scans += [ScanId(record.item, e) for e in expressions if layout.flame_mesh(ScanId(record.item, e)) in written]
+    return scans
 
 
 def flame_distances(layout: Layout, model, scan_id: ScanId, frame: ScanFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -116,7 +120,7 @@ def scan_quality(layout: Layout, scan_id: ScanId, subdivisions: int) -> dict[str
 
 
 def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
-    """Face-region quality of the fitted meshes, mm, over every fitted scan.
+    """Face-region quality of the fitted meshes, mm, over every fitted scan (``fitted_scans``).
 
     scan_to_model: scan points to the fitted surface (see the module docstring);
     landmark_residual: the fitted model's landmarks to the back-projected ones. With ground
@@ -128,7 +132,8 @@ def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
     scan_to_model, residual, correspondence, landmark, pose = [], [], [], [], []
     model = template_model(layout) if report.ok_items else None
     face_vertices = model.vertex_regions == Region.FACE if model is not None else None
-    for scan_id in fitted_scans(layout, report):
+    scans = fitted_scans(layout, report)
+    for scan_id in scans:
         frame = ScanFrame(layout, scan_id)
         to_model, residuals, fitted = flame_distances(layout, model, scan_id, frame)
         scan_to_model += to_model.tolist()
@@ -144,6 +149,7 @@ def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
             centre = truth["landmarks"][LANDMARKS_USED].mean(axis=0)
             pose.append(rigid_errors(frame.transform.scale, frame.transform.rotation, frame.transform.translation, truth, centre))
     metrics = {
+        "fitted_scans": len(scans),
         "scan_to_model_mm_median": percentile(scan_to_model, 50),
         "scan_to_model_mm_p95": percentile(scan_to_model, 95),
         "landmark_residual_mm_median": percentile(residual, 50),

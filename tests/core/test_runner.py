@@ -7,7 +7,7 @@ import pytest
 
 from nphm_core.core.atomic import write_json
 from nphm_core.core.errors import ScanError, WriteError
-from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.params import ExecutorParams
 from nphm_core.core.runner import (
     FAILED,
@@ -258,3 +258,52 @@ def test_timing_keys_are_split_off_and_merged_back():
     assert timings == {"seconds_per_scan": 2.0, "b": {"points_per_second": 3.0, "c": {"seconds": 4.0}}}
     assert merge_timings(kept, timings) == values
     assert not is_timing_key("second_moment") and not is_timing_key("chamfer_mm")
+
+
+@dataclasses.dataclass(frozen=True)
+class WriteSubjectScans:
+    """A per-subject stage: one artifact per expression of the subject, as ``expressions`` says."""
+
+    layout: Layout
+    expressions: dict[str, tuple[str, ...]]
+
+    def __call__(self, subject: SubjectId) -> dict:
+        for expression in self.expressions[subject.subject]:
+            write_json(self.layout.scan_dir("toy", ScanId(subject.subject, expression)) / "fit.json", {"e": expression})
+        return {}
+
+
+def _files(folder: Path) -> list[str]:
+    return sorted(str(path.relative_to(folder)) for path in folder.rglob("*") if path.is_file())
+
+
+def test_an_item_that_leaves_the_source_leaves_every_output(tmp_path):
+    layout, calls = Layout(tmp_path), tmp_path / "calls"
+    calls.mkdir()
+    (layout.stage_dir("toy") / "notes.txt").parent.mkdir(parents=True)
+    (layout.stage_dir("toy") / "notes.txt").write_text("not written by an item")
+    work, executor = WriteArtifact(layout, calls), ExecutorParams(workers=1)
+    run_stage("toy", layout, work, "fp", executor, items=ITEMS[:3])
+    report = run_stage("toy", layout, work, "fp", executor, items=[ITEMS[0], ITEMS[2]])
+    assert report.ok_items == [str(ITEMS[0]), str(ITEMS[2])]
+    assert _files(layout.stage_dir("toy")) == [
+        "000/neutral_open/out.json", "000/neutral_open/record.json",
+        "002/neutral_open/out.json", "002/neutral_open/record.json",
+        "notes.txt", "report.json",
+    ]  # fmt: skip
+    assert not (layout.stage_dir("toy") / "001").exists()
+    assert not layout.run_log(layout.record("toy", ITEMS[1])).exists()
+    assert sorted(p.name for p in calls.iterdir()) == ["000.0", "001.0", "002.0"]
+
+
+def test_a_subjects_expression_that_leaves_is_removed_when_the_subject_is_computed_again(tmp_path):
+    layout, executor = Layout(tmp_path), ExecutorParams(workers=1)
+    record_path = lambda subject: layout.subject_record("toy", subject)  # noqa: E731
+    subjects = {SubjectId("s1"): "a", SubjectId("s2"): "a"}
+    both = WriteSubjectScans(layout, {"s1": ("neutral", "smile"), "s2": ("neutral",)})
+    run_stage("toy", layout, both, "fp", executor, items=subjects, record_path=record_path)
+    fewer = WriteSubjectScans(layout, {"s1": ("neutral",), "s2": ("neutral",)})
+    run_stage("toy", layout, fewer, "fp", executor, items={**subjects, SubjectId("s1"): "b"}, record_path=record_path)
+    assert _files(layout.stage_dir("toy")) == [
+        "report.json", "s1/neutral/fit.json", "s1/record.json", "s2/neutral/fit.json", "s2/record.json"
+    ]
