@@ -169,5 +169,5 @@ class FolderAcquisition:
             "vertices": len(scan.vertices),
             "faces": len(scan.faces),
             **dropped,
-            "source_file": str(found[0]),
+            "source_file": str(found[0].relative_to(self.scans_root)),  # under data.root: the same in every clone
         }
