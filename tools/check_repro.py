@@ -3,6 +3,7 @@
 
     python -m tools.check_repro                      # metrics/ of the work tree against HEAD's
     python -m tools.check_repro --against 97094ab    # against another commit's
+    python -m tools.check_repro --against ../other-clone/metrics   # against another run's folder
     python -m tools.check_repro --metrics other/metrics --measure   # the largest difference per rule
 
 ``make check-repro`` runs the pipeline first (on a fresh clone: all of it).
@@ -45,7 +46,9 @@ def folder_metrics(folder: Path) -> dict[str, dict]:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m tools.check_repro", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--metrics", type=Path, default=ROOT / "metrics", help="the run's metrics folder (default: metrics/)")
-    parser.add_argument("--against", default="HEAD", help="the commit whose metrics/ are the reference (default: HEAD)")
+    parser.add_argument(
+        "--against", default="HEAD", help="the reference: a commit whose metrics/ to read, or a metrics folder (default: HEAD)"
+    )
     parser.add_argument("--tolerances", type=Path, default=ROOT / "reproducibility.yaml", help="the tolerance file")
     parser.add_argument("--measure", action="store_true", help="print the largest difference under each rule (to justify them)")
     parser.add_argument("--out", type=Path, help="write every comparison as JSON here")
@@ -54,7 +57,8 @@ def main(argv: list[str] | None = None) -> None:
         tolerances = load_tolerances(args.tolerances)
     except ParamsError as error:
         raise SystemExit(f"check_repro: {error}") from None
-    differences = compare(committed_metrics(args.against), folder_metrics(args.metrics), tolerances)
+    reference = folder_metrics(Path(args.against)) if Path(args.against).is_dir() else committed_metrics(args.against)
+    differences = compare(reference, folder_metrics(args.metrics), tolerances)
     if args.out:
         args.out.write_text(json.dumps([dataclasses.asdict(d) for d in differences], indent=1, default=repr) + "\n")
     if args.measure:

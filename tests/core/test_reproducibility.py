@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -53,3 +54,17 @@ def test_the_check_passes_on_the_committed_metrics_themselves():
         pytest.skip("not a git checkout with committed metrics")
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     assert "metrics within tolerance" in result.stdout
+
+
+def test_the_check_names_a_metric_out_of_tolerance_against_a_folder(tmp_path):
+    """Two runs' folders compared: equal passes; one figure moved far fails, naming it."""
+    reference, run = tmp_path / "reference", tmp_path / "run"
+    for folder in (reference, run):
+        folder.mkdir()
+        (folder / "toy.json").write_text(json.dumps({"chamfer_mm": 1.0, "seconds_per_scan": 3.0}))
+    command = [sys.executable, "-m", "tools.check_repro", "--metrics", str(run), "--against", str(reference)]
+    same = subprocess.run(command, cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=120)
+    assert same.returncode == 0 and "1 of 1 metrics within tolerance" in same.stdout, same.stdout + same.stderr
+    (run / "toy.json").write_text(json.dumps({"chamfer_mm": 9.0, "seconds_per_scan": 1.0}))
+    moved = subprocess.run(command, cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=120)
+    assert moved.returncode == 1 and "toy.chamfer_mm: committed 1.0, this run 9.0" in moved.stdout, moved.stdout
