@@ -381,6 +381,7 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     # The API fits a held-out scan's points given in the scanner frame and mm, aligned by
     # the scan's own landmarks, as evaluate did: the same surface, the same Chamfer.
     _api_fit_matches_evaluate(root, ScanId("person_3", "000"))
+    _export_is_read_at_this_topologys_indices(root, tmp_path / "release")
 
     # Shared the DVC way: pushed to a remote and pulled into a fresh copy of the project (with
     # what git would bring: dvc.lock, metrics, reports), every output comes back, the
@@ -423,6 +424,32 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     assert longer.returncode == 0, longer.stderr[-2000:]
     assert "at step 6" in longer.stdout + longer.stderr
     assert json.loads((root / "metrics/train_identity.json").read_text())["steps"] == 8
+
+
+def _export_is_read_at_this_topologys_indices(root: Path, out: Path) -> None:
+    """The export's landmark ids fall on each registration's landmarks (the back-projected
+    ones, in NPHM space); its anchors are the trained model's; neutrals.json names each
+    subject's canonical expression folder."""
+    exported = subprocess.run(
+        [sys.executable, "-m", "stages.export", str(out), "--numbered", "--root", str(root)],
+        cwd=root, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert exported.returncode == 0, exported.stderr[-2000:]
+    layout, folders = Layout(root), json.loads((out / "ids.json").read_text())["scans"]
+    landmark_ids = np.load(out / "landmark_indices.npy")
+    assert landmark_ids.shape == (68,) and "lm_inds_upsampled" in (out / "README.md").read_text()
+    distances = []
+    for folder, scan in folders.items():
+        lifted, _ = read_lifted(layout, ScanId.parse(scan))
+        s, rotation, t = (np.load(out / folder / f"{name}.npy") for name in ("s", "R", "t"))
+        target = s * lifted @ rotation.T + t
+        found = load_scan(out / folder / "registration.ply").vertices[landmark_ids]
+        distances += (np.linalg.norm(found - target, axis=1) * MM_PER_CANONICAL_UNIT)[np.isfinite(target).all(axis=1)].tolist()
+    assert np.median(distances) < 10.0, np.median(distances)
+    anchors = np.load(layout.anchor_layout("nphm"))["vertex_ids"]
+    assert np.array_equal(np.load(out / "anchor_indices.npy"), anchors)
+    subjects = sorted({folder.split("/")[0] for folder in folders})
+    assert json.loads((out / "neutrals.json").read_text()) == {subject: "000" for subject in subjects}
 
 
 def _output_hashes(root: Path) -> dict[str, str]:

@@ -10,6 +10,13 @@ artifacts. :func:`export_flame` writes the template model as ``FLAME_NEUTRAL.pkl
 columns; the model's own components first in each block, zeros after) and the static
 landmark embedding as ``flame_static_embedding.pkl`` (``lmk_face_idx``, ``lmk_b_coords``
 of the 51 inner iBUG landmarks), the files ``smplx``'s FLAME reads from its model folder.
+
+The reference's ``DataManager`` reads landmarks and facial anchors of a registration at
+vertex ids fixed for its own template (``lm_inds_upsampled``, ``anchor_indices``), which
+on this pipeline's registration topology land far from either. :func:`export_indices`
+writes this topology's ids (and the landmarks' barycentric embedding) beside the tree, and
+a ``neutrals.json`` naming each subject's canonical expression folder, for a client to
+use in their place.
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.atomic import atomic_path, write_json, write_npy
+from nphm_core.core.atomic import atomic_path, write_json, write_npy, write_npz
 from nphm_core.core.canonical import load_canonical_scan, read_canonical_transform
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.morphable import IBUG68_INNER, MorphableModel
@@ -90,6 +97,67 @@ def export_release(layout: Layout, out: Path, numbered: bool = False) -> dict[st
     )
     logger.info("exported %d registered scans to %s", len(exported), out)
     return exported
+
+
+REFERENCE_README = """# Registrations exported by the NPHM pipeline
+
+Per scan, `<subject>/<expression>/`: `scan.ply`, `flame.ply`, `registration.ply` (NPHM
+space) and `s.npy`, `R.npy`, `t.npy` (`x_nphm = s * x_raw @ R.T + t`, row vectors).
+`ids.json` maps each folder to the pipeline's scan id.
+
+## Indices of this registration topology
+
+The registrations here are NOT in the reference template's topology. The reference
+code's `DataManager.get_landmarks` and `DataManager.get_facial_anchors` index a
+registration with vertex ids fixed for its own template (`lm_inds_upsampled`,
+`anchor_indices`); on these meshes they fall on unrelated vertices, with no error.
+Use these files instead:
+
+- `landmark_indices.npy`: (68,) int64, the registration vertex nearest each iBUG-68
+  landmark (iBUG order): `registration.vertices[landmark_indices]`. Point the
+  reference's `lm_inds_upsampled` (or pass `lm_inds=`) at it.
+- `landmark_embedding.npz`: `corners` (68, 3) int64 vertex ids and `bary` (68, 3)
+  float64 weights; `(vertices[corners] * bary[..., None]).sum(1)` gives the landmarks
+  exactly, rather than at the nearest vertex.
+- `anchor_indices.npy`: (K,) int64, the trained identity model's anchors
+  (registration vertex ids, in the model's anchor order), where the model was trained
+  before the export; use it for `anchor_indices`.
+- `neutrals.json`: subject folder -> the folder of its canonical (neutral) expression,
+  as `sample_sdf.canonical_expression` chose it; the reference's `neutrals_open.json`
+  plays this part.
+- `flame/`: the template model as FLAME files (`FLAME_NEUTRAL.pkl`,
+  `flame_static_embedding.pkl`, the 51 inner landmarks) for FLAME loaders.
+"""
+
+
+def export_indices(
+    layout: Layout, out: Path, exported: dict[str, str], neutrals: dict[str, str], anchor_ids: np.ndarray | None
+) -> None:
+    """Write what a client needs to read the exported registrations at the right vertices.
+
+    Args:
+        layout: the pipeline's artifacts (``arap_refine`` done).
+        out: the tree :func:`export_release` wrote.
+        exported: its folder -> scan id map.
+        neutrals: subject id -> its canonical expression name (subjects without one are left out).
+        anchor_ids: (K,) int64 registration vertex ids of the identity model's anchors, or None.
+    """
+    topology = np.load(layout.registration_topology())
+    corners, bary = topology["landmark_corners"].astype(np.int64), topology["landmark_bary"].astype(np.float64)
+    write_npy(out / "landmark_indices.npy", topology["landmark_vertices"].astype(np.int64))
+    write_npz(out / "landmark_embedding.npz", corners=corners, bary=bary)
+    if anchor_ids is not None:
+        write_npy(out / "anchor_indices.npy", np.asarray(anchor_ids, dtype=np.int64))
+    folder_of = {scan_id: folder for folder, scan_id in exported.items()}
+    chosen = {}
+    for subject, expression in sorted(neutrals.items()):
+        folder = folder_of.get(f"{subject}/{expression}")
+        if folder is not None:
+            subject_folder, expression_folder = folder.split("/")
+            chosen[subject_folder] = expression_folder
+    write_json(out / "neutrals.json", chosen)
+    with atomic_path(out / "README.md") as tmp:
+        tmp.write_text(REFERENCE_README)
 
 
 def export_flame(model: MorphableModel, folder: Path) -> None:

@@ -9,11 +9,11 @@ import pytest
 import torch
 from conftest import random_rotation
 
-from nphm_core.core.atomic import write_json
+from nphm_core.core.atomic import write_json, write_npz
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.runner import OK
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
-from nphm_core.registration.export import export_flame, export_release
+from nphm_core.registration.export import export_flame, export_indices, export_release
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 
@@ -83,3 +83,20 @@ def test_a_model_larger_than_flames_blocks_is_refused(tmp_path):
     wide = type(model)(**{**model.__dict__, "shapedirs": np.zeros((model.num_vertices, 3, 301 + model.num_expression)), "num_shape": 301})
     with pytest.raises(ValueError, match="301 identity"):
         export_flame(wide, tmp_path)
+
+
+def test_indices_and_neutrals_are_written_for_the_exported_folders(tmp_path, rng):
+    layout, out = Layout(tmp_path / "project"), tmp_path / "release"
+    corners = rng.integers(0, 40, size=(68, 3))
+    bary = rng.dirichlet(np.ones(3), size=68)
+    write_npz(layout.registration_topology(), landmark_corners=corners, landmark_bary=bary,
+              landmark_vertices=corners[np.arange(68), bary.argmax(axis=1)])  # fmt: skip
+    exported = {"000/000": "Zoe/neutral_open", "000/001": "Zoe/smile", "001/000": "b/smile"}
+    export_indices(layout, out, exported, {"Zoe": "neutral_open", "b": "smile", "gone": "x"}, None)
+    assert np.array_equal(np.load(out / "landmark_indices.npy"), corners[np.arange(68), bary.argmax(axis=1)])
+    with np.load(out / "landmark_embedding.npz") as embedding:
+        assert np.array_equal(embedding["corners"], corners) and np.allclose(embedding["bary"], bary)
+    assert json.loads((out / "neutrals.json").read_text()) == {"000": "000", "001": "000"}
+    assert not (out / "anchor_indices.npy").exists(), "no trained model, no anchors to name"
+    export_indices(layout, out, exported, {}, np.array([5, 9, 2]))
+    assert np.load(out / "anchor_indices.npy").tolist() == [5, 9, 2]
