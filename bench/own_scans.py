@@ -17,7 +17,7 @@ fits).
 A rig's interior is not among the cases: the simulated scans are open at the neck and
 have holes, so a shell inside them is seen from outside (and kept, as a scanner would see
 it); ICT-FaceKit's own OBJ files, whose teeth and eyes sit in closed sockets, show that
-case (README, "Your own scans").
+case (docs/data.md, "Your own scans").
 """
 
 from __future__ import annotations

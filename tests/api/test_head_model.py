@@ -184,12 +184,12 @@ def test_the_cli_round_trips_a_model_folder_copied_elsewhere(toy_model, tmp_path
     assert stopped.value.code == 2 and "`python -m stages.head_model save <folder>` makes one" in capsys.readouterr().err
 
 
-def test_the_readme_example_runs_as_written(toy_model, tmp_path, monkeypatch):
-    readme = (PROJECT_ROOT / "README.md").read_text()
-    example = readme.split("## Using the trained model", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+def test_the_documented_example_runs_as_written(toy_model, tmp_path, monkeypatch):
+    guide = (PROJECT_ROOT / "docs" / "model.md").read_text()
+    example = guide.split("## Using the trained model", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
     toy_model.save(tmp_path / "nphm_model")
     monkeypatch.chdir(tmp_path)
-    exec(compile(example, "README.md", "exec"), {})
+    exec(compile(example, "docs/model.md", "exec"), {})
     assert load_scan(tmp_path / "head.ply").vertices.shape[0] > 100
 
 

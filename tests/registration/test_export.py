@@ -56,6 +56,7 @@ def test_numbered_folders_keep_the_numbers_they_already_have(tmp_path, rng):
 
 
 def test_smplx_flame_loads_the_exported_model_to_the_same_posed_surface(tmp_path, rng):
+    """The load docs/model.md shows, on an exported synthetic head."""
     smplx = pytest.importorskip("smplx", reason="smplx is in requirements/base.txt; this checks interop with it")
     model = build_synthetic_head_model(seed=0, num_shape=20)
     export_flame(model, tmp_path)
