@@ -182,7 +182,7 @@ def test_a_full_disk_under_a_stage_is_one_line_and_status_1_and_the_rerun_finish
     message = capsys.readouterr().err.strip().splitlines()[-1]
     assert stopped.value.code == 1
     assert message.startswith("render: 1 of 1 items could not be written, the first: ")
-    assert f"{layout.render_depth(scan)}: cannot write (disk full)" in message
+    assert f"{layout.render_depth(scan).relative_to(layout.root)}: cannot write (disk full)" in message
     render.main(argv)
     assert read_report(layout, "render").records[0].ok and _outputs(layout, scan) == before
 
