@@ -270,11 +270,12 @@ stages:
   # The identity and expression stages run under torchrun: set
   # train_*.optimiser.processes for several processes (DDP over gloo on CPU, NCCL on GPU).
   train_identity:
-    cmd: tools/python -m torch.distributed.run --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model nphm
+    cmd: tools/python -m stages._torchrun --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model nphm
     deps: &identity_deps
       - stages/train_identity.py
       - stages/_common.py
       - stages/_training.py
+      - stages/_torchrun.py
       - nphm_core/core
       - nphm_core/geometry
       - nphm_core/models
@@ -319,7 +320,7 @@ stages:
           cache: false
 
   train_identity_npm:
-    cmd: tools/python -m torch.distributed.run --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model npm
+    cmd: tools/python -m stages._torchrun --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model npm
     deps: *identity_deps
     params:
       - base.threads
@@ -357,11 +358,12 @@ stages:
           cache: false
 
   train_expression:
-    cmd: tools/python -m torch.distributed.run --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model nphm
+    cmd: tools/python -m stages._torchrun --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model nphm
     deps:
       - stages/train_expression.py
       - stages/_common.py
       - stages/_training.py
+      - stages/_torchrun.py
       - nphm_core/core
       - nphm_core/geometry
       - nphm_core/models
@@ -395,11 +397,12 @@ stages:
           cache: false
 
   train_expression_npm:
-    cmd: tools/python -m torch.distributed.run --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model npm
+    cmd: tools/python -m stages._torchrun --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model npm
     deps:
       - stages/train_expression.py
       - stages/_common.py
       - stages/_training.py
+      - stages/_torchrun.py
       - nphm_core/core
       - nphm_core/geometry
       - nphm_core/models

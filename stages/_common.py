@@ -6,6 +6,8 @@ import argparse
 import dataclasses
 import functools
 import logging
+import os
+import signal
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -15,6 +17,7 @@ from nphm_core.core.errors import ParamsError, WriteError
 from nphm_core.core.layout import Layout
 from nphm_core.core.params import BaseParams, Section, describe_section, load_params_file, parse_section
 from nphm_core.core.pipeline import code_deps, code_fingerprint, params_keys
+from nphm_core.core.process import FolderBusy, Stopped, end_with_parent, stop_on_signals
 from nphm_core.core.runner import FAILED, StageReport, fingerprint
 from nphm_core.core.threads import pin_threads
 
@@ -93,18 +96,36 @@ def start(
 
 def stage_main(main: Callable[[list[str] | None], None]) -> Callable[[list[str] | None], None]:
     """Decorate a stage's ``main``: an artifact that cannot be written (disk full,
-    permission denied) ends the stage with one line naming the file and status 1; params
-    that cannot work with the data (a split leaving no training subject, a missing scan
-    folder, a device that is not there) with one line naming the key and status 2."""
+    permission denied), or a stage folder another run is writing, ends the stage with one
+    line naming the file and status 1; params that cannot work with the data (a split
+    leaving no training subject, a missing scan folder, a device that is not there) with one
+    line naming the key and status 2. Run as the process (``python -m stages.<stage>``),
+    SIGTERM or SIGINT (Ctrl-C), and the end of the process that started it (``dvc``
+    killed), stop it with one line and status 128 + the signal, its pool workers with it;
+    every finished item is kept for the next run."""
 
     @functools.wraps(main)
     def run(argv: list[str] | None = None) -> None:
+        stage = Path(sys.modules[main.__module__].__file__ or "stage").stem  # __main__ under python -m
+        owns_the_process = main.__module__ == "__main__"
+        if owns_the_process:
+            end_with_parent()
+            stop_on_signals()
         try:
             main(argv)
-        except (WriteError, ParamsError) as error:
-            stage = Path(sys.modules[main.__module__].__file__ or "stage").stem  # __main__ under python -m
+        except (WriteError, ParamsError, FolderBusy) as error:
             print(f"{stage}: {error}", file=sys.stderr)
             raise SystemExit(2 if isinstance(error, ParamsError) else 1) from None
+        except (Stopped, KeyboardInterrupt) as stop:
+            if not owns_the_process:
+                raise
+            number = stop.signal_number if isinstance(stop, Stopped) else signal.SIGINT
+            if "TORCHELASTIC_RUN_ID" not in os.environ:  # under torchrun its launcher says it
+                print(f"{stage}: stopped by {signal.Signals(number).name}; finished items are kept for the next run", file=sys.stderr)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            # Leave at once: an interpreter exit would wait for the pool's running items.
+            os._exit(128 + number)
 
     return run
 

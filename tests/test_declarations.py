@@ -76,13 +76,15 @@ def test_the_paper_sizes_are_one_valid_config_each():
 
 @pytest.mark.parametrize("stage", sorted(ENTRIES))
 def test_code_deps_cover_exactly_what_the_stage_imports(stage):
-    """Every project file the stage imports (at any depth, also inside functions) lies under
-    a declared code dep, and every declared dep holds one of them (packages' empty
+    """Every project file the stage imports (at any depth, also inside functions; from its
+    module and from a launcher such as ``stages._torchrun``) lies under a declared code dep, and every declared dep holds one of them (packages' empty
     ``__init__.py`` files, docstrings alone, aside)."""
     declared = [PROJECT_ROOT / dep for dep in code_deps(DVC_YAML, entry_module(ENTRIES[stage]))]
+    words = ENTRIES[stage]["cmd"].split()
+    launched = [module for flag, module in zip(words, words[1:]) if flag == "-m" and module.startswith("stages.")]
     imported = [
         path
-        for path in import_closure(PROJECT_ROOT, entry_module(ENTRIES[stage]))
+        for path in {path for module in launched for path in import_closure(PROJECT_ROOT, module)}
         if not (path.name == "__init__.py" and not _runs_code(path))
     ]
     uncovered = [str(p.relative_to(PROJECT_ROOT)) for p in imported if not any(p.is_relative_to(d) for d in declared)]

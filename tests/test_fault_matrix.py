@@ -17,6 +17,7 @@ every bad scan beside good ones; the rest need their own fixtures):
 | ``held_out: 0`` | status 1, the last report kept | ``test_stage_cli`` |
 | a PCA refit with too few scans | that baseline fails with the reason, the rest goes on | ``models/test_pca_models``, ``evaluation/test_tune_pca`` |
 | ``torchrun`` killed; two runs on one checkpoint | the trainer ends with it; the second run stops, status 1 | ``core/test_process`` |
+| SIGTERM or Ctrl-C to a stage or ``torchrun``; ``dvc`` killed under them; a second run of a per-scan stage | one line, status 128 + signal, workers and trainers end, finished items kept; the second run stops, status 1 | ``core/test_process`` |
 | kill -9 mid-stage / mid-training; a corrupt checkpoint or sample chunk | resumes to identical results; named | ``core/test_runner``, ``models/test_training`` |
 | artifacts' file mode | the umask's (0666 less it) | ``core/test_atomic`` |
 """

@@ -77,6 +77,20 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
             tmp.unlink()
 
 
+TEMPORARY_PATTERN = ".*.tmp*"
+"""The names :func:`atomic_path` gives its temporary files (``.<stem>.<random>.tmp<suffix>``)."""
+
+
+def remove_leftovers(folder: Path) -> int:
+    """Delete the temporary files a killed writer left under ``folder`` (a process ended
+    by a signal runs no ``finally``); call it only while no writer can be running there.
+    Returns how many went."""
+    leftovers = [path for path in Path(folder).rglob(TEMPORARY_PATTERN) if path.is_file() and not path.is_symlink()]
+    for path in leftovers:
+        path.unlink()
+    return len(leftovers)
+
+
 def _file_mode() -> int:
     umask = os.umask(0)
     os.umask(umask)

@@ -25,7 +25,7 @@ def stage_entries(dvc_yaml: Path) -> dict[str, dict]:
 
 def entry_module(entry: dict) -> str:
     """The ``stages.<name>`` module a DVC stage's command runs (the last ``-m``: a
-    ``torch.distributed.run`` launcher comes before it)."""
+    ``stages._torchrun`` launcher comes before it)."""
     words = entry["cmd"].split()
     return words[len(words) - 1 - words[::-1].index("-m") + 1]
 

@@ -1,11 +1,12 @@
-"""One process tree per run: a worker ends with the launcher that started it, and one run
-at a time holds a folder it writes.
+"""One process tree per run: a process ends with the launcher that started it, a stop
+signal ends a run with one line, and one run at a time holds a folder it writes.
 
-``torchrun`` starts its workers in sessions of their own, so a ``torchrun`` killed by
-DVC, by a scheduler or by hand would leave its trainer running on, racing the next run on
-the same checkpoint. :func:`end_with_parent` ties a worker's life to its launcher's;
-:func:`hold_folder` makes a second run on the same folder stop with one line instead of
-writing alongside the first.
+DVC runs a stage as its child and, killed, leaves it running; ``torchrun`` starts its
+workers in sessions of their own, so a killed ``torchrun`` would leave its trainer running
+on, racing the next run on the same checkpoint. :func:`end_with_parent` ties a process's
+life to its launcher's; :func:`stop_on_signals` turns SIGTERM and SIGINT into
+:class:`Stopped`, which item code does not catch; :func:`hold_folder` makes a second run on
+the same folder stop with one line instead of writing alongside the first.
 """
 
 from __future__ import annotations
@@ -29,6 +30,38 @@ PR_SET_PDEATHSIG = 1
 
 class FolderBusy(Exception):
     """Another live process holds the folder."""
+
+
+class Stopped(BaseException):
+    """SIGTERM or SIGINT arrived. A ``BaseException``, like ``KeyboardInterrupt``, so that
+    the ``except Exception`` that keeps one bad item from stopping a run lets it through."""
+
+    def __init__(self, signal_number: int) -> None:
+        super().__init__(signal_number)
+        self.signal_number = signal_number
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signal_number).name
+
+
+def stop_on_signals() -> None:
+    """Raise :class:`Stopped` in the main thread on SIGTERM and SIGINT."""
+
+    def stop(signal_number: int, frame: object) -> None:
+        raise Stopped(signal_number)
+
+    for signal_number in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signal_number, stop)
+
+
+def start_pool_worker() -> None:
+    """Initialiser of a worker process of a pool: it leaves stopping to its launcher
+    (Ctrl-C reaches the whole foreground group, and the launcher stops once, in one line)
+    and ends when the launcher does, with whatever item it was computing."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    end_with_parent()
 
 
 def end_with_parent(signal_number: int = signal.SIGTERM) -> bool:

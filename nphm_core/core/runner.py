@@ -2,9 +2,10 @@
 
 A stage hands :func:`run_stage` its items, a picklable work function and a fingerprint
 of what the result depends on. Each item's outcome is written to its own record file the
-moment it finishes, so a killed run keeps everything already done, and a rerun with the
-same fingerprint reuses those results instead of recomputing them. A work function that
-raises fails only its own item; the reason is one line in the stage report.
+moment it finishes, so a killed or stopped run keeps everything already done, and a rerun
+with the same fingerprint reuses those results instead of recomputing them. A work
+function that raises fails only its own item; the reason is one line in the stage report.
+One run at a time holds a stage's folder: a second one stops at once.
 """
 
 from __future__ import annotations
@@ -23,10 +24,11 @@ from typing import Any
 
 from tqdm import tqdm
 
-from nphm_core.core.atomic import recording_writes, write_json
+from nphm_core.core.atomic import recording_writes, remove_leftovers, write_json
 from nphm_core.core.errors import ScanError, WriteError
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.params import ExecutorParams, Section
+from nphm_core.core.process import hold_folder, start_pool_worker
 
 logger = logging.getLogger(__name__)
 
@@ -367,7 +369,26 @@ def run_stage(
     Raises:
         WriteError: some item's artifact could not be written (after every item has run
             and the report is written; the rerun retries only those).
+        FolderBusy: another run of the stage is writing its folder.
     """
+    with hold_folder(layout.stage_dir(stage)):
+        left = remove_leftovers(layout.stage_dir(stage))
+        if left:
+            logger.info("%s: removed %d temporary files a stopped run left", stage, left)
+        return _run_stage(stage, layout, work, stage_fingerprint, executor, upstream, items, skipped, record_path)
+
+
+def _run_stage(
+    stage: str,
+    layout: Layout,
+    work: Callable[[ScanId], dict | None],
+    stage_fingerprint: str,
+    executor: ExecutorParams,
+    upstream: str | None,
+    items: Sequence[ScanId] | Mapping[ScanId, str],
+    skipped: Iterable[ItemRecord],
+    record_path: Callable[[ScanId], Path] | None,
+) -> StageReport:
     record_path = record_path or (lambda item: layout.record(stage, item))
     if isinstance(items, Mapping):
         wanted = {item: fingerprint(stage_fingerprint, item_fp) for item, item_fp in items.items()}
@@ -471,7 +492,8 @@ def _dispatch_pool(todo: Todo, work: Callable, workers: int, finish: Callable, p
     """Local process pool; a crashed worker (segfault, OOM kill) fails only unfinished items."""
     pending = list(todo)
     for attempt in range(2):
-        with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(pending))) as pool:
+        pool = concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(pending)), initializer=start_pool_worker)
+        try:
             futures = {pool.submit(_run_one, work, item, item_fp): (item, item_fp) for item, item_fp in pending}
             crashed = []
             for future in concurrent.futures.as_completed(futures):
@@ -480,6 +502,12 @@ def _dispatch_pool(todo: Todo, work: Callable, workers: int, finish: Callable, p
                     progress.update()
                 except concurrent.futures.process.BrokenProcessPool:
                     crashed.append(futures[future])
+        except BaseException:
+            # Stopped or interrupted: no new item starts, and the caller does not wait for the
+            # running ones (the workers end with this process).
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
         if not crashed:
             return
         pending = crashed
