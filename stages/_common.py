@@ -119,13 +119,13 @@ def stage_main(main: Callable[[list[str] | None], None]) -> Callable[[list[str] 
         except (Stopped, KeyboardInterrupt) as stop:
             if not owns_the_process:
                 raise
-            number = stop.signal_number if isinstance(stop, Stopped) else signal.SIGINT
+            stop = stop if isinstance(stop, Stopped) else Stopped(signal.SIGINT)
             if "TORCHELASTIC_RUN_ID" not in os.environ:  # under torchrun its launcher says it
-                print(f"{stage}: stopped by {signal.Signals(number).name}; finished items are kept for the next run", file=sys.stderr)
+                print(f"{stage}: stopped by {stop.name}; finished items are kept for the next run", file=sys.stderr)
             sys.stdout.flush()
             sys.stderr.flush()
             # Leave at once: an interpreter exit would wait for the pool's running items.
-            os._exit(128 + number)
+            os._exit(128 + stop.signal_number)
 
     return run
 
