@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     # After the scans: the detector must not start in this process before the runner forks
     # its workers (MediaPipe's threads do not survive a fork).
-    write_landmark_calibration(context.layout, params, render, context.base.seed)
+    write_landmark_calibration(context.layout, params, render, context.base.seed, context.computation)
     finish(context, report, landmark_metrics(report))
 
 

@@ -137,7 +137,7 @@ def test_the_good_scan_goes_all_the_way(folder_run):
 def test_the_good_scan_is_byte_identical_to_a_run_without_the_faults(folder_run, clean_run):
     scan = ScanId("good", "neutral_open")
     faulty, clean = _outputs(folder_run, scan), _outputs(clean_run, scan)
-    assert len(clean) >= 8 and faulty.keys() == clean.keys()
+    assert len(clean) >= 7 and faulty.keys() == clean.keys()  # the scan, the render's three files, both landmarks, the transform
     assert [name for name in clean if faulty[name] != clean[name]] == []
 
 

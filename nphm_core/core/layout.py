@@ -167,10 +167,6 @@ class Layout:
         mean face's): x' = s R x + t."""
         return self.scan_dir("rigid_align", scan) / "transform.json"
 
-    def aligned_scan(self, scan: ScanId) -> Path:
-        """The scan in rigid_align's landmark frame, where the FLAME fit runs."""
-        return self.scan_dir("rigid_align", scan) / "scan_canonical.ply"
-
     # flame_fit ----------------------------------------------------------------------------
     def flame_mesh(self, scan: ScanId) -> Path:
         """The fitted model mesh (the model's topology), canonical frame (see

@@ -17,6 +17,7 @@ from pydantic import Field
 from nphm_core.core.atomic import write_json
 from nphm_core.core.params import Section
 from nphm_core.core.scan_io import Scan, sample_texture_bilinear
+from nphm_core.geometry.rasterise import ScreenFaces
 from nphm_core.geometry.raycast import MeshRaycaster, RayHits
 
 BACKGROUND = np.array([96, 96, 96], dtype=np.uint8)
@@ -106,11 +107,24 @@ class Render:
     depth: np.ndarray
 
 
-def cast_image(raycaster: MeshRaycaster, camera: Camera) -> tuple[RayHits, np.ndarray]:
-    """One ray per pixel centre, row-major; returns the hits and the (H W, 3) rays."""
+def frame_hits(
+    vertices: np.ndarray, faces: np.ndarray, camera: Camera, raycaster: MeshRaycaster | None = None
+) -> tuple[RayHits, np.ndarray]:
+    """The first hit behind each pixel centre, row-major, and the (H W, 3) pixel rays.
+
+    Rasterised (:mod:`nphm_core.geometry.rasterise`: no scene to build for one view), or
+    cast with ``raycaster`` when one is already built for this mesh (many views of it).
+    """
     v, u = np.mgrid[0 : camera.height, 0 : camera.width]
     rays = camera.pixel_rays(np.column_stack([u.ravel(), v.ravel()]).astype(np.float64))
-    return raycaster.cast(camera.centre[None], rays), rays
+    if raycaster is not None:
+        return raycaster.cast(camera.centre[None], rays), rays
+    return screen_faces(vertices, faces, camera).first_hits(), rays
+
+
+def screen_faces(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> ScreenFaces:
+    """The mesh's faces projected onto ``camera``'s image."""
+    return ScreenFaces(vertices, faces, camera.intrinsics, camera.rotation, camera.translation, camera.width, camera.height)
 
 
 def render_scan(
@@ -122,14 +136,14 @@ def render_scan(
         scan: the mesh (scanner frame).
         camera: the view.
         shading: 0 = flat colour, 1 = full Lambert shading with a light at the camera.
-        raycaster: reuse a scene already built for this scan.
+        raycaster: a scene already built for this scan (many views of it); without one
+            the view is rasterised.
         key_light_deg: for a scan without colours, raise the light this far above the
             camera (towards the image's up): brow ridges, eye sockets and the nose then
             shade as in a portrait, where a light at the camera leaves a frontal face flat.
             Coloured scans keep the light at the camera.
     """
-    raycaster = raycaster or MeshRaycaster(scan.vertices, scan.faces)
-    hits, rays = cast_image(raycaster, camera)
+    hits, rays = frame_hits(scan.vertices, scan.faces, camera, raycaster)
     hit = hits.hit
     corners = scan.faces[hits.face[hit]]
     bary = hits.bary[hit].astype(np.float64)

@@ -31,14 +31,13 @@ from nphm_core.core.canonical import load_canonical_scan, read_canonical_transfo
 from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.morphable import Region, template_model
-from nphm_core.core.render import RenderParams, cast_image, frontal_camera
+from nphm_core.core.render import RenderParams, frame_hits, frontal_camera
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.core.threads import pin_threads
 from nphm_core.evaluation.config import EvaluateFitParams, EvaluateParams
 from nphm_core.evaluation.fit_linear import PointObservation, fit_linear_model
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
 from nphm_core.frontend.steps import read_lifted
-from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.surface_metrics import SurfaceSamples, sample_surface, surface_comparison
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.pca_models import HeadPCA
@@ -75,7 +74,7 @@ def depth_input(
     camera = frontal_camera(
         scan.vertices, RenderParams(width=params.depth_size, height=params.depth_size, fov_deg=params.fov_deg)
     )
-    hits, rays = cast_image(MeshRaycaster(scan.vertices, scan.faces), camera)
+    hits, rays = frame_hits(scan.vertices, scan.faces, camera)
     directions = rays / np.linalg.norm(rays, axis=1, keepdims=True)
     facing = -np.einsum("ij,ij->i", np.nan_to_num(hits.normal), directions)
     # Back faces (scan holes seen from inside) count as seen too: orient normals to the camera.

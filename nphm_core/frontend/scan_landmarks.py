@@ -12,13 +12,12 @@ import dataclasses
 import numpy as np
 
 from nphm_core.core.errors import ScanError
-from nphm_core.core.render import RenderParams, frontal_camera, render_scan
+from nphm_core.core.render import RenderParams, frontal_camera, render_scan, screen_faces
 from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.backproject import lift_landmarks
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, apply_calibration
 from nphm_core.frontend.landmarks.views import FoundFace, find_face
-from nphm_core.geometry.raycast import MeshRaycaster
 
 
 @dataclasses.dataclass
@@ -84,12 +83,12 @@ def scan_landmarks(
         )  # fmt: skip
     except ScanError as error:
         raise ScanError(f"{source}: {error}") from None
-    raycaster = MeshRaycaster(scan.vertices, scan.faces)
+    surface = screen_faces(scan.vertices, scan.faces, face.camera)
     lifted, units, estimate = lift_landmarks(
-        raycaster, face.camera, face.render.depth, face.detection.ibug68,
+        surface.raycaster_through(face.detection.ibug68), face.camera, face.render.depth, face.detection.ibug68,
         backproject_params or BackprojectParams(), units, canonical, source,
     )  # fmt: skip
     template = lifted.points
     if calibration is not None:
-        template = apply_calibration(lifted.points, canonical, calibration.offsets(face.colours), raycaster)
+        template = apply_calibration(lifted.points, canonical, calibration.offsets(face.colours), surface.closest_points)
     return ScanLandmarks(lifted.points, template, lifted.status, units, estimate, face)

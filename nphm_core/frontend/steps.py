@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import logging
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -19,8 +21,9 @@ from nphm_core.core.errors import ScanError
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.morphable import LANDMARKS_USED, load_model_cached
 from nphm_core.core.previews import depth_to_rgb, draw_points, save_png, side_by_side
-from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, render_scan
-from nphm_core.core.scan_io import Scan, load_scan, save_scan
+from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, render_scan, screen_faces
+from nphm_core.core.runner import fingerprint
+from nphm_core.core.scan_io import Scan, load_scan
 from nphm_core.frontend.alignment import align_landmarks
 from nphm_core.frontend.backproject import MM_PER_UNIT, check_units, lift_landmarks
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
@@ -48,7 +51,7 @@ class RenderStep:
     def __call__(self, scan_id: ScanId) -> dict:
         scan = load_scan(self.layout.scan_mesh(scan_id))
         camera = frontal_camera(scan.vertices, self.params)
-        image = render_scan(scan, camera, self.params.shading, key_light_deg=self.params.key_light_deg)
+        image = self.image(scan, camera)
         coverage = float((image.depth > 0).mean())
         if coverage < 0.01:
             raise ScanError(f"{self.layout.scan_mesh(scan_id)}: the frontal render shows almost nothing ({coverage:.1%} of pixels)")
@@ -58,6 +61,10 @@ class RenderStep:
         camera.save(self.layout.camera(scan_id))
         save_png(self.layout.preview("render", scan_id), side_by_side(image.rgb, depth_to_rgb(image.depth), labels=["colour", "depth (near = bright)"]))
         return {"coverage": coverage, "scan_vertices": len(scan.vertices)}
+
+    def image(self, scan: Scan, camera: Camera) -> Render:
+        """The view, rasterised: one frame needs no ray-casting scene over the whole scan."""
+        return render_scan(scan, camera, self.params.shading, key_light_deg=self.params.key_light_deg)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,10 +114,25 @@ class LandmarkStep:
 VIEW_PARTS = ("rgb.png", "depth.npy", "camera.json")
 
 
-def write_landmark_calibration(layout: Layout, params: LandmarksParams, render: RenderParams, seed: int) -> LandmarkCalibration:
-    """Measure the detector's offsets on the template's heads and save them for backproject."""
+def write_landmark_calibration(
+    layout: Layout, params: LandmarksParams, render: RenderParams, seed: int, computation: str = ""
+) -> LandmarkCalibration:
+    """Measure the detector's offsets on the template's heads and save them for backproject.
+
+    The measurement (16 renders and 32 detections by default) is kept while the template
+    model's bytes, the sections, the seed and ``computation`` (the stage's code hash) are
+    those it was made with, so a rerun over unchanged inputs does not repeat it.
+    """
+    path = layout.landmark_calibration()
+    template = hashlib.sha256(layout.template_model().read_bytes()).hexdigest()[:16]
+    key = fingerprint(params, render, seed, computation, template)
+    if path.exists():
+        kept = json.loads(path.read_text())
+        if kept.get("fingerprint") == key:
+            logger.info("landmark calibration unchanged (%s): reusing %s", key, path)
+            return LandmarkCalibration.from_json(kept)
     calibration = calibrate_landmarks(load_model_cached(layout.template_model()), render, params, seed)
-    write_json(layout.landmark_calibration(), calibration.to_json())
+    write_json(path, {**calibration.to_json(), "fingerprint": key})
     return calibration
 
 
@@ -155,14 +177,14 @@ class BackprojectStep:
         scan = load_scan(self.layout.scan_mesh(scan_id))
         view = read_view(self.layout, scan_id)
         pixels = np.asarray(json.loads(self.layout.landmarks_2d(scan_id).read_text())["ibug68_px"], dtype=np.float64)
-        raycaster = MeshRaycaster(scan.vertices, scan.faces)
+        through_pixels, closest = self.surfaces(scan, view.camera, pixels)
         canonical = canonical_landmarks(self.layout)
         lifted, units, estimate = lift_landmarks(
-            raycaster, view.camera, view.depth, pixels, self.params, self.scan_units, canonical,
+            through_pixels, view.camera, view.depth, pixels, self.params, self.scan_units, canonical,
             str(self.layout.scan_mesh(scan_id)),
         )  # fmt: skip
         offsets = self.calibration.offsets(view.colours)
-        template = apply_calibration(lifted.points, canonical, offsets, raycaster)
+        template = apply_calibration(lifted.points, canonical, offsets, closest)
         shift_mm = np.linalg.norm(template - lifted.points, axis=1)[LANDMARKS_USED] * MM_PER_UNIT[units]
         write_json(
             self.layout.landmarks_3d(scan_id),
@@ -185,6 +207,15 @@ class BackprojectStep:
             "calibration_shift_mm_median": float(np.nanmedian(shift_mm)) if np.isfinite(shift_mm).any() else None,
         }  # fmt: skip
         return values if estimate is None else {**values, "mm_per_unit_estimate": estimate}
+
+    def surfaces(
+        self, scan: Scan, camera: Camera, pixels: np.ndarray
+    ) -> tuple[MeshRaycaster, Callable[[np.ndarray, np.ndarray], np.ndarray]]:
+        """A ray caster for the landmark rays through (68, 2) ``pixels``, and the closest
+        surface points of the calibrated landmarks (given bounds): each from only the faces
+        that can matter to them, so no scene over the whole scan is built."""
+        surface = screen_faces(scan.vertices, scan.faces, camera)
+        return surface.raycaster_through(pixels), surface.closest_points
 
 
 def read_lifted(layout: Layout, scan_id: ScanId, detected: bool = False) -> tuple[np.ndarray, str]:
@@ -218,9 +249,6 @@ class RigidAlignStep:
         fit, used = align_landmarks(points, target, self.params, str(self.layout.landmarks_3d(scan_id)))
         transform = fit.transform
         check_units(transform.scale, units, str(self.layout.scan_mesh(scan_id)))
-        scan = load_scan(self.layout.scan_mesh(scan_id))
-        aligned = Scan(vertices=transform.apply(scan.vertices), faces=scan.faces, vertex_colors=scan.vertex_colors)
-        save_scan(self.layout.aligned_scan(scan_id), aligned)
         residual_mm = fit.residuals[fit.inliers] * MM_PER_CANONICAL_UNIT
         write_json(
             self.layout.transform(scan_id),
@@ -248,3 +276,10 @@ class RigidAlignStep:
 
 def read_transform(layout: Layout, scan_id: ScanId) -> Similarity:
     return Similarity.from_json(json.loads(layout.transform(scan_id).read_text()))
+
+
+def load_aligned_scan(layout: Layout, scan_id: ScanId) -> Scan:
+    """The raw scan moved by rigid_align's transform into the landmark frame, where the
+    FLAME fit starts: computed when read, as no stage keeps a second copy of each scan."""
+    scan = load_scan(layout.scan_mesh(scan_id))
+    return dataclasses.replace(scan, vertices=read_transform(layout, scan_id).apply(scan.vertices))

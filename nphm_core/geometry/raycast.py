@@ -37,7 +37,11 @@ class MeshRaycaster:
     cores; a 640 x 640 frame then takes ~0.1 s.
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray | None = None) -> None:
+        """``face_ids``: (F,) the id each of ``faces`` has in a larger mesh (a culled part of
+        it), reported in place of its row; default its row."""
+        self._face_ids = None if face_ids is None else np.asarray(face_ids, dtype=np.int64)
+        self.face_count = len(faces)
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
             o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
@@ -49,12 +53,17 @@ class MeshRaycaster:
         rays = np.concatenate([np.broadcast_to(origins, directions.shape), directions], axis=1)
         result = self._scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)))
         t = result["t_hit"].numpy()
-        face = result["primitive_ids"].numpy().astype(np.int64)
-        uv = result["primitive_uvs"].numpy()
         hit = np.isfinite(t)
-        face[~hit] = -1
+        face = np.full(len(t), -1, dtype=np.int64)
+        face[hit] = self.face_id(result["primitive_ids"].numpy()[hit])
+        uv = result["primitive_uvs"].numpy()
         bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
         return RayHits(t=t, face=face, bary=bary, normal=result["primitive_normals"].numpy())
+
+    def face_id(self, rows: np.ndarray) -> np.ndarray:
+        """The mesh's face ids of the scene's (N,) triangle rows."""
+        rows = rows.astype(np.int64)
+        return rows if self._face_ids is None else self._face_ids[rows]
 
 
 def closest_points(raycaster: MeshRaycaster, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -62,7 +71,7 @@ def closest_points(raycaster: MeshRaycaster, points: np.ndarray) -> tuple[np.nda
     (N,) triangle ids."""
     result = raycaster._scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32)))
     closest = result["points"].numpy().astype(np.float64)
-    return closest, np.linalg.norm(closest - points, axis=1), result["primitive_ids"].numpy().astype(np.int64)
+    return closest, np.linalg.norm(closest - points, axis=1), raycaster.face_id(result["primitive_ids"].numpy())
 
 
 def visible_vertices(

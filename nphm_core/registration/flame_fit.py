@@ -35,9 +35,9 @@ from nphm_core.core.morphable import (
 from nphm_core.core.previews import colour_bar, distance_colours, save_png, side_by_side
 from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.core.runner import ItemRecord, fingerprint, upstream_items
-from nphm_core.core.scan_io import Scan, load_scan, save_scan
+from nphm_core.core.scan_io import Scan, save_scan
 from nphm_core.core.threads import pin_threads
-from nphm_core.frontend.steps import read_lifted, read_transform, read_view
+from nphm_core.frontend.steps import load_aligned_scan, read_lifted, read_transform, read_view
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.similarity import Similarity
@@ -279,7 +279,7 @@ class FlameFitStep:
         pin_threads(self.threads)
         model = template_model(self.layout)
         scan_ids = [ScanId(subject.subject, expression) for expression in self.expressions[subject.subject]]
-        scans = [load_scan(self.layout.aligned_scan(scan_id)) for scan_id in scan_ids]
+        scans = [load_aligned_scan(self.layout, scan_id) for scan_id in scan_ids]
         hair = {}
         for scan_id, scan in zip(scan_ids, scans):
             if self.params.hair_mask == "colour":

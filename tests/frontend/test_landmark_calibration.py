@@ -13,7 +13,7 @@ from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, apply_calibration, calibrate_landmarks
 from nphm_core.frontend.scan_landmarks import scan_landmarks
-from nphm_core.geometry.raycast import MeshRaycaster
+from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
 from nphm_core.sources.config import ScannerParams
@@ -22,10 +22,12 @@ from nphm_core.sources.scanner import SubjectStyle, simulate_scan
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 
-def _plane_scan(similarity: Similarity) -> MeshRaycaster:
-    """The canonical z = 0 plane (a 4 x 4 NPHM-unit square) moved by ``similarity``."""
+def _plane_scan(similarity: Similarity):
+    """The closest points of the canonical z = 0 plane (a 4 x 4 NPHM-unit square) moved by
+    ``similarity``, as :func:`apply_calibration` asks for them."""
     plane = trimesh.creation.box(extents=(4.0, 4.0, 1e-6))
-    return MeshRaycaster(similarity.apply(np.asarray(plane.vertices)), np.asarray(plane.faces))
+    raycaster = MeshRaycaster(similarity.apply(np.asarray(plane.vertices)), np.asarray(plane.faces))
+    return lambda points, bounds: closest_points(raycaster, points)[0]
 
 
 def test_offsets_are_carried_into_the_scans_frame_and_onto_its_surface(rng):

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Callable
 
 import numpy as np
 
@@ -33,7 +34,7 @@ from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.landmarks.detectors import detect_landmarks
 from nphm_core.frontend.landmarks.views import face_similarity
-from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
 
 logger = logging.getLogger(__name__)
@@ -136,7 +137,10 @@ def _mean_offsets(rows: list[np.ndarray]) -> np.ndarray | None:
 
 
 def apply_calibration(
-    lifted: np.ndarray, canonical: np.ndarray, offsets: np.ndarray | None, raycaster: MeshRaycaster
+    lifted: np.ndarray,
+    canonical: np.ndarray,
+    offsets: np.ndarray | None,
+    closest: Callable[[np.ndarray, np.ndarray], np.ndarray],
 ) -> np.ndarray:
     """A scan's lifted landmarks moved by the calibration's offsets, back on its surface.
 
@@ -145,7 +149,10 @@ def apply_calibration(
             where dropped.
         canonical: (68, 3) the template's mean-face landmarks, canonical frame, NPHM units.
         offsets: (68, 3) :meth:`LandmarkCalibration.offsets` for the scan's view, or None.
-        raycaster: the scan's surface.
+        closest: the scan's closest surface points of (M, 3) points, given (M,) upper
+            bounds of their distances (:meth:`ScreenFaces.closest_points
+            <nphm_core.geometry.rasterise.ScreenFaces.closest_points>`, or a ray caster's
+            :func:`~nphm_core.geometry.raycast.closest_points` over the whole scan).
 
     Returns:
         (68, 3) the corrected landmarks (NaN where ``lifted`` is); ``lifted`` itself when
@@ -157,5 +164,8 @@ def apply_calibration(
     moved = lifted + similarity.scale * offsets @ similarity.rotation.T
     seen = np.isfinite(moved).all(axis=1)
     corrected = np.full_like(lifted, np.nan)
-    corrected[seen] = closest_points(raycaster, moved[seen])[0]
+    if seen.any():
+        # Each lifted landmark lies on the surface, so the surface is within its shift.
+        shift = np.linalg.norm(moved[seen] - lifted[seen], axis=1)
+        corrected[seen] = closest(moved[seen], shift)
     return corrected

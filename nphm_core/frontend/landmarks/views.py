@@ -208,7 +208,7 @@ def aim_at_face(
     detector: str,
     min_confidence: float,
     confident: float,
-    raycaster: MeshRaycaster,
+    raycaster: MeshRaycaster | None,
     mirror: bool = False,
 ) -> FoundFace | None:
     """A confident detection on the view along ``frame`` (:func:`head_on_frame` of
@@ -224,8 +224,9 @@ def aim_at_face(
     return FoundFace(detection, image, view, "aimed", face.colours, 0, face.tried + 1, True)
 
 
-def render_view(scan: Scan, view: Camera, colours: bool, params: RenderParams, raycaster: MeshRaycaster) -> Render:
-    """The scan on ``view`` with its colours (the render stage's shading) or grey, fully shaded."""
+def render_view(scan: Scan, view: Camera, colours: bool, params: RenderParams, raycaster: MeshRaycaster | None) -> Render:
+    """The scan on ``view`` with its colours (the render stage's shading) or grey, fully
+    shaded; cast with ``raycaster`` (many views of one scan) or rasterised (None)."""
     if colours:
         return render_scan(scan, view, params.shading, raycaster, params.key_light_deg)
     return render_scan(Scan(vertices=scan.vertices, faces=scan.faces), view, SHADED, raycaster, params.key_light_deg)
@@ -279,9 +280,8 @@ def find_face(
         if frame is None:
             return found[0]
         scan = load()
-        aimed = aim_at_face(
-            scan, found[0], frame, params, detector, min_confidence, confident, MeshRaycaster(scan.vertices, scan.faces), mirror
-        )
+        # One view: rasterised, no ray-casting scene over the whole scan.
+        aimed = aim_at_face(scan, found[0], frame, params, detector, min_confidence, confident, None, mirror)
         return aimed or found[0]
     scan = load()
     raycaster = MeshRaycaster(scan.vertices, scan.faces)
