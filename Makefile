@@ -24,8 +24,12 @@ $(STAMP): requirements/base.txt tools/opencv-shim/pyproject.toml pyproject.toml 
 lint: setup
 	$(BIN)/ruff check nphm_core stages tests bench tools
 
+# Two workers: the suite is mostly one core's work (a single process used 102% of two
+# cores); tests/conftest.py starts the two end-to-end DVC runs first, on different workers.
+TEST_WORKERS ?= 2
+
 test: setup lint
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --maxschedchunk 1 tests
 
 # Every result goes to the DVC remote `store` too (.dvc/config: ~/.cache/nphm-pipeline/dvc-store;
 # point it elsewhere with `dvc remote modify --local store url DIR`), from which `dvc pull`

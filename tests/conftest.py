@@ -11,6 +11,19 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 ICT_DIR = PROJECT_ROOT.parent / "shared" / "data" / "ict-facekit"
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Run the tests marked ``longest`` (end-to-end runs, minutes each) first, each beside
+    one other test: under ``make test``'s ``-n 2 --maxschedchunk 1`` xdist hands every
+    worker its first two tests in this order, so the longest start at once on different
+    workers and the rest fill in around them, instead of one waiting for the other at the end."""
+    slow = [item for item in items if item.get_closest_marker("longest")]
+    quick = [item for item in items if not item.get_closest_marker("longest")]
+    ordered = []
+    for index, item in enumerate(slow):
+        ordered += [item, *quick[index : index + 1]]
+    items[:] = ordered + quick[len(slow) :]
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)

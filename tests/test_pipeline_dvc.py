@@ -74,6 +74,7 @@ TINY = {
     "data.subjects": 4,
     "data.expressions": ["neutral_open", "smile"],
     "data.scanner.vertices": 20000,
+    "landmarks.calibration_heads": 2,
     "flame_fit.iterations": 120,
     "arap_refine.rounds": 3,
     "split.held_out": 1,
@@ -103,6 +104,8 @@ TINY = {
     "evaluate.fit.identity_steps": 5,
     "evaluate.fit.expression_steps": 3,
 }
+REGISTRATION = {**TINY, "data.subjects": 3}
+"""Registration alone needs no split: three subjects, six scans."""
 TRAINING = [
     "sample_sdf",
     "train_pca",
@@ -124,8 +127,9 @@ GIT_IDENTITY = {
 }  # fmt: skip
 
 
+@pytest.mark.longest
 def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
-    root = _project_copy(tmp_path, TINY)
+    root = _project_copy(tmp_path, REGISTRATION)
     _git(root, "init", "-q")
     assert _run(root, "init", "-q").returncode == 0
     result = _run(root, "repro", "arap_refine")
@@ -135,7 +139,7 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
         metrics = json.loads((root / "metrics" / f"{stage}.json").read_text())
         assert metrics.get("seconds_per_scan", metrics.get("seconds_per_subject")) > 0
     landmarks = json.loads((root / "metrics/landmarks.json").read_text())
-    assert landmarks["scans"] == 8 and landmarks["detection_rate"] >= 0.75
+    assert landmarks["scans"] == 6 and landmarks["detection_rate"] >= 0.75
     rigid = json.loads((root / "metrics/rigid_align.json").read_text())
     assert rigid["rotation_error_deg_median"] < 5.0
     assert rigid["scale_error_pct_median"] < 8.0
@@ -150,7 +154,7 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     # A second copy of the project, run later in another folder, writes the same bytes:
     # every output has the same DVC hash (what a shared cache and `dvc pull` rely on).
     (tmp_path / "twin").mkdir()
-    twin = _project_copy(tmp_path / "twin", TINY)
+    twin = _project_copy(tmp_path / "twin", REGISTRATION)
     assert _run(twin, "init", "--no-scm", "-q").returncode == 0
     twin_run = _run(twin, "repro", "arap_refine")
     assert twin_run.returncode == 0, twin_run.stderr[-3000:]
@@ -176,7 +180,7 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     # Forced to run again, acquire reuses every scan: none is simulated again.
     forced = _run(root, "repro", "--force", "--single-item", "acquire")
     assert forced.returncode == 0, forced.stderr[-2000:]
-    assert "reusing 8 finished items, running 0" in forced.stdout + forced.stderr
+    assert "reusing 6 finished items, running 0" in forced.stdout + forced.stderr
 
     # Over to a folder of scans and back, as the README says: the experiment's results and
     # the committed ones both come back from DVC's cache, nothing recomputed.
@@ -190,7 +194,7 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     other = _run(root, "exp", "run", "-n", "theirs", "-S", "data.source=folder", "-S", f"data.root={folder}", "arap_refine")
     assert other.returncode == 0, other.stderr[-3000:]
     assert json.loads((root / "metrics/acquire.json").read_text())["scans"] == 3
-    # The five scans (one whole subject's expression set) the folder lacks left every
+    # The three scans (one whole subject's expression set) the folder lacks left every
     # stage's output: no file of theirs stays to be hashed, read by a metric or passed on.
     theirs = ["000/neutral_open", "000/smile", "001/neutral_open"]
     for stage in STAGES:
@@ -305,6 +309,7 @@ FOLDER = {
 }
 
 
+@pytest.mark.longest
 def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tmp_path):
     scans = tmp_path / "my scans"
     _write_scan_folder(scans, 4, ["neutral_open", "smile"])
