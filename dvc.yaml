@@ -3,6 +3,25 @@
 # partly failed run redoes only what is missing (see nphm_core/core/runner.py). Every
 # command runs the project's interpreter through tools/python, whichever `dvc` started it.
 stages:
+  # The folder source's scans, listed by a stage that checks each entry before opening it:
+  # DVC would hash data.root itself by reading every file, and a FIFO or a link to
+  # /dev/zero there never ends. It runs every time (cheap: hashes are reused while a file's
+  # inode, size and time are unchanged); acquire reruns only when the listing changes.
+  scan_manifest:
+    cmd: tools/python -m stages.scan_manifest
+    always_changed: true
+    deps:
+      - stages/scan_manifest.py
+      - stages/_common.py
+      - nphm_core/core
+      - nphm_core/sources
+    params:
+      - base.threads
+      - data.source
+      - data.root
+    outs:
+      - data/scan_manifest
+
   acquire:
     cmd: tools/python -m stages.acquire
     deps:
@@ -11,9 +30,7 @@ stages:
       - nphm_core/core
       - nphm_core/geometry
       - nphm_core/sources
-      # The folder source's scans (a folder that always exists: `scans/` holds only a
-      # README until a user puts scans there or points data.root elsewhere).
-      - ${data.root}
+      - data/scan_manifest
     params:
       - base.threads
       - base.seed

@@ -9,10 +9,10 @@ from nphm_core.sources.acquire import (
     build_template_model,
     folder_scan_ids,
     reset_ground_truth,
-    resolve_path,
     simulated_scan_ids,
 )
-from nphm_core.sources.config import DataParams
+from nphm_core.sources.config import DataParams, resolve_path
+from nphm_core.sources.folder_manifest import list_folder_cached
 from stages._common import finish, stage_main, start
 
 SECTIONS = {"data": DataParams}
@@ -25,8 +25,11 @@ def main(argv: list[str] | None = None) -> None:
     data, layout, seed = context.sections["data"], context.layout, context.base.seed
     skipped: list[ItemRecord] = []
     if data.source == "folder":
-        items, skipped, folders = folder_scan_ids(resolve_path(layout.root, data.root))
-        work = FolderAcquisition(layout, resolve_path(layout.root, data.root), folders, data.interior, data.clutter)
+        root = resolve_path(layout.root, data.root)
+        # Listed afresh (the hashes are cached), so a run by hand sees the folder as it is now.
+        manifest = list_folder_cached(root, layout.folder_hashes()) if root.is_dir() else None
+        items, skipped, folders = folder_scan_ids(root, manifest)
+        work = FolderAcquisition(layout, root, folders, data.interior, data.clutter, manifest.refused if manifest else {})
     else:
         items = simulated_scan_ids(data)
         work = SimulatedAcquisition(layout, data, seed)

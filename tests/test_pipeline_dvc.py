@@ -158,23 +158,23 @@ def test_dvc_repro_registration_on_tiny_synthetic_set(tmp_path):
     assert _run(twin, "init", "--no-scm", "-q").returncode == 0
     twin_run = _run(twin, "repro", "arap_refine")
     assert twin_run.returncode == 0, twin_run.stderr[-3000:]
-    assert _output_hashes(twin) == _output_hashes(root) and len(_output_hashes(root)) == 2 * len(STAGES)
+    assert _output_hashes(twin) == _output_hashes(root) and len(_output_hashes(root)) == 2 * len(STAGES) + 1
 
-    # Nothing changed: DVC runs nothing.
+    # Nothing changed: DVC runs nothing but the folder listing.
     again = _run(root, "repro", "arap_refine")
-    assert again.returncode == 0 and "Running stage" not in again.stdout
+    assert again.returncode == 0 and _recomputed(again) == []
 
     # Executor settings change no result: nothing is out of date, nothing reruns.
     _set_params(root, {"base.executor.workers": 1})
     assert _changed_stages(root, "arap_refine") == set()
     unchanged = _run(root, "repro", "arap_refine")
-    assert unchanged.returncode == 0 and "Running stage" not in unchanged.stdout
+    assert unchanged.returncode == 0 and _recomputed(unchanged) == []
 
     # One stage's params changed: that stage and every stage after it rerun, none before it.
     _set_params(root, {"rigid_align.inlier_mm": 7.5})
     partial = _run(root, "repro", "arap_refine")
     assert partial.returncode == 0, partial.stderr[-2000:]
-    ran = _ran(partial)
+    ran = _recomputed(partial)
     assert ran == ["rigid_align", "flame_fit", "arap_refine"], ran
 
     # Forced to run again, acquire reuses every scan: none is simulated again.
@@ -235,6 +235,27 @@ def _write_scan_folder(folder: Path, subjects: int, expressions: list[str]) -> N
             scan, _ = simulate_scan(model, model.vertex_colors, shape, expression, pose, style, scanner, rng)
             save_scan(folder / f"person_{subject}" / f"{position:03d}" / "scan.ply", scan)
     (folder / "no_scans_yet").mkdir()  # a subject folder without expression folders
+
+
+@pytest.mark.skipif(not Path("/dev/zero").exists() or not hasattr(os, "mkfifo"), reason="needs /dev/zero and POSIX FIFOs")
+def test_dvc_repro_acquire_refuses_a_fifo_and_a_link_to_dev_zero_in_the_folder(tmp_path):
+    scans = tmp_path / "scans"
+    _write_scan_folder(scans, 2, ["neutral_open"])
+    (scans / "person_1" / "zero").mkdir()
+    (scans / "person_1" / "zero" / "scan.ply").symlink_to("/dev/zero")
+    (scans / "person_1" / "fifo").mkdir()
+    os.mkfifo(scans / "person_1" / "fifo" / "scan.ply")
+    root = _project_copy(tmp_path, {**FOLDER, "data.root": str(scans)})
+    assert _run(root, "init", "--no-scm", "-q").returncode == 0
+    result = _run(root, "repro", "acquire")  # _run's timeout ends a hang as a failure
+    assert result.returncode == 0, result.stderr[-3000:]
+    logged = result.stdout + result.stderr
+    assert "person_1/zero/scan.ply: refused, a symbolic link out of data.root (to /dev/zero)" in logged
+    assert "person_1/fifo/scan.ply: refused, a FIFO, not a file" in logged
+    acquired = json.loads((root / "metrics/acquire.json").read_text())
+    assert acquired["scans"] == 5 and acquired["failed"] == 3, acquired  # and the subject with no expression folder
+    report = json.loads((root / "data/acquire/report.json").read_text())
+    assert {"person_0/000", "person_1/000"} <= {item["item"] for item in report["items"] if item["status"] == "ok"}
 
 
 def _chamfer_mm(vertices: np.ndarray, faces: np.ndarray, target: np.ndarray) -> float:
@@ -407,20 +428,20 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     assert (clone / "dvclive/train_identity/plots/metrics/loss/total.tsv").exists()
     assert _changed_stages(clone) == set()
     rerun = _run(clone, "repro", "evaluate")
-    assert rerun.returncode == 0 and "Running stage" not in rerun.stdout, rerun.stdout[-2000:]
+    assert rerun.returncode == 0 and _recomputed(rerun) == [], rerun.stdout[-2000:]
 
     # A docstring edited in the evaluation code: only the stages that run it are out of date.
     evaluation_code = root / "nphm_core/evaluation/metrics.py"
     evaluation_code.write_text(evaluation_code.read_text().replace('"""', '"""Edited. ', 1))
     assert _changed_stages(root) == {"tune_pca", "evaluate"}
 
-    # One scan replaced in the user's folder: DVC sees the folder change; acquire takes that
-    # scan again and reuses the other seven.
+    # One scan replaced in the user's folder: the listing sees the folder change, DVC runs
+    # acquire, and acquire takes that scan again and reuses the other seven.
     replaced = scans / "person_1" / "001" / "scan.ply"
     replaced.write_bytes((scans / "person_1" / "000" / "scan.ply").read_bytes())
-    assert "acquire" in _changed_stages(root, "acquire")
-    again = _run(root, "repro", "--single-item", "acquire")
+    again = _run(root, "repro", "acquire")
     assert again.returncode == 0, again.stderr[-2000:]
+    assert _ran(again) == ["scan_manifest", "acquire"], _ran(again)
     assert "reusing 7 finished items, running 1" in again.stdout + again.stderr
 
     # More training steps continue from the last checkpoint instead of starting over.
@@ -475,10 +496,16 @@ def _set_params(root: Path, values: dict) -> None:
 
 
 def _changed_stages(root: Path, *targets: str) -> set[str]:
-    """The stages ``dvc status`` reports out of date (``targets`` and the stages before them)."""
+    """The stages ``dvc status`` reports out of date (``targets`` and the stages before them);
+    the folder listing, which runs every time by design, is out of date only with a change."""
     status = _run(root, "status", "--json", *(("--with-deps", *targets) if targets else ()))
     assert status.returncode == 0, status.stderr[-2000:]
-    return set(json.loads(status.stdout or "{}"))
+    return {stage for stage, changes in json.loads(status.stdout or "{}").items() if changes != ["always changed"]}
+
+
+def _recomputed(result: subprocess.CompletedProcess) -> list[str]:
+    """The stages a ``dvc repro`` ran besides the folder listing (which runs every time)."""
+    return [stage for stage in _ran(result) if stage != "scan_manifest"]
 
 
 def _ran(result: subprocess.CompletedProcess) -> list[str]:

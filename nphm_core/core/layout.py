@@ -114,6 +114,16 @@ class Layout:
     def contact_sheet(self, scan: ScanId) -> Path:
         return self.root / "previews" / "inspect" / f"{scan.subject}_{scan.expression}.png"
 
+    # scan_manifest ------------------------------------------------------------------------
+    def folder_manifest(self) -> Path:
+        """The folder source's checked listing (:mod:`nphm_core.sources.folder_manifest`),
+        which ``acquire`` declares to DVC in place of ``data.root``."""
+        return self.stage_dir("scan_manifest") / "manifest.json"
+
+    def folder_hashes(self) -> Path:
+        """This machine's cache of the folder's file hashes, by device, inode, size and time."""
+        return self.run_log(self.folder_manifest()).with_name("hashes.json")
+
     # acquire ------------------------------------------------------------------------------
     def scan_mesh(self, scan: ScanId) -> Path:
         """Raw scan, scanner frame and units, binary PLY with vertex colours."""

@@ -12,7 +12,6 @@ canonical frame. Simulated sources also write ground truth, apart from the scans
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import logging
 import shutil
 from pathlib import Path
@@ -27,19 +26,14 @@ from nphm_core.core.runner import FAILED, ItemRecord
 from nphm_core.core.scan_cleanup import clean_scan
 from nphm_core.core.scan_io import load_scan, save_scan
 from nphm_core.sources.albedo import paint_albedo
-from nphm_core.sources.config import DataParams
+from nphm_core.sources.config import DataParams, resolve_path
 from nphm_core.sources.expressions import EXPRESSIONS, expression_parameters
+from nphm_core.sources.folder_manifest import FolderManifest, list_folder
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan
 
 logger = logging.getLogger(__name__)
 
 SCAN_SUFFIXES = (".ply", ".obj")
-
-
-def resolve_path(root: Path, value: str) -> Path:
-    """A params path: absolute as given, relative ones from the project root."""
-    path = Path(value).expanduser()
-    return path if path.is_absolute() else (root / path).resolve()
 
 
 def build_template_model(data: DataParams, root: Path, seed: int) -> MorphableModel:
@@ -74,9 +68,12 @@ def simulated_scan_ids(data: DataParams) -> list[ScanId]:
     return [ScanId(f"{subject:03d}", name) for subject in range(data.subjects) for name in data.expressions]
 
 
-def folder_scan_ids(root: Path) -> tuple[dict[ScanId, str], list[ItemRecord], dict[str, str]]:
-    """Every ``<subject>/<expression>`` folder under ``root``, failure records for subjects
-    that have no expression folder at all, and the folder of each scan id.
+def folder_scan_ids(
+    root: Path, manifest: FolderManifest | None = None
+) -> tuple[dict[ScanId, str], list[ItemRecord], dict[str, str]]:
+    """Every ``<subject>/<expression>`` folder in the listing of ``root`` (its
+    :class:`FolderManifest`; None lists it now, hashing every file), failure records for subjects that have no expression folder at all, and the
+    folder of each scan id.
 
     A folder name the layout cannot hold (spaces, accents, ...) gets a safe id
     (:func:`~nphm_core.core.layout.safe_name`; ``Zoë Smith/neutral open`` ->
@@ -86,22 +83,24 @@ def folder_scan_ids(root: Path) -> tuple[dict[ScanId, str], list[ItemRecord], di
     when it is acquired.
 
     Returns:
-        items: scan id -> a hash of its folder's files (:func:`folder_content`), so a scan
-            replaced under the same name is acquired again.
+        items: scan id -> a hash of its folder's files (:meth:`FolderManifest.content`),
+            so a scan replaced under the same name is acquired again.
         failed: records of the folders that cannot be acquired.
         folders: ``str(scan id)`` -> the folder's path relative to ``root``.
     """
     if not root.is_dir():
         raise ParamsError(f"params: data.root: {root} is not a folder (expected <subject>/<expression>/scan.ply under it)")
+    manifest = manifest or list_folder(root, {})[0]
     items, failed, folders = {}, [], {}
-    for subject in sorted(path for path in root.iterdir() if path.is_dir()):
-        expressions = sorted(path for path in subject.iterdir() if path.is_dir())
-        subject_id = safe_name(subject.name)
+    subjects = [path for path in manifest.folders if "/" not in path]
+    for subject in subjects:
+        expressions = [path.split("/")[1] for path in manifest.folders if path.count("/") == 1 and path.startswith(f"{subject}/")]
+        subject_id = safe_name(subject)
         if not expressions:
-            failed.append(ItemRecord(f"{subject_id or 'unnamed'}/-", FAILED, f"{subject}: no expression folders (expected <subject>/<expression>/scan.ply)"))
+            failed.append(ItemRecord(f"{subject_id or 'unnamed'}/-", FAILED, f"{root / subject}: no expression folders (expected <subject>/<expression>/scan.ply)"))
         for expression in expressions:
-            relative = f"{subject.name}/{expression.name}"
-            expression_id = safe_name(expression.name)
+            relative = f"{subject}/{expression}"
+            expression_id = safe_name(expression)
             if not subject_id or not expression_id:
                 failed.append(ItemRecord(f"{subject_id or 'unnamed'}/{expression_id or 'unnamed'}", FAILED, f"{root / relative}: no usable id in this folder name; rename it with letters or digits"))
                 continue
@@ -109,20 +108,9 @@ def folder_scan_ids(root: Path) -> tuple[dict[ScanId, str], list[ItemRecord], di
             if str(scan_id) in folders:
                 failed.append(ItemRecord(f"{scan_id}", FAILED, f"{root / relative}: its id {scan_id} is already {root / folders[str(scan_id)]}'s; rename one of them"))
                 continue
-            items[scan_id] = folder_content(root / relative)
+            items[scan_id] = manifest.content(relative)
             folders[str(scan_id)] = relative
     return items, failed, folders
-
-
-def folder_content(folder: Path) -> str:
-    """Hash of the names, sizes and bytes of the files in one expression folder (the scan
-    and any material or texture beside it)."""
-    digest = hashlib.sha256()
-    for path in sorted(p for p in folder.iterdir() if p.is_file()):
-        digest.update(f"{path.name}:{path.stat().st_size}:".encode())
-        with open(path, "rb") as handle:
-            digest.update(hashlib.file_digest(handle, "sha256").digest())
-    return digest.hexdigest()[:16]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,11 +144,16 @@ class FolderAcquisition:
     folders: dict[str, str]  # str(scan id) -> its folder under scans_root (names kept as they are)
     interior: str  # DataParams.interior: drop or keep
     clutter: str  # DataParams.clutter: drop or keep
+    refused: dict[str, str] = dataclasses.field(default_factory=dict)  # FolderManifest.refused: never to open, and why
 
     def __call__(self, scan_id: ScanId) -> dict:
-        folder = self.scans_root / self.folders[str(scan_id)]
-        candidates = [folder / f"scan{suffix}" for suffix in SCAN_SUFFIXES]
-        found = [path for path in candidates if path.exists()]
+        relative = self.folders[str(scan_id)]
+        folder = self.scans_root / relative
+        names = [f"scan{suffix}" for suffix in SCAN_SUFFIXES]
+        for name in names:
+            if f"{relative}/{name}" in self.refused:
+                raise ScanError(f"{folder / name}: refused, {self.refused[f'{relative}/{name}']}")
+        found = [folder / name for name in names if (folder / name).exists()]
         if not found:
             raise ScanError(f"{folder}: no scan.ply or scan.obj in this expression folder")
         scan, dropped = clean_scan(load_scan(found[0]), self.interior, self.clutter, found[0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
@@ -63,3 +64,9 @@ class DataParams(Section):
         "its diagonal (a floor, furniture, background) are cut off at acquire; keep = the scan as it is.",
     )
     scanner: ScannerParams = Field(default_factory=ScannerParams, description="Simulated scanner.")
+
+
+def resolve_path(root: Path, value: str) -> Path:
+    """A params path: absolute as given, relative ones from the project root."""
+    path = Path(value).expanduser()
+    return path if path.is_absolute() else (root / path).resolve()
