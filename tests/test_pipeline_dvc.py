@@ -76,7 +76,7 @@ TINY = {
     "data.scanner.vertices": 20000,
     "landmarks.calibration_heads": 2,
     "flame_fit.iterations": 120,
-    "arap_refine.rounds": 3,
+    "arap_refine.rounds": 2,
     "split.held_out": 1,
     "sample_sdf.face_points": 5000,
     "sample_sdf.non_face_points": 2000,
