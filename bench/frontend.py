@@ -11,7 +11,6 @@ measures how far the landmarks it gives are from the current path's.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -53,7 +52,7 @@ def run(vertices: int, scans: int, source: str, workdir: Path) -> dict:
     }
     previous_steps = {
         "previous_render": _WholeScanRender(layout, steps["render"].params),
-        "previous_backproject": _WholeScanBackproject(**{f.name: getattr(steps["backproject"], f.name) for f in dataclasses.fields(BackprojectStep)}),
+        "previous_backproject": _WholeScanBackproject(layout, BackprojectParams(), "mm", steps["backproject"].calibration),
     }
     seconds: dict[str, list[float]] = {name: [] for name in [*steps, *previous_steps]}
     sizes, landmark_shift_mm = [], []
