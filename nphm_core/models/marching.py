@@ -8,8 +8,9 @@ inside, and faces are wound so that their normals point towards positive values.
 
 :func:`extract_mesh_dense` evaluates every lattice point. :func:`extract_mesh` evaluates
 a coarse lattice first and then, level by level, only the cells that may hold the
-surface, and returns the same mesh as the dense extraction whenever the SDF is
-``lipschitz``-Lipschitz.
+surface, and traces the surface on the final lattice; it returns the same mesh as the
+dense extraction whenever the SDF is ``lipschitz``-Lipschitz and every piece of the
+surface separates two points of the last-but-one lattice (see below).
 
 Resolution rule of the coarse-to-fine extraction: the lattices are nested, each level
 halving the spacing, so ``resolution - 1`` must equal ``(coarse_resolution - 1) * 2**levels``
@@ -20,19 +21,36 @@ Why the coarse-to-fine mesh equals the dense one. The Lewiner marching cubes out
 cell depends only on the values at that cell's 8 corners: the case index on the signs
 (``value > 0``), edge vertices, ambiguity tests and centre vertices on the values. Cells
 whose corners all have the same sign emit nothing. So the mesh is unchanged if (a) every
-lattice point keeps its sign and (b) every corner of a cell with mixed signs keeps its
-value. A cell of spacing ``h`` (diagonal ``d = |h|``) contains no zero of ``f`` when its
-corners all satisfy ``f > t`` or all ``f < -t`` with ``t = lipschitz * (d / 2 + 2 * eps)``:
-every point ``p`` of the closed cell is within ``d / 2`` of a corner ``c``, so
-``|f(p) - f(c)| <= lipschitz * d / 2 < |f(c)|``; ``eps`` bounds how far the float32 points
-the SDF actually receives are from the exact lattice points. Such a cell is not refined;
-all others are split into 8 and every point of the finer lattice inside them is
-evaluated. A mixed cell of the final lattice therefore lies in a refined cell at every
-level and all its corners are evaluated (b). A point that is never evaluated lies in a
-cell that was not refined at some level; it gets the multilinear interpolation of the
-coarser level, an average of values on the smallest edge, face or cell of that coarser
-lattice holding it, all of which carry the cell's strict sign (a). Values exactly 0 never
-pass the test, so zeros are always refined around.
+cell that is mixed on the lattice handed to marching cubes has all its corners evaluated
+and (b) every cell mixed on the dense lattice is among them.
+
+Up to the last-but-one lattice, cells are pruned by the Lipschitz bound. A cell of spacing
+``h`` (diagonal ``d = |h|``) contains no zero of ``f`` when its corners all satisfy
+``f > t`` or all ``f < -t`` with ``t = lipschitz * (d / 2 + 2 * eps)``: every point ``p``
+of the closed cell is within ``d / 2`` of a corner ``c``, so ``|f(p) - f(c)| <=
+lipschitz * d / 2 < |f(c)|``; ``eps`` bounds how far the float32 points the SDF actually
+receives are from the exact lattice points. Such a cell is not refined; all others are
+split into 8 and every point of the finer lattice inside them is evaluated. A point that
+is never evaluated lies in a cell that was not refined at some level; it gets the
+multilinear interpolation of the coarser level, an average of values on the smallest
+edge, face or cell of that coarser lattice holding it, all of which carry the cell's
+strict sign. Values exactly 0 never pass the test, so zeros are always refined around.
+On the last-but-one lattice every cell with corners of both signs thus has exact corners.
+
+The final level, where a band of Lipschitz-refined cells would cost most of the
+evaluations, is traced instead: the corners of the cells that are mixed on the
+interpolated final lattice are evaluated, then, until nothing changes, the missing
+corners of every cell that is mixed on the current values (exact where evaluated,
+interpolated elsewhere). That ends with (a). For (b): marching-cubes triangles of
+neighbouring cells meet on lattice edges whose ends differ in sign, and every cell holding
+such an edge is mixed, so once one edge of a connected piece of the dense mesh has exact
+ends the closure reaches all of its cells. Such an edge is found for every piece that
+separates two corners ``a > 0 >= b`` of a cell of the last-but-one lattice (exact, from
+the pruning above): the interpolated midpoint ``m`` of that edge differs in sign from
+``a`` or ``b``, so the half-edge on that side is a seed and ``m`` is evaluated; then
+``(a, m)`` or ``(m, b)`` changes sign with exact ends. A piece that separates no two
+such points, a closed bubble or sliver inside one cell of that lattice, is the one thing
+the tracing can miss.
 """
 from __future__ import annotations
 
@@ -173,26 +191,24 @@ def extract_mesh(
     evaluated = np.ones(values.shape, dtype=bool)
     evaluations = values.size
 
-    for level in range(levels):
+    for level in range(levels - 1):
         half_diagonal = 0.5 * stride * float(np.linalg.norm(final_spacing))
         threshold = _float32_at_least(lipschitz * (half_diagonal + 2.0 * coordinate_error))
         refined_cells = _cells_to_refine(values, evaluated, threshold)
         stride //= 2
         level_axes = tuple(axis[::stride] for axis in final_axes)
         values = _upsample(values)
-        evaluated = _points_of_cells(refined_cells)
-        # Even-index points are the coarser lattice's corners of refined cells: known.
-        new_points = evaluated.copy()
-        new_points[::2, ::2, ::2] = False
-        new_indices = np.flatnonzero(new_points)
-        for start in range(0, new_indices.size, batch_points):
-            batch = new_indices[start : start + batch_points]
-            np.put(values, batch, _evaluate(sdf, level_axes, values.shape, batch))
-        evaluations += new_indices.size
+        evaluated = _coarse_points_on_fine(evaluated)
+        new_points = _points_of_cells(refined_cells) & ~evaluated
+        evaluations += _evaluate_into(values, np.flatnonzero(new_points), sdf, level_axes, batch_points)
+        evaluated |= new_points
         _LOG.debug(
             "level %d/%d: %d of %d cells refined, %d new points on the %d^3 lattice",
-            level + 1, levels, int(refined_cells.sum()), refined_cells.size, new_indices.size, values.shape[0],
+            level + 1, levels, int(refined_cells.sum()), refined_cells.size, int(new_points.sum()), values.shape[0],
         )
+    if levels:
+        values, traced = _trace_final_level(values, evaluated, sdf, final_axes, batch_points)
+        evaluations += traced
     _LOG.info(
         "coarse-to-fine %d^3 from %d^3: %d evaluations (%.1fx fewer than dense)",
         resolution, coarse_resolution, evaluations, resolution**3 / evaluations,
@@ -293,6 +309,79 @@ def _evaluate(sdf: SdfFunction, axes, shape: tuple[int, int, int], flat_indices:
     if non_finite:
         raise ValueError(f"sdf returned {non_finite} non-finite values (NaN or inf) for {flat_indices.size} points")
     return values
+
+
+def _evaluate_into(values: np.ndarray, flat_indices: np.ndarray, sdf: SdfFunction, axes, batch_points: int) -> int:
+    """Write the SDF at the lattice points with these flat indices into ``values``, in
+    batches; returns how many points were evaluated."""
+    for start in range(0, flat_indices.size, batch_points):
+        batch = flat_indices[start : start + batch_points]
+        np.put(values, batch, _evaluate(sdf, axes, values.shape, batch))
+    return int(flat_indices.size)
+
+
+def _trace_final_level(
+    coarse_values: np.ndarray, coarse_evaluated: np.ndarray, sdf: SdfFunction, axes, batch_points: int
+) -> tuple[np.ndarray, int]:
+    """The final lattice, exact at every corner of its mixed cells (module docstring).
+
+    Args:
+        coarse_values: (n, n, n) float32 values of the last-but-one lattice.
+        coarse_evaluated: (n, n, n) bool, True where they hold the SDF itself.
+        sdf: the SDF function.
+        axes: per-axis float64 coordinates of the final (2n-1)^3 lattice.
+        batch_points: most points per ``sdf`` call.
+
+    Returns:
+        (2n-1, 2n-1, 2n-1) float32 values and the number of points evaluated.
+    """
+    values = _upsample(coarse_values)
+    seeds = _mixed_cells(values)
+    known = _coarse_points_on_fine(coarse_evaluated)
+    pending = _corners_of_cells(seeds) & ~known
+    evaluations, rounds = 0, 0
+    while True:
+        indices = np.flatnonzero(pending)
+        if indices.size == 0:
+            break
+        evaluations += _evaluate_into(values, indices, sdf, axes, batch_points)
+        known |= pending
+        rounds += 1
+        # Only cells with a corner just evaluated can have become mixed: look at those.
+        changed = np.unravel_index(indices, values.shape)
+        low = [max(int(axis.min()) - 1, 0) for axis in changed]
+        high = [min(int(axis.max()) + 2, size) for axis, size in zip(changed, values.shape)]
+        block = tuple(slice(a, b) for a, b in zip(low, high))
+        pending = np.zeros(values.shape, dtype=bool)
+        pending[block] = _corners_of_cells(_mixed_cells(values[block])) & ~known[block]
+    _LOG.debug(
+        "final level traced: %d seed cells, %d points in %d rounds on the %d^3 lattice",
+        int(seeds.sum()), evaluations, rounds, values.shape[0],
+    )
+    return values, evaluations
+
+
+def _coarse_points_on_fine(mask: np.ndarray) -> np.ndarray:
+    """(2n-1, 2n-1, 2n-1) bool: a (n, n, n) lattice's mask on the 2x finer lattice, False
+    at the new points."""
+    fine = np.zeros(tuple(2 * size - 1 for size in mask.shape), dtype=bool)
+    fine[::2, ::2, ::2] = mask
+    return fine
+
+
+def _mixed_cells(values: np.ndarray) -> np.ndarray:
+    """(n-1, n-1, n-1) bool cells whose corners are not all of one sign (``> 0`` or not),
+    the cells marching cubes emits triangles for."""
+    positive = values > 0
+    return ~(_all_corners(positive) | _all_corners(~positive))
+
+
+def _corners_of_cells(cells: np.ndarray) -> np.ndarray:
+    """(n, n, n) bool points that are a corner of a True cell of (n-1, n-1, n-1) ``cells``."""
+    corners = np.zeros(tuple(size + 1 for size in cells.shape), dtype=bool)
+    for dx, dy, dz in itertools.product((0, 1), repeat=3):
+        corners[dx : dx + cells.shape[0], dy : dy + cells.shape[1], dz : dz + cells.shape[2]] |= cells
+    return corners
 
 
 def _float32_at_least(value: float) -> np.float32:

@@ -124,8 +124,8 @@ def test_coarse_to_fine_equals_dense_with_exact_zeros_and_anisotropic_bounds():
 
 def test_coarse_to_fine_saves_evaluations_on_sphere():
     refined = extract_mesh(sphere_sdf, CUBE_MIN, CUBE_MAX, 129)
-    # Measured 12.4x (172,441 of 2,146,689 points).
-    assert 129**3 / refined.evaluations > 8.0
+    # Measured 19.2x (111,701 of 2,146,689 points; 12.4x before the final level was traced).
+    assert 129**3 / refined.evaluations > 15.0
 
 
 def test_coarse_to_fine_finds_sphere_inside_one_coarse_cell():
@@ -139,6 +139,43 @@ def test_coarse_to_fine_finds_sphere_inside_one_coarse_cell():
     # Control: with the Lipschitz constant under-estimated the pruning drops the sphere.
     missed = extract_mesh(tiny_sphere, CUBE_MIN, CUBE_MAX, 129, coarse_resolution=5, lipschitz=0.5)
     assert len(missed.faces) == 0
+
+
+def test_tracing_misses_only_a_bubble_that_separates_no_coarser_points():
+    # The last-but-one lattice (65 points, spacing 1/32) has a cell centred on c; a sphere
+    # of radius 0.02 around c holds no point of it (the nearest is sqrt(3)/64 = 0.027
+    # away) but holds c itself, a point of the final lattice: dense meshes it, tracing
+    # cannot seed it. Beside a large sphere, that one is still meshed as dense meshes it.
+    centre = np.array([0.25, 0.25, 0.25]) + 1.0 / 64
+
+    def bubble(points):
+        return sphere_sdf(points, centre, 0.02)
+
+    assert len(extract_mesh_dense(bubble, CUBE_MIN, CUBE_MAX, 129).faces) > 0
+    assert len(extract_mesh(bubble, CUBE_MIN, CUBE_MAX, 129, coarse_resolution=5).faces) == 0
+
+    def bubble_and_sphere(points):
+        return np.minimum(bubble(points), sphere_sdf(points, (-0.3, -0.2, -0.1), 0.4))
+
+    dense = extract_mesh_dense(bubble_and_sphere, CUBE_MIN, CUBE_MAX, 129)
+    traced = extract_mesh(bubble_and_sphere, CUBE_MIN, CUBE_MAX, 129, coarse_resolution=5)
+    large_only = extract_mesh_dense(lambda p: sphere_sdf(p, (-0.3, -0.2, -0.1), 0.4), CUBE_MIN, CUBE_MAX, 129)
+    assert len(dense.faces) > len(large_only.faces)
+    assert_same_mesh(traced, large_only)
+
+
+def test_tracing_follows_the_surface_out_of_the_seed_cells():
+    # The tilted thin ellipsoid leaves the mixed cells of the 65-lattice in places: the
+    # closure needs a second round of evaluations there (one sdf call per round).
+    calls = []
+
+    def counting_ellipsoid(points):
+        calls.append(len(points))
+        return thin_ellipsoid_sdf(points)
+
+    traced = extract_mesh(counting_ellipsoid, CUBE_MIN, CUBE_MAX, 129, coarse_resolution=33, batch_points=10**7)
+    assert len(calls) >= 4  # the 33-lattice, the 65-level band, then at least two rounds
+    assert_same_mesh(traced, extract_mesh_dense(thin_ellipsoid_sdf, CUBE_MIN, CUBE_MAX, 129))
 
 
 def test_coarse_to_fine_single_level_is_dense():
