@@ -92,9 +92,12 @@ def folder_scan_ids(
         raise ParamsError(f"params: data.root: {root} is not a folder (expected <subject>/<expression>/scan.ply under it)")
     manifest = manifest or list_folder(root, {})[0]
     items, failed, folders = {}, [], {}
-    subjects = [path for path in manifest.folders if "/" not in path]
-    for subject in subjects:
-        expressions = [path.split("/")[1] for path in manifest.folders if path.count("/") == 1 and path.startswith(f"{subject}/")]
+    expressions_of: dict[str, list[str]] = {path: [] for path in manifest.folders if "/" not in path}
+    for path in manifest.folders:
+        if path.count("/") == 1:
+            subject, expression = path.split("/")
+            expressions_of.setdefault(subject, []).append(expression)
+    for subject, expressions in expressions_of.items():
         subject_id = safe_name(subject)
         if not expressions:
             failed.append(ItemRecord(f"{subject_id or 'unnamed'}/-", FAILED, f"{root / subject}: no expression folders (expected <subject>/<expression>/scan.ply)"))

@@ -12,6 +12,7 @@ are unchanged, so a run over thousands of scans reads only what changed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -56,25 +57,33 @@ class FolderManifest:
         """A hash of the names, sizes and hashes of the files directly in ``folder`` (links
         by their targets' content), so a scan replaced under the same name reads as new."""
         digest = hashlib.sha256()
-        for name, entry in sorted(self._entries_in(folder).items()):
+        for name, entry in sorted(self._files_by_folder.get(folder, {}).items()):
             digest.update(f"{name}:{entry['size']}:{entry['sha256']}:".encode())
         return digest.hexdigest()[:16]
 
     def refused_in(self, folder: str) -> dict[str, str]:
         """The refused entries directly in ``folder``: name -> why."""
-        prefix = f"{folder}/"
-        return {path[len(prefix):]: why for path, why in self.refused.items() if path.startswith(prefix) and "/" not in path[len(prefix):]}
+        return dict(self._refused_by_folder.get(folder, {}))
 
-    def _entries_in(self, folder: str) -> dict[str, dict]:
-        prefix = f"{folder}/"
-        entries = {}
+    @functools.cached_property
+    def _files_by_folder(self) -> dict[str, dict[str, dict]]:
+        """folder -> {name: file entry} of the files and links to files directly in it,
+        built once: a listing of thousands of scan folders is looked up once per scan."""
+        grouped: dict[str, dict[str, dict]] = {}
         for path in [*self.files, *self.links]:
-            name = path[len(prefix):]
-            if path.startswith(prefix) and "/" not in name:
-                target = self.links.get(path, path)
-                if target in self.files:
-                    entries[name] = self.files[target]
-        return entries
+            target = self.links.get(path, path)
+            if target in self.files:
+                folder, _, name = path.rpartition("/")
+                grouped.setdefault(folder, {})[name] = self.files[target]
+        return grouped
+
+    @functools.cached_property
+    def _refused_by_folder(self) -> dict[str, dict[str, str]]:
+        grouped: dict[str, dict[str, str]] = {}
+        for path, why in self.refused.items():
+            folder, _, name = path.rpartition("/")
+            grouped.setdefault(folder, {})[name] = why
+        return grouped
 
 
 def list_folder(root: Path, known_hashes: dict[str, str]) -> tuple[FolderManifest, dict[str, str]]:
