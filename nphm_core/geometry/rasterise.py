@@ -4,7 +4,8 @@ rasterisation, and the faces that can matter to a few pixels or a few small ball
 Ray casting a frame pays for a bounding-volume hierarchy over the whole mesh first (~3 s
 at 3.3M faces on two cores, for a 0.1 s cast). Rasterising visits each triangle once and
 tests only the pixel centres inside its screen box; a handful of rays (a face's landmarks)
-needs a hierarchy over the few hundred faces whose screen box holds their pixels. Both
+needs a hierarchy over only the faces whose screen box holds their pixels (a few
+thousand to ~100k of a 3.3M-face scan, by how far the rays or balls reach). Both
 give the full ray cast's answer, up to float rounding and which of two triangles sharing
 an edge a pixel centre on that edge reports.
 
@@ -12,6 +13,8 @@ Camera convention (OpenCV, as :mod:`nphm_core.core.render`): ``x_cam = R x_world
 pixel ``(u, v) = K x_cam / z``, (0, 0) the centre of the top-left pixel.
 """
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -25,6 +28,20 @@ culling always keeps it (its screen box means nothing)."""
 CHUNK_FACES = 1 << 18
 """Faces handled per pass: each pass's temporaries (a few MB) are reused from the heap,
 where whole-mesh arrays would be fresh pages on every call."""
+
+
+class _FaceCells(NamedTuple):
+    """Each face's screen box as the flat indices of its four corners in a summed-area
+    table, (F,) int32 each; whether the face is wholly in front of the camera, (F,) bool;
+    its depth range, (F,) float64 each, camera frame, world units."""
+
+    low_low: np.ndarray
+    low_high: np.ndarray
+    high_low: np.ndarray
+    high_high: np.ndarray
+    in_front: np.ndarray
+    depth_min: np.ndarray
+    depth_max: np.ndarray
 
 
 class ScreenFaces:
@@ -165,12 +182,12 @@ class ScreenFaces:
         table = np.zeros((self.height + 3, self.width + 3), dtype=np.int64)
         table[1:, 1:] = mask.cumsum(axis=0).cumsum(axis=1)
 
-        low_low, low_high, high_low, high_high, in_front = self._cells()[:5]
+        cells = self._cells()
         flat = table.ravel()
-        covered = flat.take(high_high) - flat.take(low_high) - flat.take(high_low) + flat.take(low_low)
-        return np.flatnonzero((covered > 0) | ~in_front)
+        covered = flat.take(cells.high_high) - flat.take(cells.low_high) - flat.take(cells.high_low) + flat.take(cells.low_low)
+        return np.flatnonzero((covered > 0) | ~cells.in_front)
 
-    def _cells(self) -> tuple[np.ndarray, ...]:
+    def _cells(self) -> _FaceCells:
         """Each face's screen box as the flat indices of its four corners in a summed-area
         table (pixel + 1, clipped to one pixel outside the image; the high ends one past),
         whether it is wholly in front of the camera, and its depth range; computed once
@@ -187,11 +204,11 @@ class ScreenFaces:
                     np.maximum(np.maximum(depths[0], depths[1]), depths[2]),
                 )):  # fmt: skip
                     part.append(value)
-            u0, v0, u1, v1, *rest = (np.concatenate(part) for part in parts)
+            u0, v0, u1, v1, in_front, depth_min, depth_max = (np.concatenate(part) for part in parts)
             row = np.int32(self.width + 3)
             # Flat indices of the box's four corners in the table (rows v, columns u).
             corners = [(v.astype(np.int32) * row + u) for v, u in ((v0, u0), (v0, u1), (v1, u0), (v1, u1))]
-            self._cell_boxes = (*corners, *rest)
+            self._cell_boxes = _FaceCells(*corners, in_front, depth_min, depth_max)
         return self._cell_boxes
 
     def raycaster_through(self, pixels: np.ndarray, margin_px: float = 1.0) -> MeshRaycaster:
@@ -220,11 +237,11 @@ class ScreenFaces:
         reach = focal * (radii[:, None] + np.abs(cam[:, :2]) * radii[:, None] / cam[:, 2:3]) / near[:, None] + 1.0
         chosen = self.faces_over(np.concatenate([centre - reach, centre + reach], axis=1))
         # And within the balls' depths: a face reaching no ball's [z - r, z + r] meets no ball.
-        low, high = self._cells()[5:]
+        cells = self._cells()
         start, end = _merged(near, cam[:, 2] + radii)
-        slab = np.searchsorted(start, high[chosen], side="right") - 1
-        keep = (slab >= 0) & (low[chosen] <= end[np.maximum(slab, 0)])
-        return self._raycaster(chosen[keep | ~self._cells()[4][chosen]])
+        slab = np.searchsorted(start, cells.depth_max[chosen], side="right") - 1
+        meets_a_ball = (slab >= 0) & (cells.depth_min[chosen] <= end[np.maximum(slab, 0)])
+        return self._raycaster(chosen[meets_a_ball | ~cells.in_front[chosen]])
 
     def closest_points(self, points: np.ndarray, bounds: np.ndarray, start_px: float = 4.0) -> np.ndarray:
         """The closest surface point of each of (N, 3) world ``points``, given (N,) upper
