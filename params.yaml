@@ -238,7 +238,7 @@ evaluate:
     symmetry_regularisation: 0.01
     expression_regularisation: 0.0001
     root_iterations: 2
-    batch_points: 0
+    batch_points: 2500          # of evaluate.points per neural fit step (docs/method.md: half the fit time)
     linear_iterations: 15
     linear_landmark_weight: 1.0
     cutoff_mm: 10.0
