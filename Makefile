@@ -86,6 +86,7 @@ bench: setup
 	if [ -f $(ICT_NPZ) ]; then $(BIN)/python -m bench.frontend --source ict --out bench/results/frontend_ict.json && \
 	$(BIN)/python -m bench.kit_landmarks --out bench/results/kit_landmarks.json; \
 	else echo "ICT-FaceKit not found at $(ICT_NPZ): ICT benchmark skipped"; fi
+	$(BIN)/python -m bench.scaleout --out bench/results/scaleout.json
 
 clean-data:
 	rm -rf data metrics previews dvclive
