@@ -87,6 +87,7 @@ bench: setup
 	$(BIN)/python -m bench.kit_landmarks --out bench/results/kit_landmarks.json; \
 	else echo "ICT-FaceKit not found at $(ICT_NPZ): ICT benchmark skipped"; fi
 	$(BIN)/python -m bench.scaleout --out bench/results/scaleout.json
+	$(BIN)/python tools/bench_tables.py
 
 clean-data:
 	rm -rf data metrics previews dvclive
