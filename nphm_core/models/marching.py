@@ -9,8 +9,10 @@ inside, and faces are wound so that their normals point towards positive values.
 :func:`extract_mesh_dense` evaluates every lattice point. :func:`extract_mesh` evaluates
 a coarse lattice first and then, level by level, only the cells that may hold the
 surface, and traces the surface on the final lattice; it returns the same mesh as the
-dense extraction whenever the SDF is ``lipschitz``-Lipschitz and every piece of the
-surface separates two points of the last-but-one lattice (see below).
+dense extraction whenever the SDF is ``lipschitz``-Lipschitz and every connected piece of
+the surface separates two neighbouring points of the last-but-one lattice (see below): a
+detached piece thinner than that lattice's spacing everywhere (a small bubble, or a thin
+sheet passing between its points) may be missed; a thin part of a larger piece is not.
 
 Resolution rule of the coarse-to-fine extraction: the lattices are nested, each level
 halving the spacing, so ``resolution - 1`` must equal ``(coarse_resolution - 1) * 2**levels``
@@ -49,8 +51,10 @@ separates two corners ``a > 0 >= b`` of a cell of the last-but-one lattice (exac
 the pruning above): the interpolated midpoint ``m`` of that edge differs in sign from
 ``a`` or ``b``, so the half-edge on that side is a seed and ``m`` is evaluated; then
 ``(a, m)`` or ``(m, b)`` changes sign with exact ends. A piece that separates no two
-such points, a closed bubble or sliver inside one cell of that lattice, is the one thing
-the tracing can miss.
+such points is the one thing the tracing can miss: one whose every part is thinner than
+the last-but-one spacing, with all of that lattice's points on one side of it (a closed
+bubble inside one cell, a detached sheet between two of its planes). Thin parts of a
+piece that is seeded elsewhere are reached by the closure.
 """
 from __future__ import annotations
 
@@ -150,8 +154,10 @@ def extract_mesh(
     halves the spacing level by level up to ``resolution``, evaluating only the cells
     that may hold the surface (see the module docstring for the rule and the proof).
     The result equals :func:`extract_mesh_dense` (same vertices and faces, bitwise)
-    whenever ``|sdf(p) - sdf(q)| <= lipschitz * |p - q|`` on the lattice points; a
-    true SDF has Lipschitz constant 1, a learned one may exceed it.
+    whenever ``|sdf(p) - sdf(q)| <= lipschitz * |p - q|`` on the lattice points (a true
+    SDF has Lipschitz constant 1, a learned one may exceed it) and every connected piece
+    of the surface has points of the last-but-one lattice on both sides; a detached piece
+    thinner than that lattice's spacing everywhere may be missed.
 
     Args:
         sdf: maps (N, 3) float32 points to (N,) float32 signed distances, negative inside;

@@ -141,7 +141,7 @@ def test_coarse_to_fine_finds_sphere_inside_one_coarse_cell():
     assert len(missed.faces) == 0
 
 
-def test_tracing_misses_only_a_bubble_that_separates_no_coarser_points():
+def test_tracing_misses_only_detached_pieces_that_separate_no_coarser_points():
     # The last-but-one lattice (65 points, spacing 1/32) has a cell centred on c; a sphere
     # of radius 0.02 around c holds no point of it (the nearest is sqrt(3)/64 = 0.027
     # away) but holds c itself, a point of the final lattice: dense meshes it, tracing
@@ -156,6 +156,14 @@ def test_tracing_misses_only_a_bubble_that_separates_no_coarser_points():
 
     def bubble_and_sphere(points):
         return np.minimum(bubble(points), sphere_sdf(points, (-0.3, -0.2, -0.1), 0.4))
+
+    # A detached sheet 0.01 thick between two planes of that lattice, across the whole box.
+    def sheet(points):
+        q = np.abs(points.astype(np.float64) - [1.0 / 64, 0.0, 0.0]) - [0.005, 0.5, 0.5]
+        return (np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)).astype(np.float32)
+
+    assert len(extract_mesh_dense(sheet, CUBE_MIN, CUBE_MAX, 129).faces) > 10000
+    assert len(extract_mesh(sheet, CUBE_MIN, CUBE_MAX, 129, coarse_resolution=33).faces) == 0
 
     dense = extract_mesh_dense(bubble_and_sphere, CUBE_MIN, CUBE_MAX, 129)
     traced = extract_mesh(bubble_and_sphere, CUBE_MIN, CUBE_MAX, 129, coarse_resolution=5)
