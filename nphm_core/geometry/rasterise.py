@@ -79,7 +79,7 @@ class ScreenFaces:
         k = self.intrinsics
         self.u = (k[0, 0] * cam[0] + k[0, 1] * cam[1] + k[0, 2] * cam[2]) / safe
         self.v = (k[1, 0] * cam[0] + k[1, 1] * cam[1] + k[1, 2] * cam[2]) / safe
-        self._cell_boxes: tuple[np.ndarray, ...] | None = None
+        self._cell_boxes: _FaceCells | None = None
 
     def _chunks(self):
         """(first face id, its three corner-id arrays) per pass of :data:`CHUNK_FACES` faces."""
