@@ -52,7 +52,7 @@ class EvaluateFitParams(Section):
         2, ge=1, description="Newton iterations of the canonical-correspondence search per step (warm-started)."
     )
     batch_points: int = Field(
-        0, ge=0, description="Points per neural fit step, a fresh random subset each step; 0 uses all of them."
+        2500, ge=0, description="Points per neural fit step, a fresh random subset each step; 0 uses all of them."
     )
     linear_iterations: int = Field(15, ge=1, description="Correspondence rounds of the PCA fits.")
     linear_landmark_weight: float = Field(
