@@ -305,6 +305,12 @@ def main() -> None:
     if args.train_rank is not None:
         train_rank(args.train_rank, args.steps, args.out)
         return
+    if not any(record.ok for record in read_report(Layout(PROJECT), "acquire").records):
+        logger.warning("%s: no acquired scans (run `make repro` first); scale-out benchmark skipped", PROJECT / "data" / "acquire")
+        return
+    if not any(record.ok for record in read_report(Layout(PROJECT), "sample_sdf").records):
+        logger.warning("%s: no sampled subjects (run `make repro` first); scale-out benchmark skipped", PROJECT / "data" / "sample_sdf")
+        return
     pin_threads(THREADS)
     scheduler = args.scheduler or parse_section(load_params_file(PROJECT / "params.yaml"), "base", BaseParams).executor.scheduler
     with tempfile.TemporaryDirectory(prefix="nphm-scaleout-", dir=args.workdir) as workdir:
