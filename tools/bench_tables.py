@@ -337,14 +337,18 @@ def regenerate(doc: str, results: Results) -> tuple[str, list[str]]:
 def check_lines(doc: str, results: Results, doc_name: str = "docs/benchmarks.md") -> list[str]:
     """One line per table of :data:`TABLES` that ``doc`` has out of date or lacks; none when it matches."""
     _, stale = regenerate(doc, results)
-    present = {found["name"] for found in _BLOCK.finditer(doc)}
     lines = [
         f"{doc_name}: table {name!r} is out of date with {shown(results.folder)}/{', '.join(TABLES[name].files)};"
         " run `python tools/bench_tables.py`"
         for name in stale
     ]
-    lines += [f"{doc_name}: table {name!r} has no <!-- bench-table: {name} --> markers" for name in TABLES if name not in present]
-    return lines
+    return lines + missing_marker_lines(doc, doc_name)
+
+
+def missing_marker_lines(doc: str, doc_name: str) -> list[str]:
+    """One line per table of :data:`TABLES` whose markers ``doc`` lacks (so it is never rendered)."""
+    present = {found["name"] for found in _BLOCK.finditer(doc)}
+    return [f"{doc_name}: table {name!r} has no <!-- bench-table: {name} --> markers" for name in TABLES if name not in present]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -366,7 +370,10 @@ def main(argv: list[str] | None = None) -> int:
             with atomic_path(args.doc) as tmp:
                 tmp.write_text(text)
         print(f"bench_tables: {shown(args.doc)}: {len(stale)} table(s) rewritten{': ' + ', '.join(stale) if stale else ''}")
-        return 0
+        missing = missing_marker_lines(doc, shown(args.doc))
+        for line in missing:
+            print(line)
+        return 1 if missing else 0
     except (TableError, OSError) as error:
         print(f"bench_tables: {error}", file=sys.stderr)
         return 2
