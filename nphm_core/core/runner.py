@@ -29,6 +29,7 @@ from nphm_core.core.errors import ScanError, WriteError
 from nphm_core.core.layout import Layout, ScanId, SubjectId
 from nphm_core.core.params import ExecutorParams, Section
 from nphm_core.core.process import hold_folder, start_pool_worker
+from nphm_core.core.threads import pin_threads, pinned_threads
 
 logger = logging.getLogger(__name__)
 
@@ -307,6 +308,13 @@ def _run_one(work: Callable[[Any], dict | None], item: Any, item_fingerprint: st
     return ItemRecord(str(item), status, reason, time.perf_counter() - start, values, item_fingerprint, outputs, mtimes)
 
 
+def _run_pinned(work: Callable[[Any], dict | None], item: Any, item_fingerprint: str, threads: int | None) -> ItemRecord:
+    """:func:`_run_one` with the stage's thread count pinned first (None: as the worker is)."""
+    if threads is not None:
+        pin_threads(threads)
+    return _run_one(work, item, item_fingerprint)
+
+
 def _portable(layout: Layout, record: ItemRecord) -> ItemRecord:
     """``record`` with paths relative to the project root (outputs, and a reason naming a
     file of the project), so that two clones write the same record."""
@@ -520,9 +528,14 @@ def _dispatch_pool(todo: Todo, work: Callable, workers: int, finish: Callable, p
 def _dispatch_dask(todo: Todo, work: Callable, address: str, finish: Callable, progress: tqdm) -> None:
     from distributed import Client, as_completed
 
+    # Dask's workers did not start from this process: each item pins the stage's thread
+    # count itself, as pool workers inherit it (a result repeats to the bit only for one count).
+    threads = pinned_threads()
     with Client(address) as client:
         items = [item for item, _ in todo]
-        futures = client.map(_run_one, [work] * len(todo), items, [fp for _, fp in todo], pure=False)
+        futures = client.map(
+            _run_pinned, [work] * len(todo), items, [fp for _, fp in todo], [threads] * len(todo), pure=False
+        )
         by_key = {future.key: item for future, item in zip(futures, items)}
         for future in as_completed(futures):
             item = by_key[future.key]

@@ -32,3 +32,9 @@ def pin_threads(count: int) -> None:
         torch.set_num_threads(count)  # also when it already is count: this turns MKL's dynamic mode off
     threadpoolctl.threadpool_limits(count)
     logger.debug("threads pinned to %d", count)
+
+
+def pinned_threads() -> int | None:
+    """The count :func:`pin_threads` last set in this process (or its launcher), None if none."""
+    value = os.environ.get(THREAD_VARIABLES[0], "")
+    return int(value) if value.isdigit() and int(value) > 0 else None

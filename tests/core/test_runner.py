@@ -21,6 +21,7 @@ from nphm_core.core.runner import (
     run_stage,
     split_timings,
 )
+from nphm_core.core.threads import THREAD_VARIABLES
 
 ITEMS = [ScanId(f"{i:03d}", "neutral_open") for i in range(6)]
 
@@ -175,6 +176,29 @@ def test_dask_cluster_runs_items(tmp_path):
         )
     assert report.summary() == {"ok": 4, "failed": 2, "skipped": 0}
     assert {r.item: r.values for r in report.records}["005/neutral_open"] == {"square": 25}
+
+
+@dataclasses.dataclass(frozen=True)
+class TorchThreads:
+    """The thread count torch computes with where the item runs."""
+
+    def __call__(self, scan: ScanId) -> dict:
+        import torch
+
+        return {"threads": torch.get_num_threads()}
+
+
+def test_dask_worker_processes_compute_with_the_stage_thread_count(tmp_path, monkeypatch):
+    distributed = pytest.importorskip("distributed", reason="dask distributed is part of the environment")
+    # Dask's nannies start workers with one thread; a stage pinned to two (what
+    # pin_threads(2) leaves in the environment) must get two there, as in its pool.
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        monkeypatch.setenv(THREAD_VARIABLES[0], "2")
+        report = run_stage(
+            "toy", Layout(tmp_path), TorchThreads(), "fp", ExecutorParams(workers=1, scheduler=cluster.scheduler_address),
+            items=ITEMS[:2],
+        )  # fmt: skip
+    assert [record.values for record in report.records] == [{"threads": 2}, {"threads": 2}]
 
 
 def test_fingerprint_is_stable_and_sensitive():
