@@ -117,8 +117,8 @@ def test_a_missing_file_is_one_line_naming_it(tmp_path, capsys):
 
 def test_a_marker_naming_no_table_is_an_error(tmp_path):
     results = bench_tables.Results(results_folder(tmp_path, registration=REGISTRATION))
-    with pytest.raises(bench_tables.TableError, match="'scaleout': no such table"):
-        bench_tables.regenerate("<!-- bench-table: scaleout -->\n<!-- /bench-table -->\n", results)
+    with pytest.raises(bench_tables.TableError, match="'no-such-table': no such table"):
+        bench_tables.regenerate("<!-- bench-table: no-such-table -->\n<!-- /bench-table -->\n", results)
 
 
 def test_own_scans_shows_each_scan_where_they_differ(tmp_path):

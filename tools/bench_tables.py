@@ -304,12 +304,49 @@ class Table:
     """The result files it reads (named in ``--check``'s lines)."""
 
 
+def scaleout(results: Results) -> list[str]:
+    """``scaleout.json``: ``stage``, ``scans``, of ``stage_runs.{in_process, pool, dask}``
+    ``slots``, ``wall_seconds``, ``scans_per_second``, ``speed_up``, ``work_seconds_per_scan``
+    and ``overhead_seconds_per_scan``; ``cluster.start_seconds``; of
+    ``training.{nproc_1, nproc_2}`` ``points_per_second`` and ``speed_up`` (2 only); and
+    ``projection.hours`` for each worker count it holds."""
+    name = "scaleout.json"
+    stage, scans = results.get(name, "stage"), count(results.number(name, "scans"))
+    modes = (("in_process", "one process"), ("pool", "local pool"), ("dask", "Dask scheduler + worker processes"))
+    lines = header(
+        f"{stage}, {scans} scans", "slots", "wall s", "scans/s", "speed-up", "work s per scan", "overhead s per scan"
+    )
+    for key, label in modes:
+        run = ("stage_runs", key)
+        lines.append(row(
+            label, count(results.number(name, *run, "slots")), fixed(results.number(name, *run, "wall_seconds")),
+            fixed(results.number(name, *run, "scans_per_second")), f"{fixed(results.number(name, *run, 'speed_up'))}x",
+            fixed(results.number(name, *run, "work_seconds_per_scan")),
+            fixed(results.number(name, *run, "overhead_seconds_per_scan"), 3),
+        ))  # fmt: skip
+    lines.append(row(
+        "identity training, points/s", "1 / 2 processes",
+        f"{count(results.number(name, 'training', 'nproc_1', 'points_per_second'))} / "
+        f"{count(results.number(name, 'training', 'nproc_2', 'points_per_second'))}",
+        "", f"{fixed(results.number(name, 'training', 'nproc_2', 'speed_up'))}x", "", "",
+    ))  # fmt: skip
+    hours = results.get(name, "projection", "hours")
+    workers = sorted(hours, key=int)
+    lines += ["", *header("paper's 3,700 scans (255 subjects), hours on N workers", *(f"N = {n}" for n in workers))]
+    lines.append(row(
+        "render .. arap_refine and flame_fit, at the default run's per-item seconds, Dask overhead added",
+        *(fixed(results.number(name, "projection", "hours", n)) for n in workers),
+    ))  # fmt: skip
+    return lines
+
+
 TABLES: dict[str, Table] = {
     "frontend": Table(frontend, ("frontend.json", "frontend_ict.json")),
     "registration": Table(registration, ("registration.json",)),
     "model": Table(model, ("identity_network.json", "marching.json")),
     "identity-spread": Table(identity_spread, ("identity_spread.json",)),
     "own-scans": Table(own_scans, ("own_scans.json",)),
+    "scaleout": Table(scaleout, ("scaleout.json",)),
 }
 """marker name -> its table."""
 
