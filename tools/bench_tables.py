@@ -324,12 +324,11 @@ def scaleout(results: Results) -> list[str]:
             fixed(results.number(name, *run, "work_seconds_per_scan")),
             fixed(results.number(name, *run, "overhead_seconds_per_scan"), 3),
         ))  # fmt: skip
-    lines.append(row(
-        "identity training, points/s", "1 / 2 processes",
-        f"{count(results.number(name, 'training', 'nproc_1', 'points_per_second'))} / "
-        f"{count(results.number(name, 'training', 'nproc_2', 'points_per_second'))}",
-        "", f"{fixed(results.number(name, 'training', 'nproc_2', 'speed_up'))}x", "", "",
-    ))  # fmt: skip
+    lines += ["", *header("identity training under torchrun", "processes", "points/s", "speed-up")]
+    for processes in (1, 2):
+        run = ("training", f"nproc_{processes}")
+        speed_up = f"{fixed(results.number(name, *run, 'speed_up'))}x" if processes > 1 else "1.00x"
+        lines.append(row("", str(processes), count(results.number(name, *run, "points_per_second")), speed_up))
     hours = results.get(name, "projection", "hours")
     workers = sorted(hours, key=int)
     lines += ["", *header("paper's 3,700 scans (255 subjects), hours on N workers", *(f"N = {n}" for n in workers))]
