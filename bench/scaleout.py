@@ -61,10 +61,11 @@ TRAINING_INPUTS = ("acquire", "arap_refine", "sample_sdf")
 
 def project_copy(folder: Path, stages: tuple[str, ...]) -> Layout:
     """A fresh project root whose ``data/<stage>`` link to the project's (read only)."""
+    layout, project = Layout(folder), Layout(PROJECT)
     for stage in stages:
-        (folder / "data").mkdir(parents=True, exist_ok=True)
-        (folder / "data" / stage).symlink_to(PROJECT / "data" / stage, target_is_directory=True)
-    return Layout(folder)
+        layout.stage_dir(stage).parent.mkdir(parents=True, exist_ok=True)
+        layout.stage_dir(stage).symlink_to(project.stage_dir(stage), target_is_directory=True)
+    return layout
 
 
 # The per-scan stage ---------------------------------------------------------------------------
@@ -229,7 +230,8 @@ def train_rank(root: Path, steps: int, out: Path) -> None:
 def projection(overhead_per_item: float, per_stage_seconds: float, start_seconds: float) -> dict:
     """Hours for the paper's scans on each of :data:`PROJECTED_WORKERS` from the default run's
     per-item seconds (``metrics/<stage>.json``) plus the measured Dask overheads."""
-    metrics = {stage: json.loads((PROJECT / "metrics" / f"{stage}.json").read_text()) for stage in PER_SCAN_STAGES + PER_SUBJECT_STAGES}
+    project = Layout(PROJECT)
+    metrics = {stage: json.loads(project.metrics(stage).read_text()) for stage in PER_SCAN_STAGES + PER_SUBJECT_STAGES}
     seconds = {stage: metrics[stage]["seconds_per_scan"] for stage in PER_SCAN_STAGES}
     seconds |= {stage: metrics[stage]["seconds_per_subject"] for stage in PER_SUBJECT_STAGES}
     items = np.array([PAPER_SCANS] * len(PER_SCAN_STAGES) + [PAPER_SUBJECTS] * len(PER_SUBJECT_STAGES))
@@ -305,12 +307,11 @@ def main() -> None:
     if args.train_rank is not None:
         train_rank(args.train_rank, args.steps, args.out)
         return
-    if not any(record.ok for record in read_report(Layout(PROJECT), "acquire").records):
-        logger.warning("%s: no acquired scans (run `make repro` first); scale-out benchmark skipped", PROJECT / "data" / "acquire")
-        return
-    if not any(record.ok for record in read_report(Layout(PROJECT), "sample_sdf").records):
-        logger.warning("%s: no sampled subjects (run `make repro` first); scale-out benchmark skipped", PROJECT / "data" / "sample_sdf")
-        return
+    project = Layout(PROJECT)
+    for stage in ("acquire", "sample_sdf"):  # what the stage runs and the training read
+        if not any(record.ok for record in read_report(project, stage).records):
+            logger.warning("%s: no items done (run `make repro` first); scale-out benchmark skipped", project.stage_dir(stage))
+            return
     pin_threads(THREADS)
     scheduler = args.scheduler or parse_section(load_params_file(PROJECT / "params.yaml"), "base", BaseParams).executor.scheduler
     with tempfile.TemporaryDirectory(prefix="nphm-scaleout-", dir=args.workdir) as workdir:
