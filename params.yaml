@@ -105,6 +105,8 @@ sample_sdf:
   pairs_per_scan: 20000
   normal_offsets: [0.01, 0.002]
   held_back_share: 0.1
+  posed_face_points: 20000
+  posed_non_face_points: 5000
 
 # The neural models, small so that `make repro` trains on 2 cores; the paper's sizes are
 # PAPER_IDENTITY and PAPER_EXPRESSION in nphm_core/models/config.py (and each key's --help).

@@ -81,6 +81,8 @@ TINY = {
     "sample_sdf.face_points": 5000,
     "sample_sdf.non_face_points": 2000,
     "sample_sdf.pairs_per_scan": 2000,
+    "sample_sdf.posed_face_points": 2000,
+    "sample_sdf.posed_non_face_points": 500,
     "nphm.identity.anchors": 12,
     "nphm.identity.hidden": 16,
     "npm.identity.hidden": 32,

@@ -1,8 +1,8 @@
 """A toy training set for the training tests: subjects that are spheres of different radii.
 
 Writes, under a project root, what the training stages read: the registration topology,
-each subject's registrations (an icosphere; the posed one moves its face region) and
-aligned scan, then runs the real ``sample_sdf`` step on them.
+each subject's registrations (an icosphere; the posed one moves its face region, by
+FACE_SHIFT) and aligned scans (the registrations themselves), then runs the real ``sample_sdf`` step on them.
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ from nphm_core.models.training import CodeTable, Distributed, Trainer
 
 RADII = (0.30, 0.34, 0.38, 0.42)
 EXPRESSIONS = ("neutral_open", "smile")
+FACE_SHIFT = np.array([0.0, -0.02, 0.01])
+"""Translation of the face region of each posed registration, NPHM units."""
 SMALL_NETWORK = IdentityModelParams(
     global_dim=8,
     local_dim=4,
@@ -50,13 +52,16 @@ def sphere_project(root: Path, radii=RADII) -> tuple[Layout, list[SubjectId]]:
         subject = SubjectId(f"{index:03d}")
         subjects.append(subject)
         neutral = unit * radius
-        posed = neutral + face_mask[:, None] * np.array([0.0, -0.02, 0.01])
+        posed = neutral + face_mask[:, None] * FACE_SHIFT
         for expression, vertices in zip(EXPRESSIONS, (neutral, posed)):
-            save_scan(layout.registration(ScanId(subject.subject, expression)), Scan(vertices=vertices, faces=faces))
-        neutral_scan = ScanId(subject.subject, EXPRESSIONS[0])
-        save_scan(layout.scan_mesh(neutral_scan), Scan(vertices=neutral, faces=faces))
-        write_json(layout.canonical_transform(neutral_scan), Similarity(1.0, np.eye(3), np.zeros(3)).to_json())
-    params = SampleSdfParams(face_points=2000, non_face_points=1000, pairs_per_scan=1000, face_distance_mm=20.0)
+            scan_id = ScanId(subject.subject, expression)
+            save_scan(layout.registration(scan_id), Scan(vertices=vertices, faces=faces))
+            save_scan(layout.scan_mesh(scan_id), Scan(vertices=vertices, faces=faces))
+            write_json(layout.canonical_transform(scan_id), Similarity(1.0, np.eye(3), np.zeros(3)).to_json())
+    params = SampleSdfParams(
+        face_points=2000, non_face_points=1000, pairs_per_scan=1000, face_distance_mm=20.0,
+        posed_face_points=2000, posed_non_face_points=1000,
+    )  # fmt: skip
     step = SampleSdfStep(layout, params, 0, {s.subject: EXPRESSIONS for s in subjects}, {s.subject: EXPRESSIONS[0] for s in subjects})
     for subject in subjects:
         step(subject)

@@ -213,6 +213,11 @@ class Layout:
         rows shuffled; ``part`` is ``face`` or ``non_face``."""
         return self.subject_dir("sample_sdf", subject) / f"surface_{part}.npy"
 
+    def posed_surface_samples(self, subject: SubjectId) -> Path:
+        """(E, N, 6) float32 [point, normal] on each registered expression's scan (the
+        manifest's order), canonical frame, NPHM units, face and non-face rows shuffled."""
+        return self.subject_dir("sample_sdf", subject) / "surface_posed.npy"
+
     def expression_pairs(self, subject: SubjectId) -> Path:
         """(E, P, 6) float32 [neutral point, posed point] per expression, rows shuffled."""
         return self.subject_dir("sample_sdf", subject) / "pairs.npy"

@@ -54,6 +54,19 @@ class SampleSdfParams(Section):
     held_back_share: float = Field(
         0.1, ge=0.0, lt=0.9, description="Share of each scan's pairs kept out of training for the expression metric."
     )
+    posed_face_points: int = Field(
+        20000,
+        ge=100,
+        le=100_000_000,
+        description="Surface points with normals on the face region of every registered expression's scan "
+        "(the posed-space supervision of the backward-deformation baseline).",
+    )
+    posed_non_face_points: int = Field(
+        5000,
+        ge=100,
+        le=100_000_000,
+        description="Surface points with normals elsewhere on every registered expression's scan.",
+    )
 
 
 class IdentityModelParams(Section):

@@ -9,6 +9,10 @@ taken on the neutral and on the posed registration with the same barycentrics an
 same offset. Half of each block is sampled by area on the neutral registration, half on
 the posed one ("both directions"), so neither side's stretched regions are starved.
 
+Posed space (for the backward-deformation baseline): points with normals on every
+registered expression's scan, split into face and non-face the same way against that
+expression's registration, one block per expression.
+
 Every array is a plain ``.npy`` file with shuffled rows: a training step reads a random
 subset through a memory map (:class:`SubjectSamples`) without loading the rest, and the
 supervision of thousands of subjects stays a few files each.
@@ -110,6 +114,45 @@ def canonical_expressions(
     return names, skipped
 
 
+def surface_parts(
+    layout: Layout,
+    scan_id: ScanId,
+    face_vertices: np.ndarray,
+    counts: dict[str, int],
+    face_distance_mm: float,
+    rng: np.random.Generator,
+) -> tuple[dict[str, np.ndarray], float]:
+    """Surface samples of one aligned scan, split by distance to its registration's face.
+
+    Args:
+        layout: where the scan is.
+        scan_id: the scan (its canonical-frame mesh is read).
+        face_vertices: (M, 3) the face-region vertices of the scan's registration,
+            canonical frame, NPHM units.
+        counts: points per part (``face``, ``non_face``).
+        face_distance_mm: a triangle whose centroid is nearer the face vertices is face.
+        rng: the random draws.
+
+    Returns:
+        (part -> (count, 6) float32 [point, normal], the share of triangles on the face).
+
+    Raises:
+        ScanError: a part has no surface.
+    """
+    scan = load_canonical_scan(layout, scan_id)
+    centroids = scan.vertices[scan.faces].mean(axis=1)
+    distance = cKDTree(face_vertices).query(centroids, workers=-1)[0] * MM_PER_CANONICAL_UNIT
+    on_face = distance < face_distance_mm
+    parts = {}
+    for part, mask in (("face", on_face), ("non_face", ~on_face)):
+        try:
+            samples = sample_surface(scan.vertices, scan.faces, counts[part], rng, face_mask=mask)
+        except ValueError as error:
+            raise ScanError(f"{layout.scan_mesh(scan_id)}: no {part} surface to sample ({error})") from None
+        parts[part] = np.concatenate([samples.points, samples.normals], axis=1).astype(np.float32)
+    return parts, float(on_face.mean())
+
+
 @dataclasses.dataclass(frozen=True)
 class SampleSdfStep:
     """Picklable per-subject work of the ``sample_sdf`` stage.
@@ -138,20 +181,10 @@ class SampleSdfStep:
         }
         neutral = registrations[canonical_name]
 
-        scan = load_canonical_scan(layout, canonical)
-        centroids = scan.vertices[scan.faces].mean(axis=1)
-        distance = cKDTree(neutral[face_mask]).query(centroids, workers=-1)[0] * MM_PER_CANONICAL_UNIT
-        on_face = distance < params.face_distance_mm
         counts = {"face": params.face_points, "non_face": params.non_face_points}
-        for part, mask in (("face", on_face), ("non_face", ~on_face)):
-            try:
-                samples = sample_surface(scan.vertices, scan.faces, counts[part], rng, face_mask=mask)
-            except ValueError as error:
-                raise ScanError(f"{layout.scan_mesh(canonical)}: no {part} surface to sample ({error})") from None
-            write_npy(
-                layout.surface_samples(subject, part),
-                np.concatenate([samples.points, samples.normals], axis=1).astype(np.float32),
-            )
+        parts, face_share = surface_parts(layout, canonical, neutral[face_mask], counts, params.face_distance_mm, rng)
+        for part, samples in parts.items():
+            write_npy(layout.surface_samples(subject, part), samples)
 
         pairs = np.stack(
             [
@@ -162,6 +195,17 @@ class SampleSdfStep:
             ]
         )
         write_npy(layout.expression_pairs(subject), pairs)
+        # Drawn after the canonical samples and the pairs, so that adding them left those as they were.
+        posed_counts = {"face": params.posed_face_points, "non_face": params.posed_non_face_points}
+        posed = []
+        for name in expressions:
+            posed_parts, _ = surface_parts(
+                layout, ScanId(subject.subject, name), registrations[name][face_mask], posed_counts,
+                params.face_distance_mm, rng,
+            )  # fmt: skip
+            block = np.concatenate(list(posed_parts.values()))
+            posed.append(block[rng.permutation(len(block))])
+        write_npy(layout.posed_surface_samples(subject), np.stack(posed))
         held_back = int(round(params.held_back_share * params.pairs_per_scan))
         write_json(
             layout.sample_manifest(subject),
@@ -169,6 +213,7 @@ class SampleSdfStep:
                 "canonical_expression": canonical_name,
                 "expressions": list(expressions),
                 "surface_points": counts,
+                "posed_surface_points": posed_counts,
                 "pairs_per_scan": params.pairs_per_scan,
                 "training_pairs": params.pairs_per_scan - held_back,
                 "held_back_pairs": held_back,
@@ -176,7 +221,7 @@ class SampleSdfStep:
         )
         displacement = np.linalg.norm(pairs[:, :, 3:] - pairs[:, :, :3], axis=2).mean(axis=1) * MM_PER_CANONICAL_UNIT
         return {
-            "face_share": float(on_face.mean()),
+            "face_share": face_share,
             "expressions": len(expressions),
             "mean_displacement_mm": {name: float(d) for name, d in zip(expressions, displacement)},
         }
@@ -201,10 +246,15 @@ class SubjectSamples:
             raise ValueError(f"{manifest_path}: missing or unreadable sample manifest ({error})") from None
         self.surface = {part: self._open(self.layout.surface_samples(self.subject, part), 2) for part in SURFACE_PARTS}
         self.pairs = self._open(self.layout.expression_pairs(self.subject), 3)
-        if self.pairs.shape[0] != len(self.manifest["expressions"]):
-            raise ValueError(
-                f"{self.layout.expression_pairs(self.subject)}: {self.pairs.shape[0]} expression blocks, manifest lists {len(self.manifest['expressions'])}"
-            )
+        self.posed = self._open(self.layout.posed_surface_samples(self.subject), 3)
+        for path, array in (
+            (self.layout.expression_pairs(self.subject), self.pairs),
+            (self.layout.posed_surface_samples(self.subject), self.posed),
+        ):
+            if array.shape[0] != len(self.manifest["expressions"]):
+                raise ValueError(
+                    f"{path}: {array.shape[0]} expression blocks, manifest lists {len(self.manifest['expressions'])}"
+                )
 
     @staticmethod
     def _open(path, ndim: int) -> np.ndarray:
@@ -230,6 +280,12 @@ class SubjectSamples:
         array = self.surface[part]
         rows = np.sort(rng.choice(len(array), size=count, replace=count > len(array)))
         return self._rows(array, self.layout.surface_samples(self.subject, part), rows)
+
+    def posed_surface_points(self, expression: int, count: int, rng: np.random.Generator) -> np.ndarray:
+        """(count, 6) random [point, normal] rows on the scan of one expression (posed space)."""
+        array = self.posed[expression]
+        rows = np.sort(rng.choice(len(array), size=count, replace=count > len(array)))
+        return self._rows(array, self.layout.posed_surface_samples(self.subject), rows)
 
     def training_pairs(self, expression: int, count: int, rng: np.random.Generator) -> np.ndarray:
         """(count, 6) random [neutral, posed] rows of one expression, held-back rows excluded."""

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
-from toy_training import sphere_project
+from toy_training import EXPRESSIONS, FACE_SHIFT, sphere_project
 
 from nphm_core.core.atomic import write_json
 from nphm_core.core.layout import Layout, SubjectId
@@ -52,6 +52,20 @@ def test_identity_samples_lie_on_the_scan_and_split_into_face_and_rest(tmp_path)
     np.testing.assert_allclose(
         moved, np.broadcast_to([0.0, -0.02, 0.01], moved.shape), atol=1e-5
     )  # face region moved rigidly
+
+
+def test_posed_samples_lie_on_each_expressions_scan(tmp_path):
+    """One block per expression in the manifest's order; the smile block on the moved face cap."""
+    layout, subjects = sphere_project(tmp_path, radii=(0.3,))
+    samples = SubjectSamples(layout, subjects[0])
+    manifest = json.loads(layout.sample_manifest(subjects[0]).read_text())
+    assert samples.posed.shape == (2, 3000, 6) and manifest["posed_surface_points"] == {"face": 2000, "non_face": 1000}
+    neutral, smile = (samples.posed_surface_points(manifest["expressions"].index(name), 3000, np.random.default_rng(0)) for name in EXPRESSIONS)
+    assert np.abs(np.linalg.norm(neutral[:, :3], axis=1) - 0.3).max() < 0.01
+    cap = smile[:, 2] > 0.3 * 0.3 + 0.03  # well inside the moved face region
+    assert cap.sum() > 1000
+    assert np.abs(np.linalg.norm(smile[cap, :3] - FACE_SHIFT, axis=1) - 0.3).max() < 0.01
+    assert np.abs(np.linalg.norm(smile[cap, :3], axis=1) - 0.3).mean() > 0.005  # not the neutral sphere
 
 
 def test_split_holds_out_the_last_subjects_in_sorted_order():
