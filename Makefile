@@ -55,6 +55,7 @@ ICT_PROTOCOL := -S data.source=ict -S data.ict_path=$(abspath $(ICT_NPZ)) -S dat
 	-S 'data.expressions=[neutral_open,smile,brow_raise,mouth_open,jaw_left]' \
 	-S nphm.identity.hidden=128 -S nphm.identity.global_dim=64 -S nphm.identity.local_dim=32 \
 	-S npm.identity.hidden=384 -S nphm.expression.hidden=256 -S npm.expression.hidden=256 \
+	-S imface.expression.hidden=256 \
 	-S train_identity.optimiser.steps=2000 -S train_identity.optimiser.halve_every=700 \
 	-S train_identity.batch_subjects=8 -S train_expression.optimiser.steps=2000 \
 	-S train_expression.optimiser.halve_every=700 -S train_expression.batch_scans=16 \

@@ -452,6 +452,47 @@ stages:
       - metrics/train_expression_npm.json:
           cache: false
 
+  # ImFace-style: a backward deformation into NPM's identity network (--model imface).
+  train_expression_imface:
+    cmd: tools/python -m stages._torchrun --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model imface
+    deps:
+      - stages/train_expression.py
+      - stages/_common.py
+      - stages/_training.py
+      - stages/_torchrun.py
+      - nphm_core/core
+      - nphm_core/geometry
+      - nphm_core/models
+      - data/sample_sdf
+      - data/train_identity_npm
+    params:
+      - base.threads
+      - base.seed
+      - base.device
+      - train_expression.optimiser.steps
+      - train_expression.optimiser.learning_rate
+      - train_expression.optimiser.weight_decay
+      - train_expression.optimiser.code_learning_rate
+      - train_expression.optimiser.halve_every
+      - train_expression.optimiser.grad_clip
+      - train_expression.optimiser.code_init_std
+      - train_expression.optimiser.code_max_norm
+      - train_expression.optimiser.processes
+      - train_expression.batch_scans
+      - train_expression.pairs
+      - train_expression.correspondence_weight
+      - train_expression.code_weight
+      - train_expression.backward
+      - imface.expression
+    outs:
+      - data/train_expression_imface:
+          persist: true
+      - dvclive/train_expression_imface:
+          persist: true
+    metrics:
+      - metrics/train_expression_imface.json:
+          cache: false
+
   evaluate:
     cmd: tools/python -m stages.evaluate
     deps:
@@ -499,4 +540,6 @@ plots:
   - dvclive/train_expression/plots/metrics:
       x: step
   - dvclive/train_expression_npm/plots/metrics:
+      x: step
+  - dvclive/train_expression_imface/plots/metrics:
       x: step

@@ -160,6 +160,15 @@ npm:                         # NPM: one global identity MLP and one global defor
     skip_layer: 2
     softplus_beta: 100.0
 
+imface:                      # ImFace-style: a backward deformation into NPM's identity network
+  expression:
+    expression_dim: 32
+    identity_dim: 16
+    hidden: 128
+    layers: 4
+    skip_layer: 2
+    softplus_beta: 100.0
+
 train_pca:
   identity_components: 100
   expression_components: 100
@@ -219,6 +228,9 @@ train_expression:
   pairs: 1000
   correspondence_weight: 100.0
   code_weight: 0.00005
+  backward:                   # --model imface only
+    surface_points: 500
+    surface_weight: 1.0
 
 evaluate:
   methods: [nphm, npm, global_pca, local_pca, flame]

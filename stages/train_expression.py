@@ -1,5 +1,6 @@
-"""Stage ``train_expression``: the forward deformation network and per-scan expression
-codes of a model (``--model nphm`` or ``--model npm``), its identity model frozen.
+"""Stage ``train_expression``: the deformation network and per-scan expression codes of a
+model (``--model nphm`` or ``--model npm``: forward; ``--model imface``: backward, into
+NPM's identity), its identity model frozen.
 
 Run directly or under ``torchrun --nproc-per-node N -m stages.train_expression``.
 """
@@ -10,7 +11,12 @@ import logging
 
 from nphm_core.core.atomic import write_json
 from nphm_core.core.runner import fingerprint
-from nphm_core.models.config import MODEL_SECTIONS, TrainExpressionParams
+from nphm_core.models.config import (
+    BACKWARD_MODELS,
+    EXPRESSION_MODEL_SECTIONS,
+    TrainExpressionParams,
+    identity_model_name,
+)
 from nphm_core.models.train_expression import expression_training_metrics, train_expression_model
 from nphm_core.models.train_identity import load_identity_model
 from stages._common import stage_main, start
@@ -25,12 +31,15 @@ SECTIONS = {"train_expression": TrainExpressionParams}
 
 @stage_main
 def main(argv: list[str] | None = None) -> None:
-    context = start("train_expression", __doc__, SECTIONS, argv, model_sections=MODEL_SECTIONS)
+    context = start("train_expression", __doc__, SECTIONS, argv, model_sections=EXPRESSION_MODEL_SECTIONS)
     layout, params, model = context.layout, context.sections["train_expression"], context.model
     with training_session("train_expression", context, layout.training_dir("expression", model)) as distributed:
-        identity = load_identity_model(layout, model, distributed.device)
+        identity = load_identity_model(layout, identity_model_name(model), distributed.device)
+        run_params = params.result_dump(run_identity=True)
+        if model not in BACKWARD_MODELS:
+            del run_params["backward"]  # a forward model does not read it
         run = fingerprint(
-            params.result_dump(run_identity=True), context.sections["model"].expression, context.base.seed, context.computation, identity.fingerprint
+            run_params, context.sections["model"].expression, context.base.seed, context.computation, identity.fingerprint
         )
         network, codes, data, result = train_expression_model(
             layout, model, context.sections["model"].expression, params, identity, context.base.seed, distributed, run

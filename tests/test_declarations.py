@@ -13,7 +13,7 @@ from conftest import PROJECT_ROOT
 from nphm_core.core.params import SECTION_NAMES, BaseParams, Section, result_keys
 from nphm_core.core.pipeline import code_deps, entry_module, import_closure, stage_entries
 from nphm_core.models.config import (
-    MODEL_SECTIONS,
+    EXPRESSION_MODEL_SECTIONS,
     PAPER_EXPRESSION,
     PAPER_IDENTITY,
     ExpressionModelParams,
@@ -30,7 +30,7 @@ def stage_sections(entry: dict) -> dict[str, type[Section]]:
     words = entry["cmd"].split()
     if "--model" in words:
         model = words[words.index("--model") + 1]
-        sections[model] = MODEL_SECTIONS[model]
+        sections[model] = EXPRESSION_MODEL_SECTIONS[model]
     return sections
 
 

@@ -88,6 +88,7 @@ TINY = {
     "npm.identity.hidden": 32,
     "nphm.expression.hidden": 32,
     "npm.expression.hidden": 32,
+    "imface.expression.hidden": 32,
     "train_identity.optimiser.steps": 6,
     "train_identity.optimiser.checkpoint_every": 3,
     "train_identity.batch_subjects": 2,
@@ -115,6 +116,7 @@ TRAINING = [
     "train_identity_npm",
     "train_expression",
     "train_expression_npm",
+    "train_expression_imface",
 ]
 
 
@@ -367,7 +369,7 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     assert inspected.returncode == 0, inspected.stderr[-2000:]
     assert "arap_refine, from the scan alone" in inspected.stdout and "face_beyond_1mm_share" in inspected.stdout
 
-    # The model stages: supervision, baselines, both neural models, through torchrun.
+    # The model stages: supervision, baselines, the neural models, through torchrun.
     for stage in TRAINING:
         assert f"Running stage '{stage}'" in result.stdout
     identity = json.loads((root / "metrics/train_identity.json").read_text())
@@ -377,6 +379,8 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     assert npm["final_loss"]["anchors"] == 0.0 and npm["final_loss"]["symmetry"] == 0.0
     expression = json.loads((root / "metrics/train_expression.json").read_text())
     assert expression["scans"] == 6 and expression["held_back_error_mm_mean"] > 0
+    backward = json.loads((root / "metrics/train_expression_imface.json").read_text())
+    assert backward["direction"] == "backward" and set(backward["final_loss"]) == {"correspondence", "surface", "code", "total"}
     assert (root / "dvclive/train_identity/plots/metrics/loss/total.tsv").exists()
     assert (root / "previews/train_identity/samples.png").exists()
     plots = _run(root, "plots", "show", "--json")

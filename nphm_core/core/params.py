@@ -122,7 +122,7 @@ def select(section: Section, keys: list[str]) -> dict:
 
 SECTION_NAMES = (
     "base", "data", "render", "landmarks", "backproject", "rigid_align", "flame_fit", "arap_refine", "split",
-    "sample_sdf", "nphm", "npm", "train_pca", "tune_pca", "train_identity", "train_expression", "evaluate",
+    "sample_sdf", "nphm", "npm", "imface", "train_pca", "tune_pca", "train_identity", "train_expression", "evaluate",
 )  # fmt: skip
 """Every top-level section of ``params.yaml`` (``tests/test_declarations.py`` checks it
 against the stages' schemas): a section of another name is a typo, not one to ignore."""

@@ -1,4 +1,5 @@
-"""Fitting a trained neural head model (NPHM or NPM) to a sparse point cloud (paper sec. 5).
+"""Fitting a trained neural head model (NPHM, NPM or the ImFace-style baseline) to a sparse
+point cloud (paper sec. 5).
 
 An unseen person is observed as a sparse, partial point cloud (a single frontal depth map)
 in the canonical frame, NPHM units. The networks stay fixed; only latent codes move.
@@ -15,7 +16,8 @@ in the canonical frame, NPHM units. The networks stay fixed; only latent codes m
       mean_i |SDF_id(x_c,i)| + lambda_ex ||z_ex||^2,    x_c,i + F_ex(x_c,i; z_ex) = x_obs,i,
 
   i.e. the observed points pulled back to the canonical space must lie on the neutral
-  surface.
+  surface. With a backward deformation (:func:`fit_backward_expression`) the pull-back
+  is the network itself, x_c,i = x_obs,i + B(x_obs,i; z_ex), evaluated directly.
 - Jointly (:func:`fit_jointly`, the reference's protocol for several scans of a person):
   the identity code and one expression code per posed scan together, the mean of every
   scan's data term plus both regularisers; the identity code then also moves the posed
@@ -178,16 +180,9 @@ def fit_expression(
         ValueError: wrong shapes or non-finite inputs; "fit diverged: ..." (naming the
             step) when the loss or the canonical correspondences become non-finite.
     """
-    _check_points(points)
-    _check_code(identity_code, identity.code_dim, "identity_code")
-    _check_code(initial_code, expression.config.expression_dim, "initial_code")
-    observed = points.detach()
-    subsets = _point_subsets(len(observed), params.batch_points, seed, observed.device)
-    identity_codes = identity_code.detach()[None]
-    with torch.no_grad():
-        identity_features = identity.identity_features(identity_codes)
-    if not bool(torch.isfinite(identity_features).all()):
-        raise ValueError("identity_code gives non-finite anchor positions")
+    observed, subsets, identity_codes, identity_features = _expression_fit_inputs(
+        identity, identity_code, expression, points, initial_code, params, seed
+    )
     # Every point's latest root, the warm start of its next Newton search; before the
     # first step, x_obs - F(x_obs) at the initial code.
     with torch.no_grad():
@@ -202,6 +197,38 @@ def fit_expression(
         return data + params.expression_regularisation * code.square().sum(), data
 
     code, losses, seconds = _minimise(loss, initial_code, params.expression_steps, params, "expression")
+    return ExpressionFit(code=code, losses=losses, seconds=seconds)
+
+
+def fit_backward_expression(
+    identity: IdentityNetwork,
+    identity_code: torch.Tensor,
+    backward: ExpressionNetwork,
+    points: torch.Tensor,
+    initial_code: torch.Tensor,
+    params: EvaluateFitParams,
+    seed: int = 0,
+) -> ExpressionFit:
+    """Expression code of a backward deformation whose posed SDF vanishes at the points.
+
+    The ImFace-style fit: mean_i |SDF_id(x_i + B(x_i; z_ex))| + lambda_ex ||z_ex||^2, a
+    direct evaluation at the observed points (no root finding); see
+    :mod:`~nphm_core.models.backward_deformation`. Arguments, result and errors as
+    :func:`fit_expression`, with ``backward`` the deformation from posed to canonical.
+    """
+    observed, subsets, identity_codes, identity_features = _expression_fit_inputs(
+        identity, identity_code, backward, points, initial_code, params, seed
+    )
+
+    def loss(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        canonical = backward.deform(observed[next(subsets)][None], code[None], identity_features)
+        # As in fit_identity: a NaN point would get SDF 0 on the sparse path, not NaN.
+        if not bool(torch.isfinite(canonical).all()):
+            raise FloatingPointError("canonical points are non-finite")
+        data = identity(canonical, identity_codes).abs().mean()
+        return data + params.expression_regularisation * code.square().sum(), data
+
+    code, losses, seconds = _minimise(loss, initial_code, params.expression_steps, params, "backward expression")
     return ExpressionFit(code=code, losses=losses, seconds=seconds)
 
 
@@ -330,6 +357,34 @@ def _posed_data_term(
         raise FloatingPointError("canonical correspondences are non-finite")
     canonical = canonical_points_with_gradient(expression, found, posed[None], expression_codes, identity_features)
     return identity(canonical, identity_codes).abs().mean(), found[0]
+
+
+def _expression_fit_inputs(
+    identity: IdentityNetwork,
+    identity_code: torch.Tensor,
+    expression: ExpressionNetwork,
+    points: torch.Tensor,
+    initial_code: torch.Tensor,
+    params: EvaluateFitParams,
+    seed: int,
+) -> tuple[torch.Tensor, Iterator[torch.Tensor], torch.Tensor, torch.Tensor]:
+    """Checked inputs of an expression fit: the (N, 3) points detached, the point subsets
+    of each step, the (1, D) identity code and its (1, F) features for the deformation.
+
+    Raises:
+        ValueError: wrong shapes or non-finite points, codes or anchor positions.
+    """
+    _check_points(points)
+    _check_code(identity_code, identity.code_dim, "identity_code")
+    _check_code(initial_code, expression.config.expression_dim, "initial_code")
+    observed = points.detach()
+    subsets = _point_subsets(len(observed), params.batch_points, seed, observed.device)
+    identity_codes = identity_code.detach()[None]
+    with torch.no_grad():
+        identity_features = identity.identity_features(identity_codes)
+    if not bool(torch.isfinite(identity_features).all()):
+        raise ValueError("identity_code gives non-finite anchor positions")
+    return observed, subsets, identity_codes, identity_features
 
 
 def _point_subsets(count: int, batch_points: int, seed: int, device: torch.device) -> Iterator[torch.Tensor]:

@@ -190,7 +190,38 @@ class NpmModelParams(ModelParams):
 
 
 MODEL_SECTIONS: dict[str, type[ModelParams]] = {"nphm": ModelParams, "npm": NpmModelParams}
-"""The neural head models, each read from the params section of its name."""
+"""The neural head models with an identity network of their own, each read from the params
+section of its name."""
+
+
+class BackwardModelParams(Section):
+    """The ImFace-style baseline (the ``imface`` section): a backward deformation from the
+    posed to the canonical space into the NPM model's identity SDF (``BACKWARD_IDENTITY``)."""
+
+    expression: ExpressionModelParams = Field(
+        default_factory=ExpressionModelParams,
+        description="Backward deformation network (the forward one's MLP, reading posed points).",
+    )
+
+
+BACKWARD_MODELS: dict[str, str] = {"imface": "npm"}
+"""Backward-deformation models -> the model whose trained identity network they deform into.
+ImFace's identity is one global SDF conditioned on a code, which is what NPM trains on the
+same canonical samples; sharing it makes NPM against ImFace-style the forward against
+backward deformation with everything else equal."""
+
+EXPRESSION_MODEL_SECTIONS: dict[str, type[Section]] = {**MODEL_SECTIONS, "imface": BackwardModelParams}
+"""Every model with an expression network, each read from the params section of its name."""
+
+
+def deformation_direction(model: str) -> str:
+    """``backward`` for a backward-deformation model, else ``forward``."""
+    return "backward" if model in BACKWARD_MODELS else "forward"
+
+
+def identity_model_name(model: str) -> str:
+    """The model whose identity network ``model`` uses (itself, or the one a backward model deforms into)."""
+    return BACKWARD_MODELS.get(model, model)
 
 
 class IdentityLossWeights(Section):
@@ -275,6 +306,17 @@ class TrainIdentityParams(Section):
     )
 
 
+class BackwardTrainParams(Section):
+    """The posed-space SDF term that trains a backward deformation besides the pairs."""
+
+    surface_points: int = Field(
+        500, ge=1, le=1_000_000, description="Posed scan surface points per scan per step."
+    )
+    surface_weight: float = Field(
+        1.0, ge=0.0, description="Weight of |SDF_id(x + B(x))| at the posed scan's surface points."
+    )
+
+
 class TrainExpressionParams(Section):
     """Training of an expression network and per-scan codes, identity frozen."""
 
@@ -285,6 +327,10 @@ class TrainExpressionParams(Section):
     pairs: int = Field(1000, ge=1, description="Correspondence pairs per scan per step.")
     correspondence_weight: float = Field(100.0, ge=0.0, description="Weight of the squared correspondence error.")
     code_weight: float = Field(5e-5, ge=0.0, description="Weight of the squared norm of each expression code.")
+    backward: BackwardTrainParams = Field(
+        default_factory=BackwardTrainParams,
+        description="Posed-space terms of a backward-deformation model (--model imface).",
+    )
 
 
 class TrainPcaParams(Section):

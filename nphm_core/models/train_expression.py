@@ -5,6 +5,13 @@ come from its subject's trained identity code. Each step draws a batch of scans 
 scan, (neutral, posed) pairs of its training share; the loss is the squared error of
 x + F_ex(x) against the posed point plus the squared norm of the expression code. The
 held-back pairs of every scan give the metric.
+
+A backward-deformation model (``--model imface``, :mod:`~nphm_core.models.backward_deformation`)
+trains the same network the other way: the pairs read from posed to neutral, and a second
+term |SDF_id(x + B(x))| at surface points of the posed scan, with the identity network of
+the model it deforms into frozen. The SDF term is the posed-space supervision ImFace
+trains on; the pairs are kept because they pin down the deformation where the SDF alone
+leaves it free (any tangential slide along the surface has the same SDF).
 """
 
 from __future__ import annotations
@@ -18,13 +25,18 @@ import torch
 from nphm_core.core.atomic import write_json
 from nphm_core.core.layout import Layout, SubjectId
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
-from nphm_core.models.config import ExpressionModelParams, TrainExpressionParams
+from nphm_core.models.backward_deformation import posed_sdf
+from nphm_core.models.config import (
+    BACKWARD_MODELS,
+    ExpressionModelParams,
+    TrainExpressionParams,
+    deformation_direction,
+)
 from nphm_core.models.expression_network import ExpressionNetwork
+from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.models.sample_sdf import SubjectSamples
 from nphm_core.models.train_identity import IdentityModel
 from nphm_core.models.training import CodeTable, Distributed, Trainer, TrainingError, TrainingResult, load_checkpoint
-
-EXPRESSION_TERMS = ("correspondence", "code")
 
 
 @dataclasses.dataclass
@@ -67,7 +79,9 @@ class ExpressionObjective:
         rng = np.random.default_rng([self.seed, step])
         return rng.choice(count, size=self.params.batch_scans, replace=self.params.batch_scans > count)
 
-    def __call__(self, step: int) -> dict[str, torch.Tensor]:
+    def draw(self, step: int) -> tuple[np.ndarray, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """This rank's scans of the step, their (n, pairs, 6) training pairs, (n,) subject
+        indices and (n, expression_dim) codes."""
         device = self.context.device
         scans = self.context.share(self.batch_scans(step))
         pairs = []
@@ -77,10 +91,42 @@ class ExpressionObjective:
             pairs.append(self.data.samples[subject].training_pairs(block, self.params.pairs, rng))
         pairs = torch.as_tensor(np.stack(pairs), device=device)
         subjects = torch.as_tensor([self.data.scans[int(s)][0] for s in scans], device=device)
-        codes = self.codes(torch.as_tensor(scans, device=device))
+        return scans, pairs, subjects, self.codes(torch.as_tensor(scans, device=device))
+
+    def __call__(self, step: int) -> dict[str, torch.Tensor]:
+        _, pairs, subjects, codes = self.draw(step)
         posed = self.network.deform(pairs[..., :3], codes, self.identity_features[subjects])
         return {
             "correspondence": ((posed - pairs[..., 3:]) ** 2).sum(dim=-1).mean(),
+            "code": (codes**2).sum(dim=-1).mean(),
+        }
+
+
+@dataclasses.dataclass
+class BackwardObjective(ExpressionObjective):
+    """Loss terms of a backward deformation: posed -> neutral pairs and the posed SDF.
+
+    ``identity`` is the frozen identity network and ``identity_codes`` its (S, D) training
+    codes, one per subject of ``data``.
+    """
+
+    identity: IdentityNetwork
+    identity_codes: torch.Tensor
+
+    def __call__(self, step: int) -> dict[str, torch.Tensor]:
+        scans, pairs, subjects, codes = self.draw(step)
+        surface = []
+        for scan in scans:
+            subject, block = self.data.scans[int(scan)]
+            rng = np.random.default_rng([self.seed, step, int(scan), 1])
+            surface.append(self.data.samples[subject].posed_surface_points(block, self.params.backward.surface_points, rng))
+        surface = torch.as_tensor(np.stack(surface)[..., :3], device=pairs.device)
+        features = self.identity_features[subjects]
+        neutral = self.network.deform(pairs[..., 3:], codes, features)
+        sdf = posed_sdf(self.identity, self.identity_codes[subjects], self.network, codes, features, surface)
+        return {
+            "correspondence": ((neutral - pairs[..., :3]) ** 2).sum(dim=-1).mean(),
+            "surface": sdf.abs().mean(),
             "code": (codes**2).sum(dim=-1).mean(),
         }
 
@@ -106,17 +152,25 @@ def train_expression_model(
     codes = CodeTable(len(data.scans), model_params.expression_dim, params.optimiser.code_init_std, generator).to(
         context.device
     )
+    weights = {"correspondence": params.correspondence_weight, "code": params.code_weight}
+    objective = ExpressionObjective(network, codes, features, data, params, seed, context)
+    if model in BACKWARD_MODELS:
+        identity.network.requires_grad_(False)
+        weights["surface"] = params.backward.surface_weight
+        objective = BackwardObjective(
+            network, codes, features, data, params, seed, context, identity.network, identity.codes.to(context.device)
+        )
     trainer = Trainer(
         network,
         codes,
-        {"correspondence": params.correspondence_weight, "code": params.code_weight},
+        weights,
         params.optimiser,
         layout.checkpoint("expression", model),
         layout.training_log_dir("expression", model),
         run_fingerprint,
         context,
     )
-    result = trainer.run(ExpressionObjective(network, codes, features, data, params, seed, context), on_step)
+    result = trainer.run(objective, on_step)
     if context.is_main:
         write_json(
             layout.model_description("expression", model),
@@ -124,6 +178,7 @@ def train_expression_model(
                 "scans": data.names,
                 "network": model_params.model_dump(mode="json"),
                 "identity_features": int(features.shape[1]),
+                "direction": deformation_direction(model),
                 "steps": result.steps,
             },
         )
@@ -131,18 +186,24 @@ def train_expression_model(
 
 
 def held_back_error_mm(
-    network: ExpressionNetwork, codes: torch.Tensor, features: torch.Tensor, data: ExpressionData
+    network: ExpressionNetwork,
+    codes: torch.Tensor,
+    features: torch.Tensor,
+    data: ExpressionData,
+    backward: bool = False,
 ) -> dict[str, float]:
-    """Mean and median distance (mm) of predicted posed points to the held-back posed points."""
+    """Mean and median distance (mm) of the deformed held-back points to their partners:
+    neutral carried to posed, or (``backward``) posed carried to neutral."""
     errors = []
     device = codes.device
+    start, end = (slice(3, 6), slice(0, 3)) if backward else (slice(0, 3), slice(3, 6))
     with torch.no_grad():
         for scan, (subject, block) in enumerate(data.scans):
             pairs = torch.as_tensor(data.samples[subject].held_back_pairs(block), device=device)
             if not len(pairs):
                 continue
-            posed = network.deform(pairs[None, :, :3], codes[scan : scan + 1], features[subject : subject + 1])[0]
-            errors.append(((posed - pairs[:, 3:]).norm(dim=-1) * MM_PER_CANONICAL_UNIT).cpu().numpy())
+            moved = network.deform(pairs[None, :, start], codes[scan : scan + 1], features[subject : subject + 1])[0]
+            errors.append(((moved - pairs[:, end]).norm(dim=-1) * MM_PER_CANONICAL_UNIT).cpu().numpy())
     if not errors:
         raise TrainingError("no held-back pairs to measure (sample_sdf.held_back_share is 0)")
     errors = np.concatenate(errors)
@@ -181,10 +242,12 @@ def expression_training_metrics(
     distributed: Distributed,
 ) -> dict:
     """``metrics/train_expression(_npm).json``: the run (steps, processes, device, final loss
-    terms, pairs per second of this session's steps) and the held-back pairs' error (mm)."""
+    terms, points (pairs, and posed surface points of a backward model) per second of this
+    session's steps) and the held-back pairs' error (mm) in the model's direction."""
     with torch.no_grad():
         features = identity.network.identity_features(identity.codes)
     steps_run = result.steps - result.resumed_from
+    points = params.pairs + (params.backward.surface_points if model in BACKWARD_MODELS else 0)
     return {
         "model": model,
         "scans": len(data.scans),
@@ -192,6 +255,7 @@ def expression_training_metrics(
         "processes": distributed.world_size,
         "device": str(distributed.device),
         "final_loss": result.final_terms,
-        "points_per_second": params.batch_scans * params.pairs * steps_run / result.seconds if steps_run and result.seconds else None,
-        **held_back_error_mm(network.eval(), codes, features, data),
+        "points_per_second": params.batch_scans * points * steps_run / result.seconds if steps_run and result.seconds else None,
+        "direction": deformation_direction(model),
+        **held_back_error_mm(network.eval(), codes, features, data, backward=model in BACKWARD_MODELS),
     }

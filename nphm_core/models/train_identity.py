@@ -262,19 +262,24 @@ def load_identity_model(layout: Layout, model: str, device: torch.device | str =
     )
 
 
-def sdf_function(network: IdentityNetwork, code: torch.Tensor, batch: int = 65536):
-    """A numpy SDF ``(N, 3) -> (N,)`` of one code, for marching cubes."""
-    device = code.device
+def batched_field(field, device: torch.device, batch: int = 65536):
+    """A numpy SDF ``(N, 3) -> (N,)`` from a torch one ``(1, n, 3) -> (1, n)``, evaluated
+    ``batch`` points at a time without gradients, for marching cubes."""
 
     def evaluate(points: np.ndarray) -> np.ndarray:
         out = []
         with torch.no_grad():
             for start in range(0, len(points), batch):
                 chunk = torch.as_tensor(points[start : start + batch], device=device, dtype=torch.float32)
-                out.append(network(chunk[None], code[None])[0].cpu().numpy())
+                out.append(field(chunk[None])[0].cpu().numpy())
         return np.concatenate(out) if out else np.zeros(0, np.float32)
 
     return evaluate
+
+
+def sdf_function(network: IdentityNetwork, code: torch.Tensor, batch: int = 65536):
+    """A numpy SDF ``(N, 3) -> (N,)`` of one identity code, for marching cubes."""
+    return batched_field(lambda points: network(points, code[None]), code.device, batch)
 
 
 def reconstruct(network: IdentityNetwork, code: torch.Tensor, bounds: np.ndarray, resolution: int) -> ExtractedMesh:
