@@ -21,7 +21,7 @@ from nphm_core.core.errors import ParamsError
 SectionT = TypeVar("SectionT", bound="Section")
 
 
-NOT_A_RESULT = {"affects_result": False}
+NOT_A_RESULT = {"not_a_result": True}
 """``json_schema_extra`` of a field that changes how a stage runs, never what it computes
 (workers, logging and checkpoint cadence): it is left out of every fingerprint and of the
 stage's DVC params, so changing it reruns nothing."""
@@ -49,7 +49,7 @@ class Section(BaseModel):
         those marked :data:`OUTSIDE_RUN`)."""
         out = {}
         for name, info in type(self).model_fields.items():
-            if _field_flag(info, "affects_result") or (run_identity and _field_flag(info, "outside_run")):
+            if _field_flag(info, "not_a_result") or (run_identity and _field_flag(info, "outside_run")):
                 continue
             value = getattr(self, name)
             out[name] = value.result_dump(run_identity) if isinstance(value, Section) else _json(value)
@@ -66,7 +66,7 @@ def result_keys(name: str, model: type[Section]) -> list[str]:
     (the list a stage's ``params`` in ``dvc.yaml`` must give)."""
     keys = []
     for field, info in model.model_fields.items():
-        if _field_flag(info, "affects_result"):
+        if _field_flag(info, "not_a_result"):
             continue
         annotation = info.annotation
         if isinstance(annotation, type) and issubclass(annotation, Section):
@@ -174,7 +174,7 @@ def describe_section(name: str, model: type[Section], defaults: Section | None =
             lines.append("\n".join("  " + line for line in nested.split("\n")))
             continue
         type_name = getattr(info.annotation, "__name__", str(info.annotation)).replace("typing.", "")
-        rerun = " [reruns nothing]" if _field_flag(info, "affects_result") else ""
+        rerun = " [reruns nothing]" if _field_flag(info, "not_a_result") else ""
         rerun += " [keeps the checkpoint]" if _field_flag(info, "outside_run") else ""
         lines.append(f"  {field_name} ({type_name}, default {value!r}): {info.description}{rerun}")
     return "\n".join(lines)
