@@ -18,11 +18,15 @@ import json
 import logging
 import os
 import stat
+from collections.abc import Iterable
 from pathlib import Path
+from typing import TypeVar
 
 from nphm_core.core.atomic import write_json
 
 logger = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 
 @dataclasses.dataclass
@@ -69,21 +73,21 @@ class FolderManifest:
     def _files_by_folder(self) -> dict[str, dict[str, dict]]:
         """folder -> {name: file entry} of the files and links to files directly in it,
         built once: a listing of thousands of scan folders is looked up once per scan."""
-        grouped: dict[str, dict[str, dict]] = {}
-        for path in [*self.files, *self.links]:
-            target = self.links.get(path, path)
-            if target in self.files:
-                folder, _, name = path.rpartition("/")
-                grouped.setdefault(folder, {})[name] = self.files[target]
-        return grouped
+        entries = ((path, self.files.get(self.links.get(path, path))) for path in [*self.files, *self.links])
+        return _by_folder((path, entry) for path, entry in entries if entry is not None)
 
     @functools.cached_property
     def _refused_by_folder(self) -> dict[str, dict[str, str]]:
-        grouped: dict[str, dict[str, str]] = {}
-        for path, why in self.refused.items():
-            folder, _, name = path.rpartition("/")
-            grouped.setdefault(folder, {})[name] = why
-        return grouped
+        return _by_folder(self.refused.items())
+
+
+def _by_folder(entries: Iterable[tuple[str, T]]) -> dict[str, dict[str, T]]:
+    """``(relative path, value)`` pairs grouped as folder -> {name: value}."""
+    grouped: dict[str, dict[str, T]] = {}
+    for path, value in entries:
+        folder, _, name = path.rpartition("/")
+        grouped.setdefault(folder, {})[name] = value
+    return grouped
 
 
 def list_folder(root: Path, known_hashes: dict[str, str]) -> tuple[FolderManifest, dict[str, str]]:
