@@ -459,14 +459,18 @@ def _remove_stale(
             stale.add(record_path(record.item_id))
         except ValueError:  # a placeholder name of an item that failed before it had one: no record file
             continue
+    root = layout.root.resolve()
     data = (layout.root / "data").resolve()
     removed = 0
     for path in sorted(stale - kept):
-        if not path.is_file() or path.is_symlink() or not path.resolve().is_relative_to(layout.root.resolve()):
+        if not path.is_file() or path.is_symlink():
+            continue
+        real = path.resolve()
+        if not real.is_relative_to(root):
             continue
         path.unlink()
         removed += 1
-        if path.resolve().is_relative_to(data):
+        if real.is_relative_to(data):
             layout.run_log(path).unlink(missing_ok=True)
         for folder in path.parents:
             if folder == layout.root or not folder.is_relative_to(layout.root) or any(folder.iterdir()):
