@@ -344,22 +344,20 @@ def _trace_final_level(
     values = _upsample(coarse_values)
     seeds = _mixed_cells(values)
     known = _coarse_points_on_fine(coarse_evaluated)
-    pending = _corners_of_cells(seeds) & ~known
+    indices = np.flatnonzero(_corners_of_cells(seeds) & ~known)
     evaluations, rounds = 0, 0
-    while True:
-        indices = np.flatnonzero(pending)
-        if indices.size == 0:
-            break
+    while indices.size:
         evaluations += _evaluate_into(values, indices, sdf, axes, batch_points)
-        known |= pending
+        known.flat[indices] = True
         rounds += 1
-        # Only cells with a corner just evaluated can have become mixed: look at those.
+        # Only cells with a corner just evaluated can have become mixed: look at those,
+        # in the box around them (indices stay ascending, as flatnonzero gives them).
         changed = np.unravel_index(indices, values.shape)
         low = [max(int(axis.min()) - 1, 0) for axis in changed]
         high = [min(int(axis.max()) + 2, size) for axis, size in zip(changed, values.shape)]
         block = tuple(slice(a, b) for a, b in zip(low, high))
-        pending = np.zeros(values.shape, dtype=bool)
-        pending[block] = _corners_of_cells(_mixed_cells(values[block])) & ~known[block]
+        local = np.nonzero(_corners_of_cells(_mixed_cells(values[block])) & ~known[block])
+        indices = np.ravel_multi_index(tuple(axis + start for axis, start in zip(local, low)), values.shape)
     _LOG.debug(
         "final level traced: %d seed cells, %d points in %d rounds on the %d^3 lattice",
         int(seeds.sum()), evaluations, rounds, values.shape[0],
