@@ -34,6 +34,7 @@ import yaml
 
 from nphm_core.core.atomic import write_json
 from nphm_core.core.previews import save_png
+from nphm_core.sources.config import DataParams
 
 logger = logging.getLogger("bench.identity_spread")
 
@@ -155,7 +156,7 @@ def main() -> None:
     parser.add_argument("--subjects", type=int, default=3)
     parser.add_argument("--expressions", nargs="+", default=["neutral_open"])
     parser.add_argument("--vertices", type=int, default=60000, help="scanner vertices per scan")
-    parser.add_argument("--ict-path", default=str(REPO / "../shared/data/ict-facekit/ict_facekit_light.npz"))
+    parser.add_argument("--ict-path", default=str(REPO / DataParams().ict_path), help="default: data.ict_path's default")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="params overrides, e.g. rigid_align.shape_components=10")
     parser.add_argument("--work", type=Path, help="keep the projects here (default: a temporary folder)")
     args = parser.parse_args()

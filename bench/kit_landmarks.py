@@ -34,6 +34,7 @@ from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, calibrate_landmarks
 from nphm_core.frontend.scan_landmarks import scan_landmarks
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
+from nphm_core.sources.config import DataParams
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 logger = logging.getLogger("bench.kit_landmarks")
@@ -58,7 +59,7 @@ def kit_landmarks(kit: np.lib.npyio.NpzFile, name: str) -> np.ndarray:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--kit", type=Path, default=REPO / "../shared/data/ict-facekit")
+    parser.add_argument("--kit", type=Path, default=(REPO / DataParams().ict_path).parent, help="default: the folder of data.ict_path's default")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     template = build_synthetic_head_model(seed=0)

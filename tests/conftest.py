@@ -7,8 +7,12 @@ import numpy as np
 import pytest
 import trimesh
 
+from nphm_core.sources.config import DataParams
+
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
-ICT_DIR = PROJECT_ROOT.parent / "shared" / "data" / "ict-facekit"
+ICT_NPZ = (PROJECT_ROOT / DataParams().ict_path).resolve()
+"""The compact ICT-FaceKit file the pipeline reads by default (``data.ict_path``)."""
+ICT_DIR = ICT_NPZ.parent
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -45,6 +49,6 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 def requires_ict():
     return pytest.mark.skipif(
-        not (ICT_DIR / "ict_facekit_light.npz").exists(),
+        not ICT_NPZ.exists(),
         reason=f"ICT-FaceKit Light not found at {ICT_DIR} (shared data is not in this checkout)",
     )

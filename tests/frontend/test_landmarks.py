@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import ICT_DIR, requires_ict
+from conftest import ICT_NPZ, requires_ict
 
 from nphm_core.core.errors import ScanError
 from nphm_core.core.morphable import LANDMARKS_USED
@@ -29,7 +29,7 @@ def test_mapping_averages_pairs():
 def ict_render():
     from nphm_core.sources.ict import load_ict_model
 
-    model = load_ict_model(ICT_DIR / "ict_facekit_light.npz")
+    model = load_ict_model(ICT_NPZ)
     albedo = paint_albedo(model.v_template, model.landmarks(model.v_template), model.vertex_regions)
     rng = np.random.default_rng(7)
     expression, pose = expression_parameters(model, "neutral_open")

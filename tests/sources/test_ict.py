@@ -9,20 +9,18 @@ import json
 
 import numpy as np
 import pytest
-from conftest import ICT_DIR
+from conftest import ICT_DIR, ICT_NPZ
 
 from nphm_core.core.morphable import JOINT_NAMES, Region, load_model
 from nphm_core.sources.ict import KEPT_VERTEX_COUNT, load_ict_model
 
-ICT_DATA = ICT_DIR
-ICT_NPZ = ICT_DATA / "ict_facekit_light.npz"
-ICT_KIT_SAMPLE = ICT_DATA / "original"
+ICT_KIT_SAMPLE = ICT_DIR / "original"
 SAMPLE_EXPRESSIONS = ["eyeBlink_L", "jawOpen", "mouthSmile_L"]
 """The expression OBJs of the sample, in the order of the kit's vertex_indices.json."""
 
 needs_ict_data = pytest.mark.skipif(
     not (ICT_NPZ.is_file() and ICT_KIT_SAMPLE.is_dir()),
-    reason=f"ICT-FaceKit data not found at {ICT_DATA} (the shared data folder beside the project)",
+    reason=f"ICT-FaceKit data not found at {ICT_DIR} (the shared data folder beside the project)",
 )
 
 

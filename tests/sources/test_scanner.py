@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import ICT_DIR, requires_ict
+from conftest import ICT_NPZ, requires_ict
 from scipy.spatial import cKDTree
 
 from nphm_core.core.morphable import Region
@@ -20,7 +20,7 @@ pytestmark = requires_ict()
 def model():
     from nphm_core.sources.ict import load_ict_model
 
-    return load_ict_model(ICT_DIR / "ict_facekit_light.npz")
+    return load_ict_model(ICT_NPZ)
 
 
 @pytest.fixture(scope="module")
