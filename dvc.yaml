@@ -514,6 +514,7 @@ stages:
       - data/train_identity_npm
       - data/train_expression
       - data/train_expression_npm
+      - data/train_expression_imface
     params:
       - base.threads
       - base.seed

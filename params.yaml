@@ -233,7 +233,7 @@ train_expression:
     surface_weight: 1.0
 
 evaluate:
-  methods: [nphm, npm, global_pca, local_pca, flame]
+  methods: [nphm, npm, imface, global_pca, local_pca, flame]
   depth_size: 512
   fov_deg: 25.0
   max_incidence_deg: 80.0

@@ -91,6 +91,10 @@ rules:
     abs: 0.25
     measured: 0.11
     why: "NPM's face Chamfer (mm): the fit of its less constrained code moves most"
+  - match: "evaluate.*.imface.chamfer_l1_mm"
+    abs: 0.25
+    measured: 0.0012
+    why: "the ImFace-style face Chamfer (mm). Added after the two-kernel run; measured by rerunning only its training and the fits under the second kernels from the same upstream data (NPM's fits moved 0.0015 there, against 0.11 in the whole run): it has NPM's tolerance, as its identity network and identity fit are NPM's"
   - match: "evaluate.*.chamfer_l1_mm"
     abs: 0.04
     measured: 0.019
@@ -99,6 +103,10 @@ rules:
     abs: 0.07
     measured: 0.034
     why: "NPM's F-scores"
+  - match: "evaluate.*.imface.fscore_*"
+    abs: 0.07
+    measured: 0.0011
+    why: "the ImFace-style F-scores: NPM's tolerance, measured as its Chamfer's"
   - match: "evaluate.*.fscore_*"
     abs: 0.05
     measured: 0.023

@@ -394,7 +394,7 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
         assert tuned[name]["regularisation"] in (0.1, 10.0) and tuned[name]["scans"] == 2
         assert all(value > 0 for value in tuned[name]["face_chamfer_l1_mm"].values())
     evaluation = json.loads((root / "metrics/evaluate.json").read_text())
-    methods = {"nphm", "npm", "global_pca", "local_pca", "flame"}
+    methods = {"nphm", "npm", "imface", "global_pca", "local_pca", "flame"}
     keys = {"chamfer_l1_mm", "normal_consistency", "fscore_1.5mm", "fscore_1mm", "fscore_5mm", "seconds_per_fit"}
     assert set(evaluation) == {"identity", "expression", "head"}
     assert set(evaluation["head"]) == {"identity", "expression"}

@@ -71,8 +71,8 @@ class EvaluateFitParams(Section):
 class EvaluateParams(Section):
     """Fitting every model to a single frontal depth map of each held-out scan (paper sec. 5)."""
 
-    methods: list[Literal["nphm", "npm", "global_pca", "local_pca", "flame"]] = Field(
-        default_factory=lambda: ["nphm", "npm", "global_pca", "local_pca", "flame"],
+    methods: list[Literal["nphm", "npm", "imface", "global_pca", "local_pca", "flame"]] = Field(
+        default_factory=lambda: ["nphm", "npm", "imface", "global_pca", "local_pca", "flame"],
         min_length=1,
         description="Methods to fit and compare.",
     )

@@ -3,9 +3,10 @@ against the scan (stage ``evaluate``; paper sec. 5).
 
 Per held-out subject: a frontal depth map of each aligned scan is cast in the canonical
 frame and ``points`` of its valid pixels are the only input, with the scan's 68
-back-projected landmarks for the mesh baselines. NPHM and NPM fit an identity code to the
-canonical (neutral) scan against |SDF|, then an expression code per other scan with the
-identity kept; Global PCA, Local PCA and the FLAME-format model are fitted per scan,
+back-projected landmarks for the mesh baselines. NPHM, NPM and the ImFace-style baseline
+fit an identity code to the canonical (neutral) scan against |SDF|, then an expression code
+per other scan with the identity kept (the ImFace-style posed mesh is marched from its
+posed SDF, the others deform the identity mesh); Global PCA, Local PCA and the FLAME-format model are fitted per scan,
 identity and expression jointly, to the same points and landmarks. Each reconstruction is
 compared with the whole scan over ``metric_points`` samples per surface, in the head
 (above the torso cut) and face regions of the subject's registration. A method that
@@ -36,10 +37,12 @@ from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.core.threads import pin_threads
 from nphm_core.evaluation.config import EvaluateFitParams, EvaluateParams
 from nphm_core.evaluation.fit_linear import PointObservation, fit_linear_model
-from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
+from nphm_core.evaluation.fit_neural import fit_backward_expression, fit_expression, fit_identity
 from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.surface_metrics import SurfaceSamples, sample_surface, surface_comparison
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.models.backward_deformation import reconstruct_posed
+from nphm_core.models.config import BACKWARD_MODELS, identity_model_name
 from nphm_core.models.pca_models import HeadPCA
 from nphm_core.models.train_expression import load_expression_model
 from nphm_core.models.train_identity import load_identity_model, outer_faces, reconstruct
@@ -49,7 +52,7 @@ from nphm_core.registration.flame_fit import ScanTarget, fit_subject
 
 logger = logging.getLogger(__name__)
 
-NEURAL = ("nphm", "npm")
+NEURAL = ("nphm", "npm", "imface")
 LINEAR = ("global_pca", "local_pca")
 
 
@@ -95,7 +98,7 @@ def depth_input(
 @functools.lru_cache(maxsize=4)
 def _neural_models(root: Path, model: str):
     layout = Layout(root)
-    return load_identity_model(layout, model), load_expression_model(layout, model)
+    return load_identity_model(layout, identity_model_name(model)), load_expression_model(layout, model)
 
 
 @functools.lru_cache(maxsize=4)
@@ -217,20 +220,30 @@ class EvaluateStep:
         }
         features = identity.network.identity_features(code[None]).detach()
         canonical_vertices = torch.as_tensor(mesh.vertices[None], dtype=torch.float32)
+        backward = model in BACKWARD_MODELS
+        fit = fit_backward_expression if backward else fit_expression
         for scan_id, observed in scans.items():
             if scan_id == canonical:
                 continue
             started = time.perf_counter()
             points = torch.as_tensor(observed.points, dtype=torch.float32)
-            expression_code = fit_expression(
+            expression_code = fit(
                 identity.network, code, expression.network, points, expression.codes.mean(dim=0), fit_params, self.seed
             ).code
-            with torch.no_grad():
-                posed = (
-                    expression.network.deform(canonical_vertices, expression_code[None], features)[0].double().numpy()
+            if backward:
+                # A backward model has no map from the canonical mesh: march its posed SDF.
+                posed_mesh = reconstruct_posed(
+                    identity.network, code, expression.network, expression_code, identity.bounds, self.params.mesh_resolution
                 )
+                if len(posed_mesh.faces) == 0:
+                    raise ScanError(f"{scan_id}: the fitted expression has no surface in the bounding box")
+                posed, faces = posed_mesh.vertices, posed_mesh.faces
+            else:
+                with torch.no_grad():
+                    posed = expression.network.deform(canonical_vertices, expression_code[None], features)[0]
+                posed, faces = posed.double().numpy(), mesh.faces
             codes = {"identity": identity_code, "expression": expression_code.tolist()}
-            results[scan_id] = Reconstruction(posed, mesh.faces, None, time.perf_counter() - started, codes)
+            results[scan_id] = Reconstruction(posed, faces, None, time.perf_counter() - started, codes)
         return results
 
     def _linear(self, name: str, observed: DepthInput, topology: dict) -> Reconstruction:
@@ -326,6 +339,7 @@ def model_artifacts_fingerprint(layout: Layout, methods: list[str]) -> str:
     paths = {
         "nphm": [layout.checkpoint("identity", "nphm"), layout.checkpoint("expression", "nphm")],
         "npm": [layout.checkpoint("identity", "npm"), layout.checkpoint("expression", "npm")],
+        "imface": [layout.checkpoint("identity", identity_model_name("imface")), layout.checkpoint("expression", "imface")],
         "global_pca": [layout.pca_model("global_pca"), layout.pca_regularisation()],
         "local_pca": [layout.pca_model("local_pca"), layout.pca_regularisation()],
         "flame": [layout.template_model()],

@@ -17,14 +17,17 @@ from nphm_core.core.render import RenderParams, frontal_camera
 from nphm_core.core.runner import StageReport
 from nphm_core.core.scan_io import load_scan
 from nphm_core.evaluation.metrics import evaluation_rows
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.models.config import identity_model_name
 
 logger = logging.getLogger(__name__)
 
-ORDER = ("flame", "global_pca", "local_pca", "npm", "nphm")
+ORDER = ("flame", "global_pca", "local_pca", "imface", "npm", "nphm")
 NAMES = {
     "flame": "FLAME-format model",
     "global_pca": "Global PCA",
     "local_pca": "Local PCA",
+    "imface": "ImFace-style (backward)",
     "npm": "NPM",
     "nphm": "NPHM",
 }
@@ -32,13 +35,15 @@ PAPER_IDENTITY = {
     "flame": (0.640, 0.931, 0.530),
     "global_pca": (0.563, 0.954, 0.571),
     "local_pca": (0.416, 0.960, 0.756),
+    "imface": (0.312, 0.971, 0.883),
     "npm": (0.200, 0.975, 0.947),
     "nphm": (0.182, 0.978, 0.954),
 }
-"""Paper Table 2 (L1-Chamfer x 1e-2 as printed, N.C., F@1.5 mm)."""
-PAPER_EXPRESSION = {"npm": (0.299, 0.962, 0.891), "nphm": (0.272, 0.969, 0.913)}
+"""Paper Table 2 (L1-Chamfer x 1e-2 as printed, N.C., F@1.5 mm); ``imface`` is its ImFace*
+row (ImFace retrained on the paper's data)."""
+PAPER_EXPRESSION = {"imface": (0.321, 0.971, 0.879), "npm": (0.299, 0.962, 0.891), "nphm": (0.272, 0.969, 0.913)}
 """Paper Table 3."""
-ORDERING = ("nphm", "npm", "local_pca", "global_pca")
+ORDERING = ("nphm", "npm", "imface", "local_pca", "global_pca")
 """The paper's ranking on L1-Chamfer, best first."""
 
 
@@ -46,14 +51,20 @@ def _cell(value: float | None, digits: int) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
+def _paper_cell(values: tuple[float, float, float]) -> str:
+    """The paper's Chamfer as printed (1e-2 of its frame) and in mm, then N.C. and F@1.5."""
+    chamfer, normals, fscore = values
+    return f"{chamfer:.3f} ({chamfer * 1e-2 * MM_PER_CANONICAL_UNIT:.2f} mm) / {normals:.3f} / {fscore:.3f}"
+
+
 def _table(metrics: dict, paper: dict, methods: list[str]) -> list[str]:
     lines = [
-        "| method | L1-Chamfer (mm) | N.C. | F@1mm | F@1.5mm | F@5mm | paper: L1-Chamfer (x1e-2) / N.C. / F@1.5 |",
+        "| method | L1-Chamfer (mm) | N.C. | F@1mm | F@1.5mm | F@5mm | paper: L1-Chamfer x1e-2 (mm) / N.C. / F@1.5 |",
         "|---|---|---|---|---|---|---|",
     ]
     for method in [m for m in ORDER if m in methods]:
         row = metrics.get(method, {})
-        quoted = " / ".join(f"{v:.3f}" for v in paper[method]) if method in paper else "-"
+        quoted = _paper_cell(paper[method]) if method in paper else "-"
         lines.append(
             f"| {NAMES[method]} | {_cell(row.get('chamfer_l1_mm'), 3)} | {_cell(row.get('normal_consistency'), 3)} | "
             f"{_cell(row.get('fscore_1mm'), 3)} | {_cell(row.get('fscore_1.5mm'), 3)} | {_cell(row.get('fscore_5mm'), 3)} | {quoted} |"
@@ -62,7 +73,7 @@ def _table(metrics: dict, paper: dict, methods: list[str]) -> list[str]:
 
 
 def ordering_verdict(metrics: dict) -> list[str]:
-    """Which of the paper's pairwise orderings (NPHM < NPM < Local PCA < Global PCA on
+    """Which of the paper's pairwise orderings (NPHM < NPM < ImFace < Local PCA < Global PCA on
     L1-Chamfer) hold on the face-region figures of each task."""
     lines = []
     for task in ("identity", "expression"):
@@ -71,9 +82,41 @@ def ordering_verdict(metrics: dict) -> list[str]:
             a, b = chamfer[better], chamfer[worse]
             if a is None or b is None:
                 verdict = "not measured (a method has no successful fit)"
+            elif task == "identity" and identity_model_name(better) == identity_model_name(worse):
+                verdict = (
+                    f"the same identity network and fit, by construction ({a:.3f} vs {b:.3f} mm: "
+                    "the metric's surface samples differ per method)"
+                )
             else:
                 verdict = ("holds" if a < b else "does NOT hold") + f" ({a:.3f} vs {b:.3f} mm)"
             lines.append(f"- {task}: {NAMES[better]} better than {NAMES[worse]}: {verdict}")
+    return lines
+
+
+def direction_lines(metrics: dict) -> list[str]:
+    """Forward (NPM) against backward (ImFace-style) deformation, the same identity network
+    under both, measured on the expression scans; empty unless both were fitted."""
+    lines = []
+    for region, figures in (("face", metrics["expression"]), ("head", metrics["head"]["expression"])):
+        forward, backward = (figures.get(m, {}).get("chamfer_l1_mm") for m in ("npm", "imface"))
+        if forward is None or backward is None:
+            continue
+        lines.append(
+            f"- {region}: forward (NPM) {forward:.3f} mm, backward (ImFace-style) {backward:.3f} mm L1-Chamfer "
+            f"({'forward' if forward < backward else 'backward'} better by {abs(forward - backward):.3f} mm)"
+        )
+    if lines:
+        lines = [
+            "## Forward against backward deformation",
+            "",
+            "The ImFace-style model deforms observed points backward into NPM's identity network "
+            "(no root finding); NPM deforms canonical points forward. Same identity network and fitted "
+            "identity code, same data and fit budget; the backward model is also trained on the posed "
+            "scans' surfaces (|SDF| there), which the forward models are not. Expression scans:",
+            "",
+            *lines,
+            "",
+        ]
     return lines
 
 
@@ -154,7 +197,7 @@ def write_report(
         "",
         *_table(metrics["identity"], PAPER_IDENTITY, methods),
         "",
-        "## Expression (other scans, identity fixed for NPHM / NPM; paper Table 3)",
+        "## Expression (other scans, identity fixed for the neural models; paper Table 3)",
         "",
         *_table(metrics["expression"], PAPER_EXPRESSION, methods),
         "",
@@ -172,6 +215,7 @@ def write_report(
         "",
         *ordering_verdict(metrics),
         "",
+        *direction_lines(metrics),
         "The paper's numbers come from 87 training identities at full network size; compare "
         "the ordering, not the values (the paper prints Chamfer in units of 1e-2 of its frame).",
         "",
@@ -193,7 +237,7 @@ def write_report(
         ),
         *[f"- subject {item}: {reason}" for item, reason in skipped],
         "",
-        "![input points, FLAME, Global PCA, Local PCA, NPM, NPHM, scan](evaluation.png)",
+        f"![input points, {', '.join(NAMES[m] for m in ORDER if m in methods)}, scan](evaluation.png)",
         "",
         *provenance_lines(origin),
         "",

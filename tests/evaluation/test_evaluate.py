@@ -17,7 +17,7 @@ from nphm_core.evaluation.ablations import ablation_report, ablation_runs
 from nphm_core.evaluation.config import EvaluateParams
 from nphm_core.evaluation.evaluate import Reconstruction, ScanTruth, compare, depth_input
 from nphm_core.evaluation.metrics import EVALUATION_KEYS, evaluate_metrics
-from nphm_core.evaluation.report import ordering_verdict
+from nphm_core.evaluation.report import PAPER_EXPRESSION, PAPER_IDENTITY, _table, direction_lines, ordering_verdict
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.surface_metrics import sample_surface
 
@@ -133,6 +133,23 @@ def test_metrics_have_the_issue_shape_and_failed_fits_leave_the_rest_filled():
     json.dumps(metrics)
     verdict = "\n".join(ordering_verdict(metrics))
     assert "NPHM better than NPM: not measured" in verdict
+
+
+def test_report_quotes_the_papers_imface_rows_in_mm_and_compares_the_directions():
+    """ImFace* of the paper: 0.312e-2 / 0.321e-2 of its frame = 0.78 / 0.80 mm at 250 mm per unit."""
+    row = {"chamfer_l1_mm": 1.5, "normal_consistency": 0.9, "fscore_1mm": 0.5, "fscore_1.5mm": 0.6, "fscore_5mm": 0.9}
+    identity = "\n".join(_table({"imface": row}, PAPER_IDENTITY, ["imface"]))
+    expression = "\n".join(_table({"imface": row}, PAPER_EXPRESSION, ["imface"]))
+    assert "| ImFace-style (backward) | 1.500 |" in identity
+    assert "0.312 (0.78 mm) / 0.971 / 0.883" in identity and "0.321 (0.80 mm) / 0.971 / 0.879" in expression
+    metrics = {
+        "expression": {"npm": {"chamfer_l1_mm": 1.6}, "imface": {"chamfer_l1_mm": 1.9}},
+        "head": {"expression": {"npm": {"chamfer_l1_mm": 3.5}, "imface": {"chamfer_l1_mm": 3.4}}},
+    }
+    lines = "\n".join(direction_lines(metrics))
+    assert "face: forward (NPM) 1.600 mm, backward (ImFace-style) 1.900 mm" in lines and "forward better by 0.300 mm" in lines
+    assert "head: forward (NPM) 3.500 mm, backward (ImFace-style) 3.400 mm" in lines and "backward better by 0.100 mm" in lines
+    assert direction_lines({"expression": {"npm": {"chamfer_l1_mm": 1.6}}, "head": {"expression": {}}}) == []
 
 
 def test_ablation_table_reads_dvc_experiments():
