@@ -11,10 +11,18 @@ stages:
     cmd: tools/python -m stages.scan_manifest
     always_changed: true
     deps:
-      - stages/scan_manifest.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/sources
+      - stages/scan_manifest.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/process.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/threads.py
+      - nphm_core/sources/config.py
+      - nphm_core/sources/folder_manifest.py
     params:
       - base.threads
       - data.source
@@ -25,11 +33,46 @@ stages:
   acquire:
     cmd: tools/python -m stages.acquire
     deps:
-      - stages/acquire.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/geometry
-      - nphm_core/sources
+      - stages/acquire.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/process.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_cleanup.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/stage_metrics.py
+      - nphm_core/core/threads.py
+      - nphm_core/geometry/components.py
+      - nphm_core/geometry/exterior.py
+      - nphm_core/geometry/noise.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/subdivide.py
+      - nphm_core/geometry/units.py
+      - nphm_core/sources/acquire.py
+      - nphm_core/sources/albedo.py
+      - nphm_core/sources/config.py
+      - nphm_core/sources/expressions.py
+      - nphm_core/sources/folder_manifest.py
+      - nphm_core/sources/ict.py
+      - nphm_core/sources/palette.py
+      - nphm_core/sources/scanner.py
+      - nphm_core/sources/synthetic_head/__init__.py
+      - nphm_core/sources/synthetic_head/albedo.py
+      - nphm_core/sources/synthetic_head/design.py
+      - nphm_core/sources/synthetic_head/expression_basis.py
+      - nphm_core/sources/synthetic_head/identity_basis.py
+      - nphm_core/sources/synthetic_head/landmarks.py
+      - nphm_core/sources/synthetic_head/model.py
+      - nphm_core/sources/synthetic_head/rig.py
+      - nphm_core/sources/synthetic_head/sdf.py
+      - nphm_core/sources/synthetic_head/surface.py
       - data/scan_manifest
     params:
       - base.threads
@@ -47,11 +90,35 @@ stages:
   render:
     cmd: tools/python -m stages.render
     deps:
-      - stages/render.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/frontend
-      - nphm_core/geometry
+      - stages/render.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/stage_metrics.py
+      - nphm_core/core/threads.py
+      - nphm_core/frontend/alignment.py
+      - nphm_core/frontend/backproject.py
+      - nphm_core/frontend/config.py
+      - nphm_core/frontend/landmarks/calibration.py
+      - nphm_core/frontend/landmarks/detectors.py
+      - nphm_core/frontend/landmarks/ibug.py
+      - nphm_core/frontend/landmarks/views.py
+      - nphm_core/frontend/steps.py
+      - nphm_core/geometry/angles.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/units.py
       - data/acquire
     params:
       - base.threads
@@ -68,11 +135,36 @@ stages:
   landmarks:
     cmd: tools/python -m stages.landmarks
     deps:
-      - stages/landmarks.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/frontend
-      - nphm_core/geometry
+      - stages/landmarks.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/stage_metrics.py
+      - nphm_core/core/threads.py
+      - nphm_core/frontend/alignment.py
+      - nphm_core/frontend/backproject.py
+      - nphm_core/frontend/config.py
+      - nphm_core/frontend/landmarks/calibration.py
+      - nphm_core/frontend/landmarks/detectors.py
+      - nphm_core/frontend/landmarks/ibug.py
+      - nphm_core/frontend/landmarks/views.py
+      - nphm_core/frontend/metrics.py
+      - nphm_core/frontend/steps.py
+      - nphm_core/geometry/angles.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/units.py
       - data/acquire
       - data/render
     params:
@@ -92,11 +184,36 @@ stages:
   backproject:
     cmd: tools/python -m stages.backproject
     deps:
-      - stages/backproject.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/frontend
-      - nphm_core/geometry
+      - stages/backproject.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/stage_metrics.py
+      - nphm_core/core/threads.py
+      - nphm_core/frontend/alignment.py
+      - nphm_core/frontend/backproject.py
+      - nphm_core/frontend/config.py
+      - nphm_core/frontend/landmarks/calibration.py
+      - nphm_core/frontend/landmarks/detectors.py
+      - nphm_core/frontend/landmarks/ibug.py
+      - nphm_core/frontend/landmarks/views.py
+      - nphm_core/frontend/metrics.py
+      - nphm_core/frontend/steps.py
+      - nphm_core/geometry/angles.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/units.py
       - nphm_core/sources/config.py
       - data/acquire
       - data/render
@@ -118,11 +235,36 @@ stages:
   rigid_align:
     cmd: tools/python -m stages.rigid_align
     deps:
-      - stages/rigid_align.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/frontend
-      - nphm_core/geometry
+      - stages/rigid_align.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/stage_metrics.py
+      - nphm_core/core/threads.py
+      - nphm_core/frontend/alignment.py
+      - nphm_core/frontend/backproject.py
+      - nphm_core/frontend/config.py
+      - nphm_core/frontend/landmarks/calibration.py
+      - nphm_core/frontend/landmarks/detectors.py
+      - nphm_core/frontend/landmarks/ibug.py
+      - nphm_core/frontend/landmarks/views.py
+      - nphm_core/frontend/metrics.py
+      - nphm_core/frontend/steps.py
+      - nphm_core/geometry/angles.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/units.py
       - data/acquire
       - data/render
       - data/landmarks
@@ -143,12 +285,46 @@ stages:
   flame_fit:
     cmd: tools/python -m stages.flame_fit
     deps:
-      - stages/flame_fit.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/frontend
-      - nphm_core/geometry
-      - nphm_core/registration
+      - stages/flame_fit.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/canonical.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/stage_metrics.py
+      - nphm_core/core/threads.py
+      - nphm_core/frontend/alignment.py
+      - nphm_core/frontend/backproject.py
+      - nphm_core/frontend/config.py
+      - nphm_core/frontend/landmarks/calibration.py
+      - nphm_core/frontend/landmarks/detectors.py
+      - nphm_core/frontend/landmarks/ibug.py
+      - nphm_core/frontend/landmarks/views.py
+      - nphm_core/frontend/metrics.py
+      - nphm_core/frontend/steps.py
+      - nphm_core/geometry/angles.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/subdivide.py
+      - nphm_core/geometry/units.py
+      - nphm_core/registration/arap.py
+      - nphm_core/registration/arap_refine.py
+      - nphm_core/registration/config.py
+      - nphm_core/registration/flame_fit.py
+      - nphm_core/registration/flame_layer.py
+      - nphm_core/registration/hair.py
+      - nphm_core/registration/metrics.py
       - data/acquire
       - data/render
       - data/landmarks
@@ -171,12 +347,46 @@ stages:
   arap_refine:
     cmd: tools/python -m stages.arap_refine
     deps:
-      - stages/arap_refine.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/frontend
-      - nphm_core/geometry
-      - nphm_core/registration
+      - stages/arap_refine.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/canonical.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/stage_metrics.py
+      - nphm_core/core/threads.py
+      - nphm_core/frontend/alignment.py
+      - nphm_core/frontend/backproject.py
+      - nphm_core/frontend/config.py
+      - nphm_core/frontend/landmarks/calibration.py
+      - nphm_core/frontend/landmarks/detectors.py
+      - nphm_core/frontend/landmarks/ibug.py
+      - nphm_core/frontend/landmarks/views.py
+      - nphm_core/frontend/metrics.py
+      - nphm_core/frontend/steps.py
+      - nphm_core/geometry/angles.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/subdivide.py
+      - nphm_core/geometry/units.py
+      - nphm_core/registration/arap.py
+      - nphm_core/registration/arap_refine.py
+      - nphm_core/registration/config.py
+      - nphm_core/registration/flame_fit.py
+      - nphm_core/registration/flame_layer.py
+      - nphm_core/registration/hair.py
+      - nphm_core/registration/metrics.py
       - data/acquire
       - data/backproject
       - data/flame_fit
@@ -197,11 +407,29 @@ stages:
   sample_sdf:
     cmd: tools/python -m stages.sample_sdf
     deps:
-      - stages/sample_sdf.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/geometry
-      - nphm_core/models
+      - stages/sample_sdf.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/canonical.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/process.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/split.py
+      - nphm_core/core/threads.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/regions.py
+      - nphm_core/geometry/sampling.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/surface_metrics.py
+      - nphm_core/geometry/units.py
+      - nphm_core/models/config.py
+      - nphm_core/models/sample_sdf.py
       - data/acquire
       - data/flame_fit
       - data/arap_refine
@@ -220,11 +448,39 @@ stages:
   train_pca:
     cmd: tools/python -m stages.train_pca
     deps:
-      - stages/train_pca.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/geometry
-      - nphm_core/models
+      - stages/train_pca.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/canonical.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/threads.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/regions.py
+      - nphm_core/geometry/sampling.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/surface_metrics.py
+      - nphm_core/geometry/units.py
+      - nphm_core/models/anchors.py
+      - nphm_core/models/config.py
+      - nphm_core/models/identity_network.py
+      - nphm_core/models/marching.py
+      - nphm_core/models/pca_models.py
+      - nphm_core/models/sample_sdf.py
+      - nphm_core/models/train_identity.py
+      - nphm_core/models/train_pca.py
+      - nphm_core/models/training.py
       - data/acquire
       - data/arap_refine
       - data/sample_sdf
@@ -245,14 +501,60 @@ stages:
   tune_pca:
     cmd: tools/python -m stages.tune_pca
     deps:
-      - stages/tune_pca.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/evaluation
-      - nphm_core/frontend
-      - nphm_core/geometry
-      - nphm_core/models
-      - nphm_core/registration
+      - stages/tune_pca.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/canonical.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/threads.py
+      - nphm_core/evaluation/config.py
+      - nphm_core/evaluation/evaluate.py
+      - nphm_core/evaluation/fit_linear.py
+      - nphm_core/evaluation/fit_neural.py
+      - nphm_core/evaluation/tune_pca.py
+      - nphm_core/frontend/alignment.py
+      - nphm_core/frontend/backproject.py
+      - nphm_core/frontend/config.py
+      - nphm_core/frontend/landmarks/calibration.py
+      - nphm_core/frontend/landmarks/detectors.py
+      - nphm_core/frontend/landmarks/ibug.py
+      - nphm_core/frontend/landmarks/views.py
+      - nphm_core/frontend/steps.py
+      - nphm_core/geometry/angles.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/regions.py
+      - nphm_core/geometry/sampling.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/surface_metrics.py
+      - nphm_core/geometry/units.py
+      - nphm_core/models/anchors.py
+      - nphm_core/models/backward_deformation.py
+      - nphm_core/models/config.py
+      - nphm_core/models/expression_network.py
+      - nphm_core/models/identity_network.py
+      - nphm_core/models/marching.py
+      - nphm_core/models/pca_models.py
+      - nphm_core/models/sample_sdf.py
+      - nphm_core/models/train_expression.py
+      - nphm_core/models/train_identity.py
+      - nphm_core/models/train_pca.py
+      - nphm_core/models/training.py
+      - nphm_core/registration/config.py
+      - nphm_core/registration/flame_fit.py
+      - nphm_core/registration/flame_layer.py
+      - nphm_core/registration/hair.py
       - data/acquire
       - data/backproject
       - data/flame_fit
@@ -289,13 +591,40 @@ stages:
   train_identity:
     cmd: tools/python -m stages._torchrun --standalone --nproc-per-node=${train_identity.optimiser.processes} -m stages.train_identity --model nphm
     deps: &identity_deps
-      - stages/train_identity.py
       - stages/_common.py
-      - stages/_training.py
       - stages/_torchrun.py
-      - nphm_core/core
-      - nphm_core/geometry
-      - nphm_core/models
+      - stages/_training.py
+      - stages/train_identity.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/canonical.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/threads.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/regions.py
+      - nphm_core/geometry/sampling.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/surface_metrics.py
+      - nphm_core/geometry/units.py
+      - nphm_core/models/anchors.py
+      - nphm_core/models/config.py
+      - nphm_core/models/identity_network.py
+      - nphm_core/models/marching.py
+      - nphm_core/models/pca_models.py
+      - nphm_core/models/sample_sdf.py
+      - nphm_core/models/train_identity.py
+      - nphm_core/models/training.py
       - data/acquire
       - data/flame_fit
       - data/arap_refine
@@ -377,13 +706,43 @@ stages:
   train_expression:
     cmd: tools/python -m stages._torchrun --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model nphm
     deps:
-      - stages/train_expression.py
       - stages/_common.py
-      - stages/_training.py
       - stages/_torchrun.py
-      - nphm_core/core
-      - nphm_core/geometry
-      - nphm_core/models
+      - stages/_training.py
+      - stages/train_expression.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/canonical.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/threads.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/regions.py
+      - nphm_core/geometry/sampling.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/surface_metrics.py
+      - nphm_core/geometry/units.py
+      - nphm_core/models/anchors.py
+      - nphm_core/models/backward_deformation.py
+      - nphm_core/models/config.py
+      - nphm_core/models/expression_network.py
+      - nphm_core/models/identity_network.py
+      - nphm_core/models/marching.py
+      - nphm_core/models/pca_models.py
+      - nphm_core/models/sample_sdf.py
+      - nphm_core/models/train_expression.py
+      - nphm_core/models/train_identity.py
+      - nphm_core/models/training.py
       - data/sample_sdf
       - data/train_identity
     params:
@@ -416,13 +775,43 @@ stages:
   train_expression_npm:
     cmd: tools/python -m stages._torchrun --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model npm
     deps:
-      - stages/train_expression.py
       - stages/_common.py
-      - stages/_training.py
       - stages/_torchrun.py
-      - nphm_core/core
-      - nphm_core/geometry
-      - nphm_core/models
+      - stages/_training.py
+      - stages/train_expression.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/canonical.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/threads.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/regions.py
+      - nphm_core/geometry/sampling.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/surface_metrics.py
+      - nphm_core/geometry/units.py
+      - nphm_core/models/anchors.py
+      - nphm_core/models/backward_deformation.py
+      - nphm_core/models/config.py
+      - nphm_core/models/expression_network.py
+      - nphm_core/models/identity_network.py
+      - nphm_core/models/marching.py
+      - nphm_core/models/pca_models.py
+      - nphm_core/models/sample_sdf.py
+      - nphm_core/models/train_expression.py
+      - nphm_core/models/train_identity.py
+      - nphm_core/models/training.py
       - data/sample_sdf
       - data/train_identity_npm
     params:
@@ -456,13 +845,43 @@ stages:
   train_expression_imface:
     cmd: tools/python -m stages._torchrun --standalone --nproc-per-node=${train_expression.optimiser.processes} -m stages.train_expression --model imface
     deps:
-      - stages/train_expression.py
       - stages/_common.py
-      - stages/_training.py
       - stages/_torchrun.py
-      - nphm_core/core
-      - nphm_core/geometry
-      - nphm_core/models
+      - stages/_training.py
+      - stages/train_expression.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/canonical.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/threads.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/regions.py
+      - nphm_core/geometry/sampling.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/surface_metrics.py
+      - nphm_core/geometry/units.py
+      - nphm_core/models/anchors.py
+      - nphm_core/models/backward_deformation.py
+      - nphm_core/models/config.py
+      - nphm_core/models/expression_network.py
+      - nphm_core/models/identity_network.py
+      - nphm_core/models/marching.py
+      - nphm_core/models/pca_models.py
+      - nphm_core/models/sample_sdf.py
+      - nphm_core/models/train_expression.py
+      - nphm_core/models/train_identity.py
+      - nphm_core/models/training.py
       - data/sample_sdf
       - data/train_identity_npm
     params:
@@ -496,14 +915,64 @@ stages:
   evaluate:
     cmd: tools/python -m stages.evaluate
     deps:
-      - stages/evaluate.py
       - stages/_common.py
-      - nphm_core/core
-      - nphm_core/evaluation
-      - nphm_core/frontend
-      - nphm_core/geometry
-      - nphm_core/models
-      - nphm_core/registration
+      - stages/evaluate.py
+      - nphm_core/core/atomic.py
+      - nphm_core/core/canonical.py
+      - nphm_core/core/errors.py
+      - nphm_core/core/flame_pickle.py
+      - nphm_core/core/layout.py
+      - nphm_core/core/morphable.py
+      - nphm_core/core/params.py
+      - nphm_core/core/pipeline.py
+      - nphm_core/core/previews.py
+      - nphm_core/core/process.py
+      - nphm_core/core/provenance.py
+      - nphm_core/core/render.py
+      - nphm_core/core/runner.py
+      - nphm_core/core/scan_io.py
+      - nphm_core/core/split.py
+      - nphm_core/core/threads.py
+      - nphm_core/evaluation/config.py
+      - nphm_core/evaluation/evaluate.py
+      - nphm_core/evaluation/fit_linear.py
+      - nphm_core/evaluation/fit_neural.py
+      - nphm_core/evaluation/metrics.py
+      - nphm_core/evaluation/report.py
+      - nphm_core/evaluation/tune_pca.py
+      - nphm_core/frontend/alignment.py
+      - nphm_core/frontend/backproject.py
+      - nphm_core/frontend/config.py
+      - nphm_core/frontend/landmarks/calibration.py
+      - nphm_core/frontend/landmarks/detectors.py
+      - nphm_core/frontend/landmarks/ibug.py
+      - nphm_core/frontend/landmarks/views.py
+      - nphm_core/frontend/steps.py
+      - nphm_core/geometry/angles.py
+      - nphm_core/geometry/normals.py
+      - nphm_core/geometry/rasterise.py
+      - nphm_core/geometry/raycast.py
+      - nphm_core/geometry/regions.py
+      - nphm_core/geometry/sampling.py
+      - nphm_core/geometry/similarity.py
+      - nphm_core/geometry/surface_metrics.py
+      - nphm_core/geometry/units.py
+      - nphm_core/models/anchors.py
+      - nphm_core/models/backward_deformation.py
+      - nphm_core/models/config.py
+      - nphm_core/models/expression_network.py
+      - nphm_core/models/identity_network.py
+      - nphm_core/models/marching.py
+      - nphm_core/models/pca_models.py
+      - nphm_core/models/sample_sdf.py
+      - nphm_core/models/train_expression.py
+      - nphm_core/models/train_identity.py
+      - nphm_core/models/train_pca.py
+      - nphm_core/models/training.py
+      - nphm_core/registration/config.py
+      - nphm_core/registration/flame_fit.py
+      - nphm_core/registration/flame_layer.py
+      - nphm_core/registration/hair.py
       - data/acquire
       - data/backproject
       - data/flame_fit

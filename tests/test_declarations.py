@@ -3,15 +3,15 @@ key; each stage's DVC code deps with what it imports; its DVC params with what c
 its result."""
 from __future__ import annotations
 
-import ast
 import importlib
+import importlib.util
 
 import pytest
 import yaml
 from conftest import PROJECT_ROOT
 
 from nphm_core.core.params import SECTION_NAMES, BaseParams, Section, result_keys
-from nphm_core.core.pipeline import code_deps, entry_module, import_closure, stage_entries
+from nphm_core.core.pipeline import code_deps, entry_module, stage_code_files, stage_entries
 from nphm_core.models.config import (
     EXPRESSION_MODEL_SECTIONS,
     PAPER_EXPRESSION,
@@ -21,6 +21,9 @@ from nphm_core.models.config import (
 )
 
 DVC_YAML = PROJECT_ROOT / "dvc.yaml"
+_spec = importlib.util.spec_from_file_location("code_deps_tool", PROJECT_ROOT / "tools" / "code_deps.py")
+code_deps_tool = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(code_deps_tool)
 ENTRIES = stage_entries(DVC_YAML)
 
 
@@ -75,22 +78,31 @@ def test_the_paper_sizes_are_one_valid_config_each():
 
 
 @pytest.mark.parametrize("stage", sorted(ENTRIES))
-def test_code_deps_cover_exactly_what_the_stage_imports(stage):
-    """Every project file the stage imports (at any depth, also inside functions; from its
-    module and from a launcher such as ``stages._torchrun``) lies under a declared code dep, and every declared dep holds one of them (packages' empty
-    ``__init__.py`` files, docstrings alone, aside)."""
-    declared = [PROJECT_ROOT / dep for dep in code_deps(DVC_YAML, entry_module(ENTRIES[stage]))]
-    words = ENTRIES[stage]["cmd"].split()
-    launched = [module for flag, module in zip(words, words[1:]) if flag == "-m" and module.startswith("stages.")]
-    imported = [
-        path
-        for path in {path for module in launched for path in import_closure(PROJECT_ROOT, module)}
-        if not (path.name == "__init__.py" and not _runs_code(path))
-    ]
-    uncovered = [str(p.relative_to(PROJECT_ROOT)) for p in imported if not any(p.is_relative_to(d) for d in declared)]
-    assert not uncovered, f"{stage} runs code its dvc.yaml deps do not list: {uncovered}"
-    unused = [str(d.relative_to(PROJECT_ROOT)) for d in declared if not any(p.is_relative_to(d) for p in imported)]
-    assert not unused, f"{stage} lists code deps it never imports: {unused}"
+def test_code_deps_are_exactly_the_files_the_stage_imports(stage):
+    """The stage's code deps are the project files its command imports at any depth (from
+    its module and from a launcher such as ``stages._torchrun``, also inside functions), one
+    by one: a change to a module reruns the stages that run it and no other."""
+    declared = code_deps(DVC_YAML, entry_module(ENTRIES[stage]))
+    imported = stage_code_files(PROJECT_ROOT, ENTRIES[stage])
+    assert sorted(declared) == sorted(imported), (
+        f"{stage}: dvc.yaml lists {sorted(set(declared) - set(imported))} it does not import and misses "
+        f"{sorted(set(imported) - set(declared))}; run python tools/code_deps.py"
+    )
+    assert all((PROJECT_ROOT / path).is_file() for path in declared), f"{stage}: a code dep is a folder"
+
+
+def test_the_code_deps_writer_replaces_code_entries_only():
+    text = (
+        "stages:\n  a:\n    cmd: x\n    deps: &shared\n      - stages/a.py\n      - nphm_core/core\n"
+        "      - data/in\n    outs:\n      - data/a\n  b:\n    cmd: y\n    deps: *shared\n"
+    )
+    wanted = {"a": ["stages/a.py", "nphm_core/core/x.py"], "b": ["stages/a.py", "nphm_core/core/x.py"]}
+    written, changed = code_deps_tool.rewritten(text, wanted)
+    assert changed == ["a"]
+    assert "      - stages/a.py\n      - nphm_core/core/x.py\n      - data/in\n    outs:\n      - data/a\n" in written
+    assert code_deps_tool.rewritten(written, wanted) == (written, [])
+    with pytest.raises(ValueError, match="b shares a's deps"):
+        code_deps_tool.rewritten(text, {**wanted, "b": ["stages/b.py"]})
 
 
 @pytest.mark.parametrize("stage", sorted(ENTRIES))
@@ -114,7 +126,3 @@ def test_dvc_params_are_the_keys_that_change_the_result(stage):
             assert any(under(key, [name]) for key in listed), f"{stage} reads {name}: not in dvc.yaml"
 
 
-def _runs_code(path) -> bool:
-    """Whether a module holds more than a docstring."""
-    body = ast.parse(path.read_text()).body
-    return any(not (isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)) for node in body)

@@ -1,7 +1,8 @@
 """What each stage runs, from its one declaration: the code deps of its entry in ``dvc.yaml``.
 
-A stage's DVC code deps (``stages/<stage>.py``, the helpers it imports, the
-``nphm_core`` packages it runs) are the single list of the code its result depends on:
+A stage's DVC code deps (``stages/<stage>.py``, the helpers it imports, the ``nphm_core``
+modules it runs, file by file: ``tools/code_deps.py`` writes them from
+:func:`stage_code_files`) are the single list of the code its result depends on:
 DVC reruns the stage when one of them changes, and the stage's per-item fingerprint
 hashes the same files, so an item is recomputed exactly when that code changed.
 :func:`import_closure` finds what a module really imports, for the test that keeps the
@@ -110,3 +111,24 @@ def import_closure(root: Path, module: str) -> set[Path]:
                 parts = name.split(".")
                 todo.extend(".".join(parts[:i]) for i in range(2, len(parts)))
     return seen
+
+
+def launched_modules(entry: dict) -> list[str]:
+    """The project modules a DVC stage's command runs with ``-m`` (a launcher such as
+    ``stages._torchrun`` and the stage itself)."""
+    words = entry["cmd"].split()
+    return [module for flag, module in zip(words, words[1:]) if flag == "-m" and module.startswith("stages.")]
+
+
+def runs_code(path: Path) -> bool:
+    """Whether a module holds more than a docstring (a package's bare ``__init__.py`` does not)."""
+    body = ast.parse(Path(path).read_text()).body
+    return any(not (isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)) for node in body)
+
+
+def stage_code_files(root: Path, entry: dict) -> list[str]:
+    """Every project file a DVC stage's command imports (at any depth), relative to
+    ``root``, ``stages/`` first, each part sorted, leaving out modules that are a docstring alone."""
+    files = {path for module in launched_modules(entry) for path in import_closure(root, module)}
+    names = [str(path.relative_to(root)) for path in files if runs_code(path)]
+    return sorted(names, key=lambda name: (not name.startswith("stages/"), name))
