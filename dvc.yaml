@@ -458,15 +458,11 @@ stages:
       - nphm_core/core/morphable.py
       - nphm_core/core/params.py
       - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
       - nphm_core/core/process.py
-      - nphm_core/core/render.py
       - nphm_core/core/runner.py
       - nphm_core/core/scan_io.py
       - nphm_core/core/threads.py
       - nphm_core/geometry/normals.py
-      - nphm_core/geometry/rasterise.py
-      - nphm_core/geometry/raycast.py
       - nphm_core/geometry/regions.py
       - nphm_core/geometry/sampling.py
       - nphm_core/geometry/similarity.py
@@ -475,8 +471,8 @@ stages:
       - nphm_core/models/anchors.py
       - nphm_core/models/config.py
       - nphm_core/models/identity_network.py
-      - nphm_core/models/marching.py
       - nphm_core/models/pca_models.py
+      - nphm_core/models/registration_regions.py
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_identity.py
       - nphm_core/models/train_pca.py
@@ -543,9 +539,11 @@ stages:
       - nphm_core/models/backward_deformation.py
       - nphm_core/models/config.py
       - nphm_core/models/expression_network.py
+      - nphm_core/models/identity_model.py
       - nphm_core/models/identity_network.py
       - nphm_core/models/marching.py
       - nphm_core/models/pca_models.py
+      - nphm_core/models/registration_regions.py
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_expression.py
       - nphm_core/models/train_identity.py
@@ -619,9 +617,12 @@ stages:
       - nphm_core/geometry/units.py
       - nphm_core/models/anchors.py
       - nphm_core/models/config.py
+      - nphm_core/models/identity_model.py
       - nphm_core/models/identity_network.py
+      - nphm_core/models/identity_report.py
       - nphm_core/models/marching.py
       - nphm_core/models/pca_models.py
+      - nphm_core/models/registration_regions.py
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_identity.py
       - nphm_core/models/training.py
@@ -718,15 +719,11 @@ stages:
       - nphm_core/core/morphable.py
       - nphm_core/core/params.py
       - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
       - nphm_core/core/process.py
-      - nphm_core/core/render.py
       - nphm_core/core/runner.py
       - nphm_core/core/scan_io.py
       - nphm_core/core/threads.py
       - nphm_core/geometry/normals.py
-      - nphm_core/geometry/rasterise.py
-      - nphm_core/geometry/raycast.py
       - nphm_core/geometry/regions.py
       - nphm_core/geometry/sampling.py
       - nphm_core/geometry/similarity.py
@@ -736,12 +733,11 @@ stages:
       - nphm_core/models/backward_deformation.py
       - nphm_core/models/config.py
       - nphm_core/models/expression_network.py
+      - nphm_core/models/identity_model.py
       - nphm_core/models/identity_network.py
       - nphm_core/models/marching.py
-      - nphm_core/models/pca_models.py
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_expression.py
-      - nphm_core/models/train_identity.py
       - nphm_core/models/training.py
       - data/sample_sdf
       - data/train_identity
@@ -787,15 +783,11 @@ stages:
       - nphm_core/core/morphable.py
       - nphm_core/core/params.py
       - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
       - nphm_core/core/process.py
-      - nphm_core/core/render.py
       - nphm_core/core/runner.py
       - nphm_core/core/scan_io.py
       - nphm_core/core/threads.py
       - nphm_core/geometry/normals.py
-      - nphm_core/geometry/rasterise.py
-      - nphm_core/geometry/raycast.py
       - nphm_core/geometry/regions.py
       - nphm_core/geometry/sampling.py
       - nphm_core/geometry/similarity.py
@@ -805,12 +797,11 @@ stages:
       - nphm_core/models/backward_deformation.py
       - nphm_core/models/config.py
       - nphm_core/models/expression_network.py
+      - nphm_core/models/identity_model.py
       - nphm_core/models/identity_network.py
       - nphm_core/models/marching.py
-      - nphm_core/models/pca_models.py
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_expression.py
-      - nphm_core/models/train_identity.py
       - nphm_core/models/training.py
       - data/sample_sdf
       - data/train_identity_npm
@@ -857,15 +848,11 @@ stages:
       - nphm_core/core/morphable.py
       - nphm_core/core/params.py
       - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
       - nphm_core/core/process.py
-      - nphm_core/core/render.py
       - nphm_core/core/runner.py
       - nphm_core/core/scan_io.py
       - nphm_core/core/threads.py
       - nphm_core/geometry/normals.py
-      - nphm_core/geometry/rasterise.py
-      - nphm_core/geometry/raycast.py
       - nphm_core/geometry/regions.py
       - nphm_core/geometry/sampling.py
       - nphm_core/geometry/similarity.py
@@ -875,12 +862,11 @@ stages:
       - nphm_core/models/backward_deformation.py
       - nphm_core/models/config.py
       - nphm_core/models/expression_network.py
+      - nphm_core/models/identity_model.py
       - nphm_core/models/identity_network.py
       - nphm_core/models/marching.py
-      - nphm_core/models/pca_models.py
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_expression.py
-      - nphm_core/models/train_identity.py
       - nphm_core/models/training.py
       - data/sample_sdf
       - data/train_identity_npm
@@ -961,9 +947,11 @@ stages:
       - nphm_core/models/backward_deformation.py
       - nphm_core/models/config.py
       - nphm_core/models/expression_network.py
+      - nphm_core/models/identity_model.py
       - nphm_core/models/identity_network.py
       - nphm_core/models/marching.py
       - nphm_core/models/pca_models.py
+      - nphm_core/models/registration_regions.py
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_expression.py
       - nphm_core/models/train_identity.py

@@ -38,8 +38,8 @@ from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
 from nphm_core.models.anchors import choose_anchors
 from nphm_core.models.config import PAPER_IDENTITY, ExpressionModelParams, IdentityModelParams
 from nphm_core.models.expression_network import ExpressionNetwork
+from nphm_core.models.identity_model import reconstruct
 from nphm_core.models.identity_network import IdentityNetwork, sdf_with_gradient
-from nphm_core.models.train_identity import reconstruct
 
 logger = logging.getLogger("bench.fitting")
 

@@ -17,8 +17,8 @@ from nphm_core.models.config import (
     TrainExpressionParams,
     identity_model_name,
 )
+from nphm_core.models.identity_model import load_identity_model
 from nphm_core.models.train_expression import expression_training_metrics, train_expression_model
-from nphm_core.models.train_identity import load_identity_model
 from stages._common import stage_main, start
 from stages._training import training_session
 

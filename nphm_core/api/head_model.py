@@ -48,10 +48,10 @@ from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.anchors import AnchorLayout
 from nphm_core.models.config import ExpressionModelParams, IdentityModelParams
 from nphm_core.models.expression_network import ExpressionNetwork, invert_deformation
+from nphm_core.models.identity_model import load_identity_model, sample_codes, sdf_function
 from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.models.marching import extract_mesh
 from nphm_core.models.train_expression import load_expression_model
-from nphm_core.models.train_identity import load_identity_model, sample_codes, sdf_function
 from nphm_core.models.training import TrainingError
 
 logger = logging.getLogger(__name__)

@@ -43,9 +43,10 @@ from nphm_core.geometry.surface_metrics import SurfaceSamples, sample_surface, s
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.backward_deformation import reconstruct_posed
 from nphm_core.models.config import BACKWARD_MODELS, identity_model_name
+from nphm_core.models.identity_model import load_identity_model, reconstruct
 from nphm_core.models.pca_models import HeadPCA
+from nphm_core.models.registration_regions import outer_faces
 from nphm_core.models.train_expression import load_expression_model
-from nphm_core.models.train_identity import load_identity_model, outer_faces, reconstruct
 from nphm_core.models.training import TrainingError
 from nphm_core.registration.config import FlameFitParams
 from nphm_core.registration.flame_fit import ScanTarget, fit_subject

@@ -26,9 +26,9 @@ import numpy as np
 import torch
 
 from nphm_core.models.expression_network import ExpressionNetwork
+from nphm_core.models.identity_model import batched_field, mesh_coarse_resolution
 from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.models.marching import ExtractedMesh, extract_mesh
-from nphm_core.models.train_identity import batched_field, mesh_coarse_resolution
 
 
 def posed_sdf(

@@ -33,9 +33,9 @@ from nphm_core.models.config import (
     deformation_direction,
 )
 from nphm_core.models.expression_network import ExpressionNetwork
+from nphm_core.models.identity_model import IdentityModel
 from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.models.sample_sdf import SubjectSamples
-from nphm_core.models.train_identity import IdentityModel
 from nphm_core.models.training import CodeTable, Distributed, Trainer, TrainingError, TrainingResult, load_checkpoint
 
 

@@ -13,27 +13,20 @@ processes, and a resumed run, see the same data.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 
 import numpy as np
 import torch
 
 from nphm_core.core.atomic import write_json
-from nphm_core.core.canonical import load_canonical_scan
 from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.morphable import Region, template_model
-from nphm_core.core.previews import grid, label, render_mesh, save_png, side_by_side
-from nphm_core.core.runner import fingerprint
-from nphm_core.core.scan_io import Scan, load_scan, save_scan
-from nphm_core.geometry.surface_metrics import sample_surface, surface_comparison
+from nphm_core.core.scan_io import load_scan
 from nphm_core.models.anchors import AnchorLayout, choose_anchors
 from nphm_core.models.config import IdentityModelParams, TrainIdentityParams
 from nphm_core.models.identity_network import IdentityNetwork, sdf_with_gradient
-from nphm_core.models.marching import ExtractedMesh, extract_mesh
-from nphm_core.models.pca_models import HeadPCA
+from nphm_core.models.registration_regions import anchor_regions
 from nphm_core.models.sample_sdf import SubjectSamples
-from nphm_core.models.training import CodeTable, Distributed, Trainer, TrainingError, TrainingResult, load_checkpoint
+from nphm_core.models.training import CodeTable, Distributed, Trainer, TrainingError, TrainingResult
 
 logger = logging.getLogger(__name__)
 
@@ -73,24 +66,6 @@ def load_identity_data(layout: Layout, subjects: list[SubjectId]) -> IdentityDat
     corners = np.concatenate([np.asarray(s.surface[part][:20000, :3]) for s in samples for part in s.surface])
     bounds = np.stack([corners.min(axis=0) - BOUNDS_MARGIN, corners.max(axis=0) + BOUNDS_MARGIN]).astype(np.float32)
     return IdentityData(list(subjects), samples, neutral, bounds)
-
-
-def registration_regions(layout: Layout, vertex_count: int) -> np.ndarray:
-    """(V,) uint8 :class:`Region` of each registration vertex: the template model's labels,
-    FACE for the vertices the upsampling added beyond them (they lie on the face)."""
-    regions = np.full(vertex_count, Region.FACE, dtype=np.uint8)
-    model_regions = template_model(layout).vertex_regions
-    if model_regions is not None:
-        regions[: len(model_regions)] = model_regions
-    return regions
-
-
-def anchor_regions(layout: Layout, vertex_count: int) -> tuple[np.ndarray, np.ndarray]:
-    """(eligible, face): (V,) bool over the registration vertices; anchors sit on the outer
-    surface (no mouth or eye interior), denser on the face region."""
-    topology = np.load(layout.registration_topology())
-    eligible = np.isin(registration_regions(layout, vertex_count), [Region.FACE, Region.HEAD, Region.NECK])
-    return eligible, topology["face_mask"] & eligible
 
 
 def training_anchors(layout: Layout, neutral: np.ndarray, params: IdentityModelParams) -> AnchorLayout:
@@ -226,205 +201,3 @@ def train_identity_model(
     return network, codes, data, result
 
 
-@dataclasses.dataclass
-class IdentityModel:
-    """A trained identity model, loaded for the stages downstream."""
-
-    network: IdentityNetwork
-    codes: torch.Tensor  # (S, D) training codes
-    subjects: list[str]
-    bounds: np.ndarray  # (2, 3)
-    fingerprint: str  # of the training run that wrote the checkpoint, and its step
-
-
-def load_identity_model(layout: Layout, model: str, device: torch.device | str = "cpu") -> IdentityModel:
-    """The trained network and codes of ``model`` (a missing artifact raises, naming it)."""
-    description_path = layout.model_description("identity", model)
-    try:
-        description = json.loads(description_path.read_text())
-        anchors = AnchorLayout.load(layout.anchor_layout(model))
-    except (OSError, ValueError) as error:
-        raise TrainingError(
-            f"{description_path}: identity model of '{model}' missing or unreadable ({error})"
-        ) from None
-    state = load_checkpoint(layout.checkpoint("identity", model), device)
-    config = IdentityModelParams.model_validate(description["network"])
-    network = IdentityNetwork(config, anchors, np.zeros((anchors.count, 3), np.float32))
-    network.load_state_dict(state["network"])
-    network.to(device).eval()
-    codes = state["codes"]["embedding.weight"].to(device)
-    return IdentityModel(
-        network,
-        codes,
-        description["subjects"],
-        np.asarray(description["bounds"], dtype=np.float32),
-        fingerprint(state["fingerprint"], int(state["step"])),
-    )
-
-
-def batched_field(field, device: torch.device, batch: int = 65536):
-    """A numpy SDF ``(N, 3) -> (N,)`` from a torch one ``(1, n, 3) -> (1, n)``, evaluated
-    ``batch`` points at a time without gradients, for marching cubes."""
-
-    def evaluate(points: np.ndarray) -> np.ndarray:
-        out = []
-        with torch.no_grad():
-            for start in range(0, len(points), batch):
-                chunk = torch.as_tensor(points[start : start + batch], device=device, dtype=torch.float32)
-                out.append(field(chunk[None])[0].cpu().numpy())
-        return np.concatenate(out) if out else np.zeros(0, np.float32)
-
-    return evaluate
-
-
-def sdf_function(network: IdentityNetwork, code: torch.Tensor, batch: int = 65536):
-    """A numpy SDF ``(N, 3) -> (N,)`` of one identity code, for marching cubes."""
-    return batched_field(lambda points: network(points, code[None]), code.device, batch)
-
-
-def reconstruct(network: IdentityNetwork, code: torch.Tensor, bounds: np.ndarray, resolution: int) -> ExtractedMesh:
-    """Marching-cubes mesh of one code's SDF (coarse to fine), canonical frame."""
-    return extract_mesh(
-        sdf_function(network, code),
-        bounds[0],
-        bounds[1],
-        resolution,
-        coarse_resolution=mesh_coarse_resolution(resolution),
-    )
-
-
-def mesh_coarse_resolution(resolution: int, minimum: int = 17) -> int:
-    """The coarsest lattice ``(resolution - 1) / 2**k + 1`` of at least ``minimum`` points."""
-    coarse = resolution
-    while (coarse - 1) % 2 == 0 and (coarse - 1) // 2 + 1 >= minimum:
-        coarse = (coarse - 1) // 2 + 1
-    return coarse
-
-
-def outer_faces(layout: Layout, faces: np.ndarray) -> np.ndarray:
-    """(F,) bool: registration triangles on the outer surface (not the mouth interior,
-    which no scanner sees), the part of a mesh baseline that metrics sample."""
-    regions = registration_regions(layout, int(faces.max()) + 1)
-    visible = np.isin(regions, [Region.FACE, Region.HEAD, Region.NECK, Region.EYE])
-    return visible[faces].all(axis=1)
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainedIdentity:
-    """A finished identity training run, for what is computed from it afterwards.
-
-    Attributes:
-        layout: artifact layout.
-        model: ``nphm`` or ``npm``.
-        network: the trained network (left in eval mode by the readers).
-        codes: (S, D) float32 training codes, detached.
-        data: the training subjects' samples and registrations.
-        params: the ``train_identity`` section.
-        seed: ``base.seed``.
-    """
-
-    layout: Layout
-    model: str
-    network: IdentityNetwork
-    codes: torch.Tensor
-    data: IdentityData
-    params: TrainIdentityParams
-    seed: int
-
-
-def training_reconstruction_metrics(trained: TrainedIdentity) -> dict:
-    """Chamfer etc. of every training identity's reconstruction, and of its Global PCA
-    reconstruction (the neutral registration projected on the PCA), against its scan."""
-    layout, model, network, codes = trained.layout, trained.model, trained.network, trained.codes
-    data, params, seed = trained.data, trained.params, trained.seed
-    topology = np.load(layout.registration_topology())
-    faces, face_mask = topology["faces"], topology["face_mask"]
-    pca = HeadPCA.load(layout.pca_model("global_pca"))
-    visible = outer_faces(layout, faces)
-    per_subject, evaluations = [], []
-    network.eval()
-    for index, (subject, samples) in enumerate(zip(data.subjects, data.samples)):
-        rng = np.random.default_rng([seed, index])
-        scan = load_canonical_scan(layout, ScanId(subject.subject, samples.manifest["canonical_expression"]))
-        truth = sample_surface(scan.vertices, scan.faces, params.metric_points, rng)
-        registration = data.neutral[index].astype(np.float64)
-        mesh = reconstruct(network, codes[index], data.bounds, params.mesh_resolution)
-        if len(mesh.faces) == 0:
-            raise TrainingError(f"{subject.subject}: reconstruction is empty (no zero level set in the bounding box)")
-        save_scan(layout.reconstruction(model, subject), Scan(vertices=mesh.vertices, faces=mesh.faces))
-        evaluations.append(mesh.evaluations / params.mesh_resolution**3)
-        pca_vertices = pca.identity.reconstruct(pca.identity.project(registration)).astype(np.float64)
-        per_subject.append(
-            {
-                model: surface_comparison(
-                    mesh.vertices, mesh.faces, truth, registration, face_mask, params.metric_points, rng
-                ),
-                "global_pca": surface_comparison(
-                    pca_vertices, faces, truth, registration, face_mask, params.metric_points, rng, visible
-                ),
-            }
-        )
-    summary = {}
-    for method in (model, "global_pca"):
-        summary[method] = {
-            region: {
-                key: float(np.mean([s[method][region][key] for s in per_subject]))
-                for key in per_subject[0][method][region]
-            }
-            for region in ("head", "face")
-        }
-    summary["mesh_evaluations_share"] = float(np.mean(evaluations))
-    return summary
-
-
-def sample_codes(codes: torch.Tensor, count: int, seed: int) -> torch.Tensor:
-    """(count, D) codes from a diagonal Gaussian fitted to the training codes."""
-    generator = torch.Generator().manual_seed(seed)
-    mean, std = codes.mean(dim=0), codes.std(dim=0) if len(codes) > 1 else torch.zeros_like(codes[0])
-    noise = torch.randn((count, codes.shape[1]), generator=generator).to(codes.device)
-    return mean + noise * std
-
-
-def write_previews(trained: TrainedIdentity) -> None:
-    """Renders of the first training reconstructions next to their scans, and of identities
-    drawn from a Gaussian fitted to the training codes."""
-    layout, model, network, codes = trained.layout, trained.model, trained.network, trained.codes
-    data, params, seed = trained.data, trained.params, trained.seed
-    if params.previews == 0:
-        return
-    pairs = []
-    for subject, samples in list(zip(data.subjects, data.samples))[: params.previews]:
-        mesh = load_scan(layout.reconstruction(model, subject))
-        scan = load_canonical_scan(layout, ScanId(subject.subject, samples.manifest["canonical_expression"]))
-        pairs.append(
-            side_by_side(
-                render_mesh(mesh.vertices, mesh.faces),
-                render_mesh(scan.vertices, scan.faces),
-                labels=[f"{subject.subject} {model}", f"{subject.subject} scan"],
-            )
-        )
-    save_png(layout.training_preview(model, "reconstructions"), grid(pairs, 2))
-    drawn = sample_codes(codes, params.previews, seed)
-    meshes = [reconstruct(network, code, data.bounds, params.mesh_resolution) for code in drawn]
-    renders = [label(render_mesh(m.vertices, m.faces), f"random {model} {i + 1}") for i, m in enumerate(meshes)]
-    save_png(layout.training_preview(model, "samples"), grid(renders, 4))
-
-
-def identity_training_metrics(trained: TrainedIdentity, result: TrainingResult, distributed: Distributed) -> dict:
-    """``metrics/train_identity(_npm).json``: the run (steps, processes, device, final loss
-    terms, points per second of this session's steps) and the training reconstructions'
-    figures (:func:`training_reconstruction_metrics`)."""
-    params = trained.params
-    points_per_step = params.batch_subjects * (2 * (params.face_points + params.non_face_points) + params.space_points)
-    steps_run = result.steps - result.resumed_from
-    metrics = {
-        "model": trained.model,
-        "subjects": len(trained.data.subjects),
-        "steps": result.steps,
-        "processes": distributed.world_size,
-        "device": str(distributed.device),
-        "final_loss": result.final_terms,
-        "points_per_second": points_per_step * steps_run / result.seconds if steps_run and result.seconds else None,
-    }
-    metrics.update(training_reconstruction_metrics(trained))
-    return metrics

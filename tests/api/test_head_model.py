@@ -31,8 +31,8 @@ from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.surface_metrics import sample_surface
 from nphm_core.models.config import ExpressionModelParams
 from nphm_core.models.expression_network import ExpressionNetwork
+from nphm_core.models.identity_model import sdf_function
 from nphm_core.models.marching import extract_mesh_dense
-from nphm_core.models.train_identity import sdf_function
 from stages import head_model
 
 
