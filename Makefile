@@ -1,15 +1,28 @@
 # Two commands do everything on a fresh machine: `make repro` and `make test`.
 # Both go through `make setup`, which creates .venv (and installs the one system library
-# open3d needs when it is missing) and nothing else.
+# open3d needs when it is missing) and builds the 3D viewer's JavaScript from npm (Node.js
+# from the system's packages when it is missing); `make test` also installs Debian's
+# chromium for the browser tests, which skip with the reason where it cannot.
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+VIEWER_BUNDLE := viewer/dist/viewer.js
 
-.PHONY: setup lint test repro check-repro repro-ict ablations bench clean-data
+.PHONY: setup lint test browser repro check-repro repro-ict ablations bench clean-data
 
-setup: $(STAMP)
+setup: $(STAMP) $(VIEWER_BUNDLE)
+
+# three.js and esbuild at the versions package-lock.json pins; node_modules/ and dist/ are
+# build outputs (.gitignore), the bundle is inlined into every HTML page the pipeline writes.
+$(VIEWER_BUNDLE): viewer/package.json viewer/package-lock.json viewer/src/viewer.js tools/install_node.sh
+	bash tools/install_node.sh
+	npm ci --prefix viewer --no-audit --no-fund --loglevel=error
+	npm run --prefix viewer --silent build
+
+browser:
+	bash tools/install_browser.sh
 
 $(STAMP): requirements/base.txt tools/opencv-shim/pyproject.toml pyproject.toml tools/install_system_deps.sh
 	bash tools/install_system_deps.sh
@@ -28,7 +41,7 @@ lint: setup
 # cores); tests/conftest.py starts the two end-to-end DVC runs first, on different workers.
 TEST_WORKERS ?= 2
 
-test: setup lint
+test: setup lint browser
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --maxschedchunk 1 tests
 
 # Every result goes to the DVC remote `store` too (.dvc/config: ~/.cache/nphm-pipeline/dvc-store;

@@ -49,6 +49,8 @@ def _project_copy(tmp_path: Path, overrides: dict) -> Path:
     shutil.copy(PROJECT_ROOT / "tools" / "python", root / "tools" / "python")
     (root / ".venv").symlink_to(Path(sys.prefix), target_is_directory=True)  # the project's own, as `make setup` makes it
     shutil.copy(PROJECT_ROOT / "params.yaml", root / "params.yaml")
+    (root / "viewer").mkdir()
+    (root / "viewer" / "dist").symlink_to(PROJECT_ROOT / "viewer" / "dist", target_is_directory=True)  # the built viewer
     _set_params(root, overrides)
     return root
 
