@@ -1,8 +1,9 @@
 """Inspect one scan: what every stage produced for it (paths, sizes, key numbers, failures),
 the registration's quality from the scan alone, and one contact-sheet PNG of the stage
-previews (the registration previews are heat maps of the distance to the scan, in mm).
+previews (the registration previews are heat maps of the distance to the scan, in mm);
+with ``--html``, a page that shows the scan, its landmarks and fits in 3D, offline.
 
-    python -m stages.inspect 000/neutral_open
+    python -m stages.inspect 000/neutral_open [--html]
 """
 from __future__ import annotations
 
@@ -14,14 +15,22 @@ from nphm_core.core.inspect import format_summary, summarise, write_contact_shee
 from nphm_core.core.layout import Layout, ScanId, safe_name
 from nphm_core.core.params import load_params_file, parse_section
 from nphm_core.core.runner import read_report
+from nphm_core.core.viewer import ViewerError
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.metrics import scan_quality
+from nphm_core.registration.scan_viewer import write_scan_viewer
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m stages.inspect", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("scan", help="<subject>/<expression> (the folder names or their safe ids; <subject>/- for a subject folder that failed)")
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root")
+    parser.add_argument(
+        "--html",
+        action="store_true",
+        help="also write a 3D page beside the contact sheet: the scan, its landmarks, the FLAME fit and "
+        "the registration coloured by its distance to the scan (opens offline in any browser)",
+    )
     args = parser.parse_args(argv)
     layout = Layout(args.root.resolve())
     acquired = {record.item: record for record in read_report(layout, "acquire").records}
@@ -46,6 +55,12 @@ def main(argv: list[str] | None = None) -> None:
             print(f"      {key}: {value:.4g}")
     sheet = write_contact_sheet(layout, scan, summaries)
     print(f"contact sheet: {sheet}" if sheet else "no previews yet", file=sys.stdout)
+    if args.html:
+        try:
+            print(f"3D view: {write_scan_viewer(layout, scan)}")
+        except (ViewerError, FileNotFoundError) as error:
+            print(f"inspect: {error}", file=sys.stderr)
+            raise SystemExit(1) from None
 
 
 if __name__ == "__main__":

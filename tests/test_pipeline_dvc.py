@@ -48,9 +48,9 @@ def _project_copy(tmp_path: Path, overrides: dict) -> Path:
     (root / "tools").mkdir()
     shutil.copy(PROJECT_ROOT / "tools" / "python", root / "tools" / "python")
     (root / ".venv").symlink_to(Path(sys.prefix), target_is_directory=True)  # the project's own, as `make setup` makes it
-    shutil.copy(PROJECT_ROOT / "params.yaml", root / "params.yaml")
     (root / "viewer").mkdir()
     (root / "viewer" / "dist").symlink_to(PROJECT_ROOT / "viewer" / "dist", target_is_directory=True)  # the built viewer
+    shutil.copy(PROJECT_ROOT / "params.yaml", root / "params.yaml")
     _set_params(root, overrides)
     return root
 
@@ -366,10 +366,13 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     manifest = json.loads((root / "data/sample_sdf/person_0/samples.json").read_text())
     assert manifest["canonical_expression"] == "000"  # position 0 among the subject's folders
     inspected = subprocess.run(
-        [sys.executable, "-m", "stages.inspect", "person_0/001"], cwd=root, capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "stages.inspect", "person_0/001", "--html"], cwd=root, capture_output=True, text=True, timeout=300
     )
     assert inspected.returncode == 0, inspected.stderr[-2000:]
     assert "arap_refine, from the scan alone" in inspected.stdout and "face_beyond_1mm_share" in inspected.stdout
+    page = (root / "previews/inspect/person_0_001.html").read_text()
+    for layer in ("scan", "landmarks detected", "landmarks on the template's convention", "FLAME fit", "registration (distance to scan)"):
+        assert f'"name":"{layer}"' in page, layer
 
     # The model stages: supervision, baselines, the neural models, through torchrun.
     for stage in TRAINING:

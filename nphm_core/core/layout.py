@@ -114,6 +114,10 @@ class Layout:
     def contact_sheet(self, scan: ScanId) -> Path:
         return self.root / "previews" / "inspect" / f"{scan.subject}_{scan.expression}.png"
 
+    def scan_viewer(self, scan: ScanId) -> Path:
+        """``stages.inspect --html``: the scan, its landmarks and fits in 3D, beside its contact sheet."""
+        return self.contact_sheet(scan).with_suffix(".html")
+
     # scan_manifest ------------------------------------------------------------------------
     def folder_manifest(self) -> Path:
         """The folder source's checked listing (:mod:`nphm_core.sources.folder_manifest`),
