@@ -15,7 +15,9 @@ atomically. ``fit`` takes scan files (PLY/OBJ meshes or point clouds, ``.npy`` (
 points) or a folder of them, one person, the first by name the neutral one; it writes
 each fitted mesh twice, ``<scan>.ply`` in the scan's own frame and units and
 ``<scan>_canonical.ply``, and ``codes.json`` with the codes, the residuals, the similarity
-and the landmarks it used. A tool, not a DVC stage: it reads the training stages' artifacts (or a model
+and the landmarks it used. With ``--html`` each command also writes ``<out>/heads.html``, the
+heads side by side in 3D (for ``fit``: each scan with its fit), opening offline in any
+browser. A tool, not a DVC stage: it reads the training stages' artifacts (or a model
 folder) and writes where it is told.
 """
 
@@ -37,9 +39,11 @@ from nphm_core.core.atomic import atomic_path, write_json
 from nphm_core.core.errors import ParamsError, ScanError, WriteError
 from nphm_core.core.previews import grid, label, render_mesh, save_png
 from nphm_core.core.scan_io import SCAN_SUFFIXES, Scan, load_observation
+from nphm_core.core.viewer import Layer, Panel, ViewerError, write_viewer
 from nphm_core.evaluation.config import EvaluateFitParams
 
 OBSERVATION_SUFFIXES = (*SCAN_SUFFIXES, ".npy")
+HTML_HELP = "also write heads.html: the heads in 3D side by side, one shared camera (opens offline)"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -62,6 +66,7 @@ def _parser() -> argparse.ArgumentParser:
         command = commands.add_parser(name, help=text)
         command.add_argument("out", type=Path, help="folder for the meshes, codes.json and sheet.png")
         command.add_argument("--resolution", type=int, default=128, help="marching cubes points per axis (at least)")
+        command.add_argument("--html", action="store_true", help=HTML_HELP)
         if name == "sample":
             command.add_argument("--count", type=int, default=4, help="heads to draw")
             command.add_argument("--seed", type=int, default=0, help="seed of the draw")
@@ -84,6 +89,7 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--points", type=int, default=5000, help="points fitted per scan (mesh surface samples); 1000 of them per step")
     fit.add_argument("--resolution", type=int, default=128, help="marching cubes points per axis (at least)")
     fit.add_argument("--seed", type=int, default=0, help="seed of the samples and the point subsets")
+    fit.add_argument("--html", action="store_true", help=HTML_HELP)
     return parser
 
 
@@ -141,9 +147,11 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
         observations, landmarks=landmarks, units=args.units, mode=args.mode, params=params, points=args.points,
         resolution=args.resolution, seed=args.seed,
     )  # fmt: skip
-    scans, renders = {}, []
+    scans, renders, panels = {}, [], []
     to_scan = fitted.similarity
-    for path, mesh, code, residual in zip(files, fitted.meshes, fitted.expressions, fitted.residual_mm):
+    for path, observation, mesh, code, residual in zip(
+        files, observations, fitted.meshes, fitted.expressions, fitted.residual_mm
+    ):
         with atomic_path(args.out / f"{path.stem}_canonical.ply") as tmp:
             mesh.export(tmp)
         in_scan_frame = (np.asarray(mesh.vertices) - to_scan.translation) @ to_scan.rotation / to_scan.scale
@@ -156,6 +164,13 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
             "residual_mm_p95": float(np.percentile(residual, 95)),
         }
         renders.append(label(render_mesh(mesh.vertices, mesh.faces), f"{path.stem} {np.median(residual):.2f} mm"))
+        if args.html:
+            if isinstance(observation, Scan):
+                scan_layer = Layer("scan", to_scan.apply(observation.vertices), observation.faces, observation.vertex_colors)
+            else:
+                scan_layer = Layer("scan", to_scan.apply(observation), color="#c04040", point_size=2.0)
+            fit_layer = Layer("fit", np.asarray(mesh.vertices), np.asarray(mesh.faces), visible=False)
+            panels.append(Panel(f"{path.stem}: {np.median(residual):.2f} mm median", [scan_layer, fit_layer]))
     summary = fitted.to_json()
     write_json(
         args.out / "codes.json",
@@ -169,6 +184,8 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
         },
     )
     save_png(args.out / "sheet.png", grid(renders, min(4, len(renders))))
+    if args.html:
+        write_viewer(args.out / "heads.html", f"fit ({args.mode}), canonical frame", panels)
     return len(scans)
 
 
@@ -211,21 +228,25 @@ def main(argv: list[str] | None = None) -> None:
             return
         if args.command == "fit":
             count = _fit(model, args)
-            print(f"head_model: {count} fitted meshes (scan frame and canonical), codes.json and sheet.png in {args.out}")
+            page = ", heads.html" if args.html else ""
+            print(f"head_model: {count} fitted meshes (scan frame and canonical), codes.json, sheet.png{page} in {args.out}")
             return
-        renders, codes = [], {}
+        renders, codes, panels = [], {}, []
         for name, (identity, expression) in _heads(model, args).items():
             mesh = model.mesh(identity, expression, args.resolution)
             with atomic_path(args.out / f"{name}.ply") as tmp:
                 mesh.export(tmp)
             codes[name] = {"identity": identity.tolist(), "expression": None if expression is None else expression.tolist()}
             renders.append(label(render_mesh(mesh.vertices, mesh.faces), name))
+            panels.append(Panel(name, [Layer("head", np.asarray(mesh.vertices), np.asarray(mesh.faces))]))
         write_json(args.out / "codes.json", {"frame": "canonical NPHM units", "heads": codes})
         save_png(args.out / "sheet.png", grid(renders, min(4, len(renders))))
-    except (ParamsError, ScanError, WriteError, ValueError) as error:
+        if args.html:
+            write_viewer(args.out / "heads.html", f"{args.command}, canonical frame", panels)
+    except (ParamsError, ScanError, WriteError, ValueError, ViewerError) as error:
         print(f"head_model: {error}", file=sys.stderr)
         raise SystemExit(2 if isinstance(error, ParamsError) else 1) from None
-    print(f"head_model: {len(codes)} meshes, codes.json and sheet.png in {args.out}")
+    print(f"head_model: {len(codes)} meshes, codes.json, sheet.png{', heads.html' if args.html else ''} in {args.out}")
 
 
 if __name__ == "__main__":

@@ -148,6 +148,12 @@ def test_a_transferred_expression_poses_the_other_head_where_its_posed_sdf_is_ze
     assert np.median(distance) < 0.01
 
 
+def _scene(html: str) -> dict:
+    """The scene JSON of a viewer page."""
+    start = html.index('<script id="nphm-scene" type="application/json">') + len('<script id="nphm-scene" type="application/json">')
+    return json.loads(html[start : html.index("</script>", start)])
+
+
 def test_a_folder_without_a_model_names_the_stage_that_makes_it(tmp_path):
     with pytest.raises(ParamsError, match=r"no trained nphm identity model .*`dvc repro train_identity` makes it"):
         HeadModel.from_project(tmp_path)
@@ -157,9 +163,11 @@ def test_the_cli_round_trips_a_model_folder_copied_elsewhere(toy_model, tmp_path
     moved = tmp_path / "copied" / "model"
     shutil.copytree(toy_model.save(tmp_path / "saved"), moved)
     out = tmp_path / "out"
-    head_model.main(["--model-dir", str(moved), "sample", str(out / "sampled"), "--count", "2", "--resolution", "33", "--expressions"])
+    head_model.main(["--model-dir", str(moved), "sample", str(out / "sampled"), "--count", "2", "--resolution", "33", "--expressions", "--html"])
     codes = json.loads((out / "sampled" / "codes.json").read_text())["heads"]
     assert sorted(codes) == ["sample_000", "sample_001"] and (out / "sampled" / "sheet.png").exists()
+    page = _scene((out / "sampled" / "heads.html").read_text())  # tests/core/test_viewer.py opens pages
+    assert [panel["title"] for panel in page["panels"]] == ["sample_000", "sample_001"]
     assert torch.allclose(torch.tensor(codes["sample_001"]["identity"]), toy_model.sample_identity(2, 0)[1])
     subject = toy_model.subjects[1]
     head_model.main(["--model-dir", str(moved), "transfer", str(out / "moved"), "--identity", subject, "--expression", "3/smile", "--resolution", "33"])
@@ -297,9 +305,12 @@ def test_the_cli_fits_point_clouds_of_one_person_and_writes_them_in_their_frame(
     out = tmp_path / "fitted"
     head_model.main([
         "--model-dir", str(folder), "fit", str(out), str(scans), "--units", "mm", "--mode", "joint",
-        "--identity-steps", "60", "--points", "1500", "--resolution", "33",
+        "--identity-steps", "60", "--points", "1500", "--resolution", "33", "--html",
     ])  # fmt: skip
     assert "2 fitted meshes" in capsys.readouterr().out
+    panels = _scene((out / "heads.html").read_text())["panels"]
+    assert [panel["title"].split(":")[0] for panel in panels] == ["a_neutral", "b_smile"]
+    assert [(layer["name"], layer["kind"]) for layer in panels[1]["layers"]] == [("scan", "points"), ("fit", "mesh")]
     record = json.loads((out / "codes.json").read_text())
     assert record["mode"] == "joint" and list(record["scans"]) == ["a_neutral", "b_smile"]
     assert record["scans"]["a_neutral"]["expression"] is None and len(record["scans"]["b_smile"]["expression"]) == 4
