@@ -509,14 +509,19 @@ stages:
       - nphm_core/core/pipeline.py
       - nphm_core/core/previews.py
       - nphm_core/core/process.py
+      - nphm_core/core/provenance.py
       - nphm_core/core/render.py
       - nphm_core/core/runner.py
       - nphm_core/core/scan_io.py
       - nphm_core/core/threads.py
+      - nphm_core/core/viewer.py
       - nphm_core/evaluation/config.py
       - nphm_core/evaluation/evaluate.py
       - nphm_core/evaluation/fit_linear.py
       - nphm_core/evaluation/fit_neural.py
+      - nphm_core/evaluation/metrics.py
+      - nphm_core/evaluation/report.py
+      - nphm_core/evaluation/scan_pages.py
       - nphm_core/evaluation/tune_pca.py
       - nphm_core/frontend/alignment.py
       - nphm_core/frontend/backproject.py
@@ -919,12 +924,14 @@ stages:
       - nphm_core/core/scan_io.py
       - nphm_core/core/split.py
       - nphm_core/core/threads.py
+      - nphm_core/core/viewer.py
       - nphm_core/evaluation/config.py
       - nphm_core/evaluation/evaluate.py
       - nphm_core/evaluation/fit_linear.py
       - nphm_core/evaluation/fit_neural.py
       - nphm_core/evaluation/metrics.py
       - nphm_core/evaluation/report.py
+      - nphm_core/evaluation/scan_pages.py
       - nphm_core/evaluation/tune_pca.py
       - nphm_core/frontend/alignment.py
       - nphm_core/frontend/backproject.py

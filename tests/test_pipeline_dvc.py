@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -409,6 +410,10 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     report = (root / "reports/evaluation.md").read_text()
     assert "paper Table 2" in report and "NPHM better than NPM" in report and "person_3" in report
     assert (root / "reports/evaluation.png").exists()
+    page = (root / "data/evaluate/person_3/001/view.html").read_text()
+    titles = re.findall(r'"title":"([^"]*)","layers"', page)
+    assert titles[0] == "input points" and titles[-1] == "scan" and len(titles) == 2 + len(methods), titles
+    assert re.fullmatch(r"NPHM: \d+\.\d\d mm", titles[-2]), titles
     # What each method fitted is kept beside its mesh: the same identity code for both scans.
     fitted = {scan: json.loads((root / "data/evaluate/person_3" / scan / "nphm_codes.json").read_text()) for scan in ("000", "001")}
     assert fitted["000"]["identity"] == fitted["001"]["identity"] and len(fitted["001"]["expression"]) == 32

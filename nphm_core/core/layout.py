@@ -285,6 +285,10 @@ class Layout:
         """A method's reconstruction of a held-out scan, canonical frame."""
         return self.scan_dir("evaluate", scan) / f"{method}.ply"
 
+    def evaluation_viewer(self, scan: ScanId) -> Path:
+        """A held-out scan in 3D: its depth points, every method's fit and the scan (HTML)."""
+        return self.scan_dir("evaluate", scan) / "view.html"
+
     def evaluation_codes(self, scan: ScanId, method: str) -> Path:
         """The codes (or coefficients) a method fitted to a held-out scan, beside its mesh:
         JSON, name -> values (``identity``, ``expression``; FLAME: ``shape``, ``jaw_axis_angle``)."""

@@ -11,7 +11,8 @@ identity and expression jointly, to the same points and landmarks. Each reconstr
 compared with the whole scan over ``metric_points`` samples per surface, in the head
 (above the torso cut) and face regions of the subject's registration. A method that
 fails on a scan (missing checkpoint, diverged fit, too few depth points) is recorded for
-that scan and method; the others go on.
+that scan and method; the others go on. Each scan also gets a page that shows its input,
+every reconstruction and the scan in 3D (:mod:`~nphm_core.evaluation.scan_pages`).
 """
 
 from __future__ import annotations
@@ -35,9 +36,11 @@ from nphm_core.core.morphable import Region, template_model
 from nphm_core.core.render import RenderParams, frame_hits, frontal_camera
 from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.core.threads import pin_threads
+from nphm_core.core.viewer import ViewerError
 from nphm_core.evaluation.config import EvaluateFitParams, EvaluateParams
 from nphm_core.evaluation.fit_linear import PointObservation, fit_linear_model
 from nphm_core.evaluation.fit_neural import fit_backward_expression, fit_expression, fit_identity
+from nphm_core.evaluation.scan_pages import write_scan_page
 from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.surface_metrics import SurfaceSamples, sample_surface, surface_comparison
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
@@ -290,7 +293,10 @@ class EvaluateStep:
             )
             truths[scan_id] = scan_truth(layout, scan_id, scan, params.metric_points, rng)
 
+        meshes: dict[ScanId, dict[str, tuple[np.ndarray, np.ndarray]]] = {scan_id: {} for scan_id in inputs}
+
         def score(scan_id: ScanId, method: str, reconstruction: Reconstruction) -> None:
+            meshes[scan_id][method] = (reconstruction.vertices, reconstruction.faces)
             save_scan(
                 layout.evaluation_mesh(scan_id, method),
                 Scan(vertices=reconstruction.vertices, faces=reconstruction.faces),
@@ -324,6 +330,13 @@ class EvaluateStep:
             except (ScanError, TrainingError, ValueError, OSError) as error:
                 for scan_id in inputs:
                     results[str(scan_id)].setdefault(method, {"error": f"{method}: {_one_line(error)}"})
+        for scan_id, observed in inputs.items():
+            try:
+                write_scan_page(
+                    layout, scan_id, observed.points, load_canonical_scan(layout, scan_id), meshes[scan_id], results[str(scan_id)]
+                )
+            except ViewerError as error:  # the figures stand without their page
+                logger.warning("%s: no 3D page: %s", scan_id, error)
         for scan_id, by_method in results.items():
             for method, value in by_method.items():
                 if "error" in value:

@@ -1,0 +1,46 @@
+"""One held-out scan in 3D (``data/evaluate/<subject>/<expression>/view.html``): the depth
+points every method saw, each method's reconstruction with its face Chamfer in the panel's
+title, and the scan, side by side under one camera, in the evaluation figure's order."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nphm_core.core.layout import Layout, ScanId
+from nphm_core.core.scan_io import Scan
+from nphm_core.core.viewer import Layer, Panel, write_viewer
+from nphm_core.evaluation.report import NAMES, ORDER
+
+PAGE_FACES = 50_000
+"""Triangles each mesh keeps on the page (eight panels of a page stay a few MB)."""
+
+
+def write_scan_page(
+    layout: Layout,
+    scan_id: ScanId,
+    points: np.ndarray,
+    scan: Scan,
+    meshes: dict[str, tuple[np.ndarray, np.ndarray]],
+    results: dict[str, dict],
+) -> None:
+    """Write the page of one held-out scan.
+
+    Args:
+        points: (N, 3) the depth points fitted, canonical frame, NPHM units.
+        scan: the aligned scan, canonical frame.
+        meshes: method -> ((V, 3) vertices, (F, 3) faces) of its reconstruction.
+        results: method -> its metrics (``chamfer_l1_mm``, face region) or ``error``.
+    """
+    panels = [Panel("input points", [Layer("input points", points, color="#e6782a", point_size=3.0)])]
+    for method in [m for m in ORDER if m in meshes]:
+        vertices, faces = meshes[method]
+        chamfer = results.get(method, {}).get("chamfer_l1_mm")
+        title = NAMES[method] + ("" if chamfer is None else f": {chamfer:.2f} mm")
+        panels.append(Panel(title, [Layer("reconstructions", vertices, faces)]))
+    panels.append(Panel("scan", [Layer("scan", scan.vertices, scan.faces, scan.vertex_colors)]))
+    write_viewer(
+        layout.evaluation_viewer(scan_id),
+        f"{scan_id}: every method's fit to one depth map (face L1-Chamfer in mm)",
+        panels,
+        max_faces=PAGE_FACES,
+    )
