@@ -558,6 +558,8 @@ stages:
       - nphm_core/registration/flame_fit.py
       - nphm_core/registration/flame_layer.py
       - nphm_core/registration/hair.py
+      - viewer/package-lock.json
+      - viewer/src/viewer.js
       - data/acquire
       - data/backproject
       - data/flame_fit
@@ -968,6 +970,8 @@ stages:
       - nphm_core/registration/flame_fit.py
       - nphm_core/registration/flame_layer.py
       - nphm_core/registration/hair.py
+      - viewer/package-lock.json
+      - viewer/src/viewer.js
       - data/acquire
       - data/backproject
       - data/flame_fit

@@ -49,8 +49,10 @@ def _project_copy(tmp_path: Path, overrides: dict) -> Path:
     (root / "tools").mkdir()
     shutil.copy(PROJECT_ROOT / "tools" / "python", root / "tools" / "python")
     (root / ".venv").symlink_to(Path(sys.prefix), target_is_directory=True)  # the project's own, as `make setup` makes it
-    (root / "viewer").mkdir()
-    (root / "viewer" / "dist").symlink_to(PROJECT_ROOT / "viewer" / "dist", target_is_directory=True)  # the built viewer
+    # The viewer's sources (code deps of the stages that write pages) and its built bundle.
+    shutil.copytree(PROJECT_ROOT / "viewer" / "src", root / "viewer" / "src")
+    shutil.copy(PROJECT_ROOT / "viewer" / "package-lock.json", root / "viewer" / "package-lock.json")
+    (root / "viewer" / "dist").symlink_to(PROJECT_ROOT / "viewer" / "dist", target_is_directory=True)
     shutil.copy(PROJECT_ROOT / "params.yaml", root / "params.yaml")
     _set_params(root, overrides)
     return root

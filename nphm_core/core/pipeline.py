@@ -16,7 +16,9 @@ from pathlib import Path
 
 import yaml
 
-CODE_ROOTS = ("stages/", "nphm_core")
+CODE_ROOTS = ("stages/", "nphm_core", "viewer/")
+"""Where a stage's code deps live: Python modules, and the files they declare in
+``CODE_ASSETS`` (the 3D viewer's JavaScript sources, inlined into the pages a stage writes)."""
 
 
 def stage_entries(dvc_yaml: Path) -> dict[str, dict]:
@@ -126,9 +128,20 @@ def runs_code(path: Path) -> bool:
     return any(not (isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)) for node in body)
 
 
+def code_assets(path: Path) -> list[str]:
+    """The files (relative to the project root) a module lists in a top-level
+    ``CODE_ASSETS = (...)`` of string literals: non-Python files its output depends on."""
+    for node in ast.parse(Path(path).read_text()).body:
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "CODE_ASSETS" for t in node.targets):
+            return [item.value for item in node.value.elts]
+    return []
+
+
 def stage_code_files(root: Path, entry: dict) -> list[str]:
-    """Every project file a DVC stage's command imports (at any depth), relative to
-    ``root``, ``stages/`` first, each part sorted, leaving out modules that are a docstring alone."""
+    """Every project file a DVC stage's command imports (at any depth), and the assets those
+    modules declare, relative to ``root``: ``stages/`` first, then ``nphm_core``, then the
+    assets, each part sorted; modules that are a docstring alone are left out."""
     files = {path for module in launched_modules(entry) for path in import_closure(root, module)}
-    names = [str(path.relative_to(root)) for path in files if runs_code(path)]
-    return sorted(names, key=lambda name: (not name.startswith("stages/"), name))
+    names = {str(path.relative_to(root)) for path in files if runs_code(path)}
+    names |= {asset for path in files for asset in code_assets(path)}
+    return sorted(names, key=lambda name: (next(i for i, part in enumerate(CODE_ROOTS) if name.startswith(part)), name))

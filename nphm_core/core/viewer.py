@@ -35,6 +35,10 @@ logger = logging.getLogger(__name__)
 BUNDLE = Path(__file__).resolve().parents[2] / "viewer" / "dist" / "viewer.js"
 """The viewer's JavaScript, built by ``make setup`` (``npm ci`` and ``npm run build`` in ``viewer/``)."""
 
+CODE_ASSETS = ("viewer/package-lock.json", "viewer/src/viewer.js")
+"""What the bundle is built from: a stage that writes pages depends on them as on its code
+(``nphm_core.core.pipeline.stage_code_files``)."""
+
 MAX_FACES = 300_000
 """Triangles a mesh layer keeps at most; more are decimated before writing."""
 
