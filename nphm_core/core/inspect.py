@@ -8,10 +8,12 @@ import cv2
 import numpy as np
 
 from nphm_core.core.layout import STAGES, Layout, ScanId, SubjectId
-from nphm_core.core.previews import save_png
+from nphm_core.core.previews import grid, save_png
 from nphm_core.core.runner import read_record
 
 SHEET_TILE = 320
+SHEET_COLUMNS = 3
+"""Previews per row of a contact sheet (one long strip was 3000 px wide)."""
 
 
 @dataclasses.dataclass
@@ -62,7 +64,8 @@ def _short(value) -> str:
 
 
 def contact_sheet(summaries: list[StageSummary]) -> np.ndarray | None:
-    """One row of stage previews, each scaled to a common height and labelled."""
+    """The stage previews in rows of :data:`SHEET_COLUMNS`, each scaled to a common height,
+    centred on a common width and labelled with its stage."""
     tiles = []
     for summary in summaries:
         if summary.preview is None:
@@ -72,7 +75,14 @@ def contact_sheet(summaries: list[StageSummary]) -> np.ndarray | None:
         image = cv2.resize(image, (max(1, int(image.shape[1] * scale)), SHEET_TILE), interpolation=cv2.INTER_AREA)
         cv2.putText(image, summary.stage, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
         tiles.append(image)
-    return np.concatenate(tiles, axis=1) if tiles else None
+    if not tiles:
+        return None
+    width = max(tile.shape[1] for tile in tiles)
+    padded = []
+    for tile in tiles:
+        left = (width - tile.shape[1]) // 2
+        padded.append(np.pad(tile, ((0, 0), (left, width - tile.shape[1] - left), (0, 0))))
+    return grid(padded, min(SHEET_COLUMNS, len(padded)))
 
 
 def write_contact_sheet(layout: Layout, scan: ScanId, summaries: list[StageSummary]) -> Path | None:

@@ -1,5 +1,6 @@
 import numpy as np
 
+from nphm_core.core.inspect import StageSummary, contact_sheet
 from nphm_core.core.layout import Layout, ScanId
 from nphm_core.core.params import ExecutorParams
 from nphm_core.core.previews import save_png
@@ -31,3 +32,16 @@ def test_inspect_lists_outputs_failures_and_writes_a_contact_sheet(tmp_path, cap
     assert "rigid_align: not run" in out
     sheet = layout.contact_sheet(scan)
     assert sheet.exists() and f"contact sheet: {sheet}" in out
+
+
+def test_the_contact_sheet_wraps_into_rows_of_equal_tiles(tmp_path):
+    """Five previews of different widths: two rows of three tiles, each 320 px high."""
+    summaries = []
+    for index, width in enumerate((60, 90, 40, 60, 120)):
+        path = tmp_path / f"{index}.png"
+        save_png(path, np.full((40, width, 3), 200, np.uint8))
+        summaries.append(StageSummary(f"stage{index}", "ok", "", {}, [], path))
+    sheet = contact_sheet(summaries)
+    widest = 120 * 320 // 40
+    assert sheet.shape == (2 * 320, 3 * widest, 3)
+    assert contact_sheet([StageSummary("render", "not run", "", {}, [], None)]) is None
