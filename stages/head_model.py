@@ -10,7 +10,9 @@ transfer an expression onto another head, fit the model to your own scans of a p
     python -m stages.head_model fit out/ person/ --units auto --mode joint
 
 Meshes go to ``<out>/*.ply`` (canonical frame, NPHM units), the codes of each to
-``<out>/codes.json``, renders of them all to ``<out>/sheet.png``; every file is written
+``<out>/codes.json``, renders of them all to ``<out>/sheet.png``, each captioned with what
+it is (the identities and t of an interpolation; transfer's source, target and result;
+each fitted scan beside its fit with the median distance); every file is written
 atomically. ``fit`` takes scan files (PLY/OBJ meshes or point clouds, ``.npy`` (N, 3)
 points) or a folder of them, one person, the first by name the neutral one; it writes
 each fitted mesh twice, ``<scan>.ply`` in the scan's own frame and units and
@@ -37,7 +39,8 @@ from nphm_core.api import HeadModel
 from nphm_core.api.head_model import check_count, check_resolution
 from nphm_core.core.atomic import atomic_path, write_json
 from nphm_core.core.errors import ParamsError, ScanError, WriteError
-from nphm_core.core.previews import grid, label, render_mesh, save_png
+from nphm_core.core.previews import grid, label, render_mesh, save_png, side_by_side, splat_points
+from nphm_core.core.render import RenderParams, frontal_camera
 from nphm_core.core.scan_io import SCAN_SUFFIXES, Scan, load_observation
 from nphm_core.core.viewer import Layer, Panel, ViewerError, write_viewer
 from nphm_core.evaluation.config import EvaluateFitParams
@@ -163,12 +166,22 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
             "residual_mm_median": float(np.median(residual)),
             "residual_mm_p95": float(np.percentile(residual, 95)),
         }
-        renders.append(label(render_mesh(mesh.vertices, mesh.faces), f"{path.stem} {np.median(residual):.2f} mm"))
+        camera = frontal_camera(np.asarray(mesh.vertices), RenderParams(width=256, height=256))
+        if isinstance(observation, Scan):
+            scan_vertices = to_scan.apply(observation.vertices)
+            seen = render_mesh(scan_vertices, observation.faces, camera=camera)
+            scan_layer = Layer("scan", scan_vertices, observation.faces, observation.vertex_colors)
+        else:
+            seen = splat_points(to_scan.apply(observation), camera)
+            scan_layer = Layer("scan", to_scan.apply(observation), color="#c04040", point_size=2.0)
+        renders.append(
+            side_by_side(
+                seen,
+                render_mesh(mesh.vertices, mesh.faces, camera=camera),
+                labels=[f"{path.stem} scan", f"fit: {np.median(residual):.2f} mm median"],
+            )
+        )
         if args.html:
-            if isinstance(observation, Scan):
-                scan_layer = Layer("scan", to_scan.apply(observation.vertices), observation.faces, observation.vertex_colors)
-            else:
-                scan_layer = Layer("scan", to_scan.apply(observation), color="#c04040", point_size=2.0)
             fit_layer = Layer("fit", np.asarray(mesh.vertices), np.asarray(mesh.faces), visible=False)
             panels.append(Panel(f"{path.stem}: {np.median(residual):.2f} mm median", [scan_layer, fit_layer]))
     summary = fitted.to_json()
@@ -183,7 +196,7 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
             "landmarks": summary["landmarks"],
         },
     )
-    save_png(args.out / "sheet.png", grid(renders, min(4, len(renders))))
+    save_png(args.out / "sheet.png", grid(renders, min(2, len(renders))))
     if args.html:
         write_viewer(args.out / "heads.html", f"fit ({args.mode}), canonical frame", panels)
     return len(scans)
@@ -199,19 +212,40 @@ def _pick(names: list[str], codes: torch.Tensor, wanted: str, what: str) -> torc
     raise ParamsError(f"no training {what} {wanted!r}; the model has {len(names)}: {shown}")
 
 
-def _heads(model: HeadModel, args: argparse.Namespace) -> dict[str, tuple[torch.Tensor, torch.Tensor | None]]:
-    """name -> (identity code, expression code or None) of every head to write."""
+def _name(names: list[str], wanted: str) -> str:
+    """The name ``wanted`` stands for (itself, or the name at that index)."""
+    return wanted if wanted in names or not wanted.isdigit() else names[int(wanted)]
+
+
+def _heads(model: HeadModel, args: argparse.Namespace) -> dict[str, tuple[torch.Tensor, torch.Tensor | None, str]]:
+    """name -> (identity code, expression code or None, caption on the sheet) of every head to write."""
     if args.command == "sample":
         identities = model.sample_identity(args.count, args.seed)
         expressions = model.sample_expression(args.count, args.seed + 1) if args.expressions else [None] * args.count
-        return {f"sample_{i:03d}": (identity, expression) for i, (identity, expression) in enumerate(zip(identities, expressions))}
+        return {
+            f"sample_{i:03d}": (identity, expression, f"sample {i}" + ("" if expression is None else " + expression"))
+            for i, (identity, expression) in enumerate(zip(identities, expressions))
+        }
     identity = _pick(model.subjects, model.identity_codes, args.identity, "subject")
+    subject = _name(model.subjects, args.identity)
     if args.command == "interpolate":
         other = _pick(model.subjects, model.identity_codes, args.to, "subject")
-        path = model.interpolate(identity, other, torch.linspace(0.0, 1.0, args.steps).numpy())
-        return {f"step_{i:03d}": (code, None) for i, code in enumerate(path)}
-    expression = _pick(model.scans, model.expression_codes, args.expression, "scan") if args.expression else None
-    return {"head": (identity, expression)}
+        weights = torch.linspace(0.0, 1.0, args.steps).numpy()
+        path = model.interpolate(identity, other, weights)
+        to = _name(model.subjects, args.to)
+        return {f"step_{i:03d}": (code, None, f"{subject}->{to} t={t:.2f}") for i, (code, t) in enumerate(zip(path, weights))}
+    if not args.expression:
+        return {"head": (identity, None, subject)}
+    expression = _pick(model.scans, model.expression_codes, args.expression, "scan")
+    scan = _name(model.scans, args.expression)
+    if args.command == "mesh":
+        return {"head": (identity, expression, f"{subject}, {scan}")}
+    source = _pick(model.subjects, model.identity_codes, scan.split("/")[0], "subject")
+    return {
+        "source": (source, expression, f"source: {scan}"),
+        "target": (identity, None, f"target: {subject}"),
+        "head": (identity, expression, f"result: {scan} on {subject}"),
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -232,13 +266,13 @@ def main(argv: list[str] | None = None) -> None:
             print(f"head_model: {count} fitted meshes (scan frame and canonical), codes.json, sheet.png{page} in {args.out}")
             return
         renders, codes, panels = [], {}, []
-        for name, (identity, expression) in _heads(model, args).items():
+        for name, (identity, expression, caption) in _heads(model, args).items():
             mesh = model.mesh(identity, expression, args.resolution)
             with atomic_path(args.out / f"{name}.ply") as tmp:
                 mesh.export(tmp)
             codes[name] = {"identity": identity.tolist(), "expression": None if expression is None else expression.tolist()}
-            renders.append(label(render_mesh(mesh.vertices, mesh.faces), name))
-            panels.append(Panel(name, [Layer("head", np.asarray(mesh.vertices), np.asarray(mesh.faces))]))
+            renders.append(label(render_mesh(mesh.vertices, mesh.faces), caption))
+            panels.append(Panel(caption, [Layer("head", np.asarray(mesh.vertices), np.asarray(mesh.faces))]))
         write_json(args.out / "codes.json", {"frame": "canonical NPHM units", "heads": codes})
         save_png(args.out / "sheet.png", grid(renders, min(4, len(renders))))
         if args.html:

@@ -167,13 +167,17 @@ def test_the_cli_round_trips_a_model_folder_copied_elsewhere(toy_model, tmp_path
     codes = json.loads((out / "sampled" / "codes.json").read_text())["heads"]
     assert sorted(codes) == ["sample_000", "sample_001"] and (out / "sampled" / "sheet.png").exists()
     page = _scene((out / "sampled" / "heads.html").read_text())  # tests/core/test_viewer.py opens pages
-    assert [panel["title"] for panel in page["panels"]] == ["sample_000", "sample_001"]
+    assert [panel["title"] for panel in page["panels"]] == ["sample 0 + expression", "sample 1 + expression"]
     assert torch.allclose(torch.tensor(codes["sample_001"]["identity"]), toy_model.sample_identity(2, 0)[1])
     subject = toy_model.subjects[1]
     head_model.main(["--model-dir", str(moved), "transfer", str(out / "moved"), "--identity", subject, "--expression", "3/smile", "--resolution", "33"])
     written = load_scan(out / "moved" / "head.ply")
     expected = toy_model.transfer(toy_model.expression_codes[3], toy_model.identity_codes[1], 33)
     assert np.allclose(written.vertices, expected.vertices, atol=1e-5)
+    # The sheet's sources: the scan's own head with its expression, the target's neutral head.
+    assert sorted(json.loads((out / "moved" / "codes.json").read_text())["heads"]) == ["head", "source", "target"]
+    source = load_scan(out / "moved" / "source.ply")
+    assert np.allclose(source.vertices, toy_model.mesh(toy_model.identity_codes[3], toy_model.expression_codes[3], 33).vertices, atol=1e-5)
     with pytest.raises(SystemExit) as stopped:
         head_model.main(["--model-dir", str(moved), "mesh", str(out / "none"), "--identity", "nobody"])
     assert stopped.value.code == 2
