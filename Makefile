@@ -9,10 +9,11 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 VIEWER_BUNDLE := viewer/dist/viewer.js
+PLOTS_TEMPLATE := viewer/dist/dvc_plots.html
 
 .PHONY: setup lint test browser repro check-repro repro-ict ablations bench clean-data
 
-setup: $(STAMP) $(VIEWER_BUNDLE)
+setup: $(STAMP) $(VIEWER_BUNDLE) $(PLOTS_TEMPLATE)
 
 # three.js and esbuild at the versions package-lock.json pins; node_modules/ and dist/ are
 # build outputs (.gitignore), the bundle is inlined into every HTML page the pipeline writes.
@@ -20,6 +21,12 @@ $(VIEWER_BUNDLE): viewer/package.json viewer/package-lock.json viewer/src/viewer
 	bash tools/install_node.sh
 	npm ci --prefix viewer --no-audit --no-fund --loglevel=error
 	npm run --prefix viewer --silent build
+
+# `dvc plots show`'s page template (.dvc/config) with vega inlined, so the curves show offline.
+$(PLOTS_TEMPLATE): viewer/plots/package.json viewer/plots/package-lock.json viewer/plots/build.mjs tools/install_node.sh
+	bash tools/install_node.sh
+	npm ci --prefix viewer/plots --no-audit --no-fund --loglevel=error
+	npm run --prefix viewer/plots --silent build
 
 browser:
 	bash tools/install_browser.sh

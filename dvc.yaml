@@ -1001,14 +1001,162 @@ stages:
       - metrics/evaluate.json:
           cache: false
 
+# One training curve per loss term, titled with the model and the term (unweighted values;
+# `dvc plots show` writes them offline: .dvc/config's template inlines vega).
 plots:
-  - dvclive/train_identity/plots/metrics:
+  - dvclive/train_identity/plots/metrics/loss/total.tsv:
       x: step
-  - dvclive/train_identity_npm/plots/metrics:
+      y: total
+      title: "NPHM identity: weighted total loss per step (train_identity)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity/plots/metrics/loss/surface.tsv:
       x: step
-  - dvclive/train_expression/plots/metrics:
+      y: surface
+      title: "NPHM identity: surface term per step (train_identity)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity/plots/metrics/loss/normals.tsv:
       x: step
-  - dvclive/train_expression_npm/plots/metrics:
+      y: normals
+      title: "NPHM identity: normals term per step (train_identity)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity/plots/metrics/loss/eikonal.tsv:
       x: step
-  - dvclive/train_expression_imface/plots/metrics:
+      y: eikonal
+      title: "NPHM identity: eikonal term per step (train_identity)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity/plots/metrics/loss/off_surface.tsv:
       x: step
+      y: off_surface
+      title: "NPHM identity: off surface term per step (train_identity)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity/plots/metrics/loss/anchors.tsv:
+      x: step
+      y: anchors
+      title: "NPHM identity: anchors term per step (train_identity)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity/plots/metrics/loss/symmetry.tsv:
+      x: step
+      y: symmetry
+      title: "NPHM identity: symmetry term per step (train_identity)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity/plots/metrics/loss/code.tsv:
+      x: step
+      y: code
+      title: "NPHM identity: code term per step (train_identity)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity_npm/plots/metrics/loss/total.tsv:
+      x: step
+      y: total
+      title: "NPM identity: weighted total loss per step (train_identity_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity_npm/plots/metrics/loss/surface.tsv:
+      x: step
+      y: surface
+      title: "NPM identity: surface term per step (train_identity_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity_npm/plots/metrics/loss/normals.tsv:
+      x: step
+      y: normals
+      title: "NPM identity: normals term per step (train_identity_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity_npm/plots/metrics/loss/eikonal.tsv:
+      x: step
+      y: eikonal
+      title: "NPM identity: eikonal term per step (train_identity_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity_npm/plots/metrics/loss/off_surface.tsv:
+      x: step
+      y: off_surface
+      title: "NPM identity: off surface term per step (train_identity_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity_npm/plots/metrics/loss/anchors.tsv:
+      x: step
+      y: anchors
+      title: "NPM identity: anchors term per step (train_identity_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity_npm/plots/metrics/loss/symmetry.tsv:
+      x: step
+      y: symmetry
+      title: "NPM identity: symmetry term per step (train_identity_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_identity_npm/plots/metrics/loss/code.tsv:
+      x: step
+      y: code
+      title: "NPM identity: code term per step (train_identity_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_expression/plots/metrics/loss/total.tsv:
+      x: step
+      y: total
+      title: "NPHM expression (forward): weighted total loss per step (train_expression)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_expression/plots/metrics/loss/correspondence.tsv:
+      x: step
+      y: correspondence
+      title: "NPHM expression (forward): correspondence term per step (train_expression)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_expression/plots/metrics/loss/code.tsv:
+      x: step
+      y: code
+      title: "NPHM expression (forward): code term per step (train_expression)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_expression_npm/plots/metrics/loss/total.tsv:
+      x: step
+      y: total
+      title: "NPM expression (forward): weighted total loss per step (train_expression_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_expression_npm/plots/metrics/loss/correspondence.tsv:
+      x: step
+      y: correspondence
+      title: "NPM expression (forward): correspondence term per step (train_expression_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_expression_npm/plots/metrics/loss/code.tsv:
+      x: step
+      y: code
+      title: "NPM expression (forward): code term per step (train_expression_npm)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_expression_imface/plots/metrics/loss/total.tsv:
+      x: step
+      y: total
+      title: "ImFace-style expression (backward): weighted total loss per step (train_expression_imface)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_expression_imface/plots/metrics/loss/correspondence.tsv:
+      x: step
+      y: correspondence
+      title: "ImFace-style expression (backward): correspondence term per step (train_expression_imface)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_expression_imface/plots/metrics/loss/surface.tsv:
+      x: step
+      y: surface
+      title: "ImFace-style expression (backward): surface term per step (train_expression_imface)"
+      x_label: training step
+      y_label: loss
+  - dvclive/train_expression_imface/plots/metrics/loss/code.tsv:
+      x: step
+      y: code
+      title: "ImFace-style expression (backward): code term per step (train_expression_imface)"
+      x_label: training step
+      y_label: loss

@@ -9,6 +9,9 @@ import gzip
 import json
 import re
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -135,3 +138,32 @@ def test_a_layer_named_in_the_hash_opens_hidden(browser, tmp_path):
     hidden, _ = open_page(browser, path, "#hide=sphere")
     assert drawn_pixels(hidden.screenshot()) < 100 < drawn_pixels(shown.screenshot())
     assert not hidden.locator("input[data-layer='sphere']").is_checked()
+
+
+PLOTS_TEMPLATE = viewer.BUNDLE.parent / "dvc_plots.html"
+
+
+def test_dvc_plots_show_draws_its_curves_offline_with_the_projects_template(browser, tmp_path):
+    """The project's .dvc/config names the template that inlines vega; a DVC project using
+    it renders a titled curve with no request beyond the page itself."""
+    if not PLOTS_TEMPLATE.is_file():
+        pytest.skip(f"{PLOTS_TEMPLATE}: not built (make setup builds it with npm)")
+    config = (viewer.BUNDLE.parents[2] / ".dvc" / "config").read_text()
+    assert "html_template = ../viewer/dist/dvc_plots.html" in config
+    dvc = [str(Path(sys.executable).parent / "dvc")]
+    subprocess.run([*dvc, "init", "--no-scm", "-q"], cwd=tmp_path, check=True, timeout=120)
+    (tmp_path / "loss.tsv").write_text("step\tloss\n1\t0.5\n2\t0.3\n3\t0.2\n")
+    (tmp_path / "dvc.yaml").write_text('plots:\n  - loss.tsv:\n      x: step\n      y: loss\n      title: "toy: loss per step"\n')
+    shown = subprocess.run(
+        [*dvc, "plots", "show", "-o", "out", "--html-template", str(PLOTS_TEMPLATE)],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert shown.returncode == 0, shown.stderr[-2000:]
+    assert "cdn.jsdelivr" not in (tmp_path / "out" / "index.html").read_text()
+    page = browser.new_page()
+    requests = []
+    page.on("request", lambda request: requests.append(request.url))
+    page.goto((tmp_path / "out" / "index.html").as_uri())
+    page.wait_for_function("document.querySelectorAll('.vega-embed svg, .vega-embed canvas').length > 0", timeout=60000)
+    assert requests == [(tmp_path / "out" / "index.html").as_uri()], requests
+    page.close()
