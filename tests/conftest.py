@@ -1,6 +1,7 @@
 """Shared fixtures: small meshes made here, the shared ICT data located without copying it."""
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,43 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     if np.linalg.det(q) < 0:
         q[:, 0] = -q[:, 0]
     return q
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+BROWSER_ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
+VIEWER_BUNDLE = PROJECT_ROOT / "viewer" / "dist" / "viewer.js"
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """Debian's chromium driven by Playwright (its own executable: no browser download),
+    software WebGL; skips with the reason where chromium, the viewer or Playwright is missing."""
+    if CHROMIUM is None:
+        pytest.skip("no chromium on this machine (make test installs Debian's chromium where it can)")
+    if not VIEWER_BUNDLE.is_file():
+        pytest.skip(f"{VIEWER_BUNDLE}: the viewer is not built (make setup builds it with npm)")
+    playwright = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (requirements/base.txt)")
+    with playwright.sync_playwright() as driver:
+        launched = driver.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
+        yield launched
+        launched.close()
+
+
+def open_page(browser, path, hash_: str = ""):
+    page = browser.new_page(viewport={"width": 800, "height": 500})
+    requests = []
+    page.on("request", lambda request: requests.append(request.url))
+    page.goto(path.as_uri() + hash_)
+    page.wait_for_function("document.body.dataset.ready !== undefined", timeout=60000)
+    return page, requests
+
+
+def drawn_pixels(png: bytes) -> int:
+    import cv2
+
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    canvas = image[120:, :]  # below the toolbar and the panel titles
+    return int((np.abs(canvas.astype(int) - 255).sum(axis=2) > 30).sum())
 
 
 def requires_ict():

@@ -8,7 +8,6 @@ import base64
 import gzip
 import json
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,12 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from conftest import drawn_pixels, open_page
 
 from nphm_core.core import viewer
 from nphm_core.core.viewer import ColourBar, Layer, Panel, ViewerError, page_html, write_viewer
-
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-BROWSER_ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]
 
 needs_bundle = pytest.mark.skipif(
     not viewer.BUNDLE.is_file(), reason=f"{viewer.BUNDLE}: the viewer is not built (make setup builds it with npm)"
@@ -81,36 +78,6 @@ def test_a_missing_bundle_or_bad_layers_are_one_line_errors(tmp_path, monkeypatc
         page_html("x", [Panel("a", [Layer("nan", np.full((3, 3), np.nan), np.array([[0, 1, 2]]))])])
     with pytest.raises(ValueError, match="at least one layer"):
         page_html("x", [Panel("a", [])])
-
-
-@pytest.fixture(scope="module")
-def browser():
-    if CHROMIUM is None:
-        pytest.skip("no chromium on this machine (make test installs Debian's chromium where it can)")
-    if not viewer.BUNDLE.is_file():
-        pytest.skip(f"{viewer.BUNDLE}: the viewer is not built (make setup builds it with npm)")
-    playwright = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (requirements/base.txt)")
-    with playwright.sync_playwright() as driver:
-        launched = driver.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
-        yield launched
-        launched.close()
-
-
-def open_page(browser, path, hash_: str = ""):
-    page = browser.new_page(viewport={"width": 800, "height": 500})
-    requests = []
-    page.on("request", lambda request: requests.append(request.url))
-    page.goto(path.as_uri() + hash_)
-    page.wait_for_function("document.body.dataset.ready !== undefined", timeout=60000)
-    return page, requests
-
-
-def drawn_pixels(png: bytes) -> int:
-    import cv2
-
-    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-    canvas = image[120:, :]  # below the toolbar and the panel titles
-    return int((np.abs(canvas.astype(int) - 255).sum(axis=2) > 30).sum())
 
 
 def test_the_page_draws_toggles_shows_its_colour_bar_and_fetches_nothing(browser, tmp_path):
