@@ -17,22 +17,22 @@ setup: $(STAMP) $(VIEWER_BUNDLE) $(PLOTS_TEMPLATE)
 
 # three.js and esbuild at the versions package-lock.json pins; node_modules/ and dist/ are
 # build outputs (.gitignore), the bundle is inlined into every HTML page the pipeline writes.
-$(VIEWER_BUNDLE): viewer/package.json viewer/package-lock.json viewer/src/viewer.js tools/install_node.sh
-	bash tools/install_node.sh
+$(VIEWER_BUNDLE): viewer/package.json viewer/package-lock.json viewer/src/viewer.js tools/install_system_deps.sh
+	bash tools/install_system_deps.sh node
 	npm ci --prefix viewer --no-audit --no-fund --loglevel=error
 	npm run --prefix viewer --silent build
 
 # `dvc plots show`'s page template (.dvc/config) with vega inlined, so the curves show offline.
-$(PLOTS_TEMPLATE): viewer/plots/package.json viewer/plots/package-lock.json viewer/plots/build.mjs tools/install_node.sh
-	bash tools/install_node.sh
+$(PLOTS_TEMPLATE): viewer/plots/package.json viewer/plots/package-lock.json viewer/plots/build.mjs tools/install_system_deps.sh
+	bash tools/install_system_deps.sh node
 	npm ci --prefix viewer/plots --no-audit --no-fund --loglevel=error
 	npm run --prefix viewer/plots --silent build
 
 browser:
-	bash tools/install_browser.sh
+	bash tools/install_system_deps.sh chromium
 
 $(STAMP): requirements/base.txt tools/opencv-shim/pyproject.toml pyproject.toml tools/install_system_deps.sh
-	bash tools/install_system_deps.sh
+	bash tools/install_system_deps.sh libusb
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -r requirements/base.txt ./tools/opencv-shim
