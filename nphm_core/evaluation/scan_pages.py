@@ -29,12 +29,12 @@ def write_scan_page(
         points: (N, 3) the depth points fitted, canonical frame, NPHM units.
         scan: the aligned scan, canonical frame.
         meshes: method -> ((V, 3) vertices, (F, 3) faces) of its reconstruction.
-        results: method -> its metrics (``chamfer_l1_mm``, face region) or ``error``.
+        results: method -> its figures (``{"face": {"chamfer_l1_mm": ...}, "head": ...}``) or ``{"error": ...}``.
     """
     panels = [Panel("input points", [Layer("input points", points, color="#e6782a", point_size=3.0)])]
     for method in [m for m in ORDER if m in meshes]:
         vertices, faces = meshes[method]
-        chamfer = results.get(method, {}).get("chamfer_l1_mm")
+        chamfer = results.get(method, {}).get("face", {}).get("chamfer_l1_mm")
         title = NAMES[method] + ("" if chamfer is None else f": {chamfer:.2f} mm")
         panels.append(Panel(title, [Layer("reconstructions", vertices, faces)]))
     panels.append(Panel("scan", [Layer("scan", scan.vertices, scan.faces, scan.vertex_colors)]))

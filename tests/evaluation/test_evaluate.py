@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from nphm_core.evaluation.config import EvaluateParams
 from nphm_core.evaluation.evaluate import Reconstruction, ScanTruth, compare, depth_input
 from nphm_core.evaluation.metrics import EVALUATION_KEYS, evaluate_metrics
 from nphm_core.evaluation.report import PAPER_EXPRESSION, PAPER_IDENTITY, _table, direction_lines, ordering_verdict
+from nphm_core.evaluation.scan_pages import write_scan_page
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.surface_metrics import sample_surface
 
@@ -179,3 +181,15 @@ def test_ablation_table_reads_dvc_experiments():
     table = ablation_report(runs)
     assert "| k12 | 12 | yes | 1.000 | 0.900 | 0.800 | 2.000 | 0.289 |" in table
     assert "| workspace | 39 | yes | 0.800" in table and "0.206 |" in table
+
+
+def test_a_held_out_scans_page_titles_each_fit_with_its_face_chamfer(tmp_path):
+    layout = Layout(tmp_path)
+    scan_id = ScanId("000", "smile")
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    mesh = (np.asarray(sphere.vertices), np.asarray(sphere.faces))
+    scan = Scan(vertices=mesh[0], faces=mesh[1])
+    results = {"nphm": {"face": {"chamfer_l1_mm": 0.731}, "head": {"chamfer_l1_mm": 2.3}}, "npm": {"error": "npm: diverged"}}
+    write_scan_page(layout, scan_id, mesh[0][:10], scan, {"nphm": mesh, "npm": mesh}, results)
+    page = layout.evaluation_viewer(scan_id).read_text()
+    assert re.findall(r'"title":"([^"]*)","layers"', page) == ["input points", "NPM", "NPHM: 0.73 mm", "scan"]
