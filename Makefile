@@ -100,6 +100,7 @@ bench: setup
 	$(BIN)/python -m bench.registration --out bench/results/registration.json
 	$(BIN)/python -m bench.identity_network --out bench/results/identity_network.json
 	$(BIN)/python -m bench.marching --out bench/results/marching.json
+	$(BIN)/python -m bench.viewer --out bench/results/viewer.json
 	$(BIN)/python -m bench.fitting --out bench/results/fitting.json
 	$(BIN)/python -m bench.head_model --out bench/results/head_model.json
 	$(BIN)/python -m bench.identity_spread --out bench/results/identity_spread.json

@@ -4,7 +4,8 @@ how long headless chromium takes from opening it (file://) to the first drawn fr
 The mesh is the synthetic head's template subdivided past 300k faces and decimated back to
 the viewer's budget (``nphm_core.core.viewer.MAX_FACES``) as every page does. Loading is
 timed by the wall clock around Playwright's ``goto`` and the page's ready flag (set after
-the first frame), three times in fresh pages; the median is the figure.
+the first frame), in fresh pages of one browser; the median is the figure, and the first
+load (the browser's own start-up work included) is kept beside it.
 
     python -m bench.viewer --out bench/results/viewer.json
 """
@@ -46,7 +47,7 @@ def head_mesh() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5, help="fresh pages opened one after the other in one browser")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -81,6 +82,7 @@ def main() -> None:
         "page_megabytes": size / 1e6,
         "write_seconds": write_seconds,
         "load_seconds_median": statistics.median(loads),
+        "load_seconds_first": loads[0],
         "load_seconds_all": loads,
         "target": f"first frame within {TARGET_SECONDS:g} s in headless chromium",
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
