@@ -37,15 +37,15 @@ import trimesh
 
 from nphm_core.api import HeadModel
 from nphm_core.api.head_model import check_count, check_resolution
+from nphm_core.api.observations import observation_files, read_observation
 from nphm_core.core.atomic import atomic_path, write_json
 from nphm_core.core.errors import ParamsError, ScanError, WriteError
 from nphm_core.core.previews import grid, label, render_mesh, save_png, side_by_side, splat_points
 from nphm_core.core.render import RenderParams, frontal_camera
-from nphm_core.core.scan_io import SCAN_SUFFIXES, Scan, load_observation
+from nphm_core.core.scan_io import Scan
 from nphm_core.core.viewer import Layer, Panel, ViewerError, write_viewer
 from nphm_core.evaluation.config import EvaluateFitParams
 
-OBSERVATION_SUFFIXES = (*SCAN_SUFFIXES, ".npy")
 HTML_HELP = "also write heads.html: the heads in 3D side by side, one shared camera (opens offline)"
 
 
@@ -96,34 +96,6 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _scan_files(paths: list[Path]) -> list[Path]:
-    """The scans of one person: the files given, or the scan files of one folder by name."""
-    if len(paths) == 1 and paths[0].is_dir():
-        files = sorted(path for path in paths[0].iterdir() if path.suffix.lower() in OBSERVATION_SUFFIXES)
-        if not files:
-            raise ParamsError(f"{paths[0]}: no scan files ({', '.join(OBSERVATION_SUFFIXES)})")
-        return files
-    for path in paths:
-        if not path.is_file():
-            raise ParamsError(f"{path}: no such scan file")
-        if path.suffix.lower() not in OBSERVATION_SUFFIXES:
-            raise ParamsError(f"{path}: unsupported format (expected {', '.join(OBSERVATION_SUFFIXES)})")
-    return paths
-
-
-def _read_observation(path: Path) -> Scan | np.ndarray:
-    """A mesh as a :class:`Scan` (colours kept), a point cloud as (N, 3) points."""
-    if path.suffix.lower() != ".npy":
-        return load_observation(path)
-    try:
-        points = np.asarray(np.load(path), dtype=np.float64)
-    except (OSError, ValueError) as error:
-        raise ScanError(f"{path}: cannot read points ({error})") from None
-    if points.ndim != 2 or points.shape[1] != 3 or not len(points) or not np.isfinite(points).all():
-        raise ScanError(f"{path}: expected finite (N, 3) points, got {points.shape}")
-    return points
-
-
 def _read_landmarks(path: Path) -> np.ndarray:
     try:
         values = np.load(path) if path.suffix.lower() == ".npy" else json.loads(path.read_text())
@@ -140,8 +112,8 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
     for option in ("identity_steps", "expression_steps", "points"):
         if getattr(args, option) < 1:
             raise ParamsError(f"--{option.replace('_', '-')} must be at least 1, got {getattr(args, option)}")
-    files = _scan_files(args.scans)
-    observations = [_read_observation(path) for path in files]
+    files = observation_files(args.scans)
+    observations = [read_observation(path) for path in files]
     landmarks = _read_landmarks(args.landmarks) if args.landmarks else None
     params = EvaluateFitParams(
         identity_steps=args.identity_steps, expression_steps=args.expression_steps, batch_points=min(1000, args.points)

@@ -8,13 +8,15 @@ pipeline's stages do to a scan.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.render import Camera
 from nphm_core.core.scan_cleanup import clean_scan
-from nphm_core.core.scan_io import Scan
+from nphm_core.core.scan_io import SCAN_SUFFIXES, Scan, load_observation
 
 
 @dataclasses.dataclass
@@ -132,4 +134,45 @@ def sample_points(observation: Observation, count: int, seed: int) -> np.ndarray
             raise ValueError(f"a point cloud must be (N, 3), got {points.shape}")
     if len(points) > count:
         points = points[np.sort(rng.choice(len(points), size=count, replace=False))]
+    return points
+
+
+OBSERVATION_SUFFIXES = (*SCAN_SUFFIXES, ".npy")
+"""The files :func:`read_observation` reads: meshes and point clouds as :mod:`~nphm_core.core.scan_io` does, and (N, 3) ``.npy`` points."""
+
+
+def observation_files(paths: list[Path]) -> list[Path]:
+    """The observation files of one person: the files given, or the observation files of
+    one folder by name.
+
+    Raises:
+        ParamsError: a folder without observation files, a missing file, an unsupported format.
+    """
+    if len(paths) == 1 and paths[0].is_dir():
+        files = sorted(path for path in paths[0].iterdir() if path.suffix.lower() in OBSERVATION_SUFFIXES)
+        if not files:
+            raise ParamsError(f"{paths[0]}: no scan files ({', '.join(OBSERVATION_SUFFIXES)})")
+        return files
+    for path in paths:
+        if not path.is_file():
+            raise ParamsError(f"{path}: no such scan file")
+        if path.suffix.lower() not in OBSERVATION_SUFFIXES:
+            raise ParamsError(f"{path}: unsupported format (expected {', '.join(OBSERVATION_SUFFIXES)})")
+    return list(paths)
+
+
+def read_observation(path: Path) -> Scan | np.ndarray:
+    """A mesh as a :class:`Scan` (colours kept), a point cloud as (N, 3) float64 points.
+
+    Raises:
+        ScanError: unreadable, or ``.npy`` points that are not finite (N, 3).
+    """
+    if path.suffix.lower() != ".npy":
+        return load_observation(path)
+    try:
+        points = np.asarray(np.load(path), dtype=np.float64)
+    except (OSError, ValueError) as error:
+        raise ScanError(f"{path}: cannot read points ({error})") from None
+    if points.ndim != 2 or points.shape[1] != 3 or not len(points) or not np.isfinite(points).all():
+        raise ScanError(f"{path}: expected finite (N, 3) points, got {points.shape}")
     return points

@@ -20,7 +20,7 @@ from toy_training import identity_trainer, sphere_project
 
 from nphm_core.api import DepthMap, HeadModel
 from nphm_core.api.head_model import lattice_for
-from nphm_core.api.observations import as_scan, observation_points
+from nphm_core.api.observations import as_scan, observation_files, observation_points, read_observation
 from nphm_core.core.errors import ParamsError, ScanError
 from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.core.scan_io import Scan, load_scan
@@ -351,3 +351,19 @@ def test_a_meshs_interior_shell_gives_no_points_to_fit():
     )
     points = observation_points(head, 2000, seed=0)
     assert len(points) == 2000 and np.linalg.norm(points, axis=1).min() > 0.95
+
+
+def test_observation_files_and_points_are_checked_with_one_line_each(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ParamsError, match="empty: no scan files"):
+        observation_files([tmp_path / "empty"])
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(ParamsError, match="notes.txt: unsupported format"):
+        observation_files([tmp_path / "notes.txt"])
+    np.save(tmp_path / "flat.npy", np.zeros((5, 2)))
+    with pytest.raises(ScanError, match=r"flat.npy: expected finite \(N, 3\) points, got \(5, 2\)"):
+        read_observation(tmp_path / "flat.npy")
+    np.save(tmp_path / "b.npy", np.ones((4, 3)))
+    np.save(tmp_path / "a.npy", np.ones((4, 3)))
+    assert [p.name for p in observation_files([tmp_path])] == ["a.npy", "b.npy", "flat.npy"]
+    assert read_observation(tmp_path / "a.npy").shape == (4, 3)
