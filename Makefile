@@ -41,7 +41,8 @@ $(STAMP): requirements/base.txt tools/opencv-shim/pyproject.toml pyproject.toml 
 	$(BIN)/python tools/check_env.py
 	touch $(STAMP)
 
-lint: setup
+# Lint needs the venv only: no npm download, so it stays quick after a checkout.
+lint: $(STAMP)
 	$(BIN)/ruff check nphm_core stages tests bench tools
 
 # Two workers: the suite is mostly one core's work (a single process used 102% of two
