@@ -180,24 +180,23 @@ def fit_expression(
         ValueError: wrong shapes or non-finite inputs; "fit diverged: ..." (naming the
             step) when the loss or the canonical correspondences become non-finite.
     """
-    observed, subsets, identity_codes, identity_features = _expression_fit_inputs(
-        identity, identity_code, expression, points, initial_code, params, seed
+    def data_term(observed, identity_codes, identity_features):
+        # Every point's latest root, the warm start of its next Newton search; before the
+        # first step, x_obs - F(x_obs) at the initial code.
+        with torch.no_grad():
+            roots = observed - expression(observed[None], initial_code.detach()[None], identity_features)[0]
+
+        def term(rows: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+            data, roots[rows] = _posed_data_term(
+                identity, identity_codes, expression, observed[rows], codes, identity_features, roots[rows], params
+            )
+            return data
+
+        return term
+
+    return _fit_expression_code(
+        identity, identity_code, expression, points, initial_code, params, seed, data_term, "expression"
     )
-    # Every point's latest root, the warm start of its next Newton search; before the
-    # first step, x_obs - F(x_obs) at the initial code.
-    with torch.no_grad():
-        roots = observed - expression(observed[None], initial_code.detach()[None], identity_features)[0]
-
-    def loss(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        codes = code[None]
-        rows = next(subsets)
-        data, roots[rows] = _posed_data_term(
-            identity, identity_codes, expression, observed[rows], codes, identity_features, roots[rows], params
-        )
-        return data + params.expression_regularisation * code.square().sum(), data
-
-    code, losses, seconds = _minimise(loss, initial_code, params.expression_steps, params, "expression")
-    return ExpressionFit(code=code, losses=losses, seconds=seconds)
 
 
 def fit_backward_expression(
@@ -216,20 +215,19 @@ def fit_backward_expression(
     :mod:`~nphm_core.models.backward_deformation`. Arguments, result and errors as
     :func:`fit_expression`, with ``backward`` the deformation from posed to canonical.
     """
-    observed, subsets, identity_codes, identity_features = _expression_fit_inputs(
-        identity, identity_code, backward, points, initial_code, params, seed
+    def data_term(observed, identity_codes, identity_features):
+        def term(rows: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+            canonical = backward.deform(observed[rows][None], codes, identity_features)
+            # As in fit_identity: a NaN point would get SDF 0 on the sparse path, not NaN.
+            if not bool(torch.isfinite(canonical).all()):
+                raise FloatingPointError("canonical points are non-finite")
+            return identity(canonical, identity_codes).abs().mean()
+
+        return term
+
+    return _fit_expression_code(
+        identity, identity_code, backward, points, initial_code, params, seed, data_term, "backward expression"
     )
-
-    def loss(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        canonical = backward.deform(observed[next(subsets)][None], code[None], identity_features)
-        # As in fit_identity: a NaN point would get SDF 0 on the sparse path, not NaN.
-        if not bool(torch.isfinite(canonical).all()):
-            raise FloatingPointError("canonical points are non-finite")
-        data = identity(canonical, identity_codes).abs().mean()
-        return data + params.expression_regularisation * code.square().sum(), data
-
-    code, losses, seconds = _minimise(loss, initial_code, params.expression_steps, params, "backward expression")
-    return ExpressionFit(code=code, losses=losses, seconds=seconds)
 
 
 @dataclasses.dataclass
@@ -359,24 +357,32 @@ def _posed_data_term(
     return identity(canonical, identity_codes).abs().mean(), found[0]
 
 
-def _expression_fit_inputs(
+DataTerm = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""An expression fit's data term: (rows of this step's points, (1, d_ex) code) -> scalar."""
+
+
+def _fit_expression_code(
     identity: IdentityNetwork,
     identity_code: torch.Tensor,
-    expression: ExpressionNetwork,
+    deformation: ExpressionNetwork,
     points: torch.Tensor,
     initial_code: torch.Tensor,
     params: EvaluateFitParams,
     seed: int,
-) -> tuple[torch.Tensor, Iterator[torch.Tensor], torch.Tensor, torch.Tensor]:
-    """Checked inputs of an expression fit: the (N, 3) points detached, the point subsets
-    of each step, the (1, D) identity code and its (1, F) features for the deformation.
+    data_term: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], DataTerm],
+    what: str,
+) -> ExpressionFit:
+    """The expression fit both directions share: the inputs checked, Adam on the code of
+    ``data_term(observed, identity_codes, identity_features)``'s term plus
+    lambda_ex ||z_ex||^2 (arguments as :func:`fit_expression`).
 
     Raises:
-        ValueError: wrong shapes or non-finite points, codes or anchor positions.
+        ValueError: wrong shapes or non-finite points, codes or anchor positions; a
+            diverged fit.
     """
     _check_points(points)
     _check_code(identity_code, identity.code_dim, "identity_code")
-    _check_code(initial_code, expression.config.expression_dim, "initial_code")
+    _check_code(initial_code, deformation.config.expression_dim, "initial_code")
     observed = points.detach()
     subsets = _point_subsets(len(observed), params.batch_points, seed, observed.device)
     identity_codes = identity_code.detach()[None]
@@ -384,7 +390,14 @@ def _expression_fit_inputs(
         identity_features = identity.identity_features(identity_codes)
     if not bool(torch.isfinite(identity_features).all()):
         raise ValueError("identity_code gives non-finite anchor positions")
-    return observed, subsets, identity_codes, identity_features
+    term = data_term(observed, identity_codes, identity_features)
+
+    def loss(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        data = term(next(subsets), code[None])
+        return data + params.expression_regularisation * code.square().sum(), data
+
+    code, losses, seconds = _minimise(loss, initial_code, params.expression_steps, params, what)
+    return ExpressionFit(code=code, losses=losses, seconds=seconds)
 
 
 def _point_subsets(count: int, batch_points: int, seed: int, device: torch.device) -> Iterator[torch.Tensor]:
