@@ -40,7 +40,7 @@ from nphm_core.core.viewer import ViewerError
 from nphm_core.evaluation.config import EvaluateFitParams, EvaluateParams
 from nphm_core.evaluation.fit_linear import PointObservation, fit_linear_model
 from nphm_core.evaluation.fit_neural import fit_backward_expression, fit_expression, fit_identity
-from nphm_core.evaluation.scan_pages import write_scan_page
+from nphm_core.evaluation.scan_pages import scan_layer, write_scan_page
 from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.surface_metrics import SurfaceSamples, sample_surface, surface_comparison
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
@@ -207,21 +207,29 @@ class EvaluateStep:
     linear_regularisation: dict[str, float]
     threads: int = 1
 
-    def _neural(self, model: str, scans: dict[ScanId, DepthInput]) -> dict[ScanId, Reconstruction]:
-        """Identity from the canonical scan, then an expression code per scan."""
+    def _neural(
+        self, model: str, scans: dict[ScanId, DepthInput], identity_fits: dict[str, tuple[torch.Tensor, Reconstruction]]
+    ) -> dict[ScanId, Reconstruction]:
+        """Identity from the canonical scan, then an expression code per scan. A model whose
+        identity network another model of this subject already fitted takes that fit
+        (``identity_fits``, by identity model: the same network, points and seed give the
+        same code)."""
         identity, expression = _neural_models(self.layout.root, model)
         fit_params = self.params.fit
         canonical = next(scan_id for scan_id in scans if scan_id.expression == self.canonical[scan_id.subject])
-        started = time.perf_counter()
-        points = torch.as_tensor(scans[canonical].points, dtype=torch.float32)
-        code = fit_identity(identity.network, points, identity.codes.mean(dim=0), fit_params, self.seed).code
-        mesh = reconstruct(identity.network, code, identity.bounds, self.params.mesh_resolution)
-        if len(mesh.faces) == 0:
-            raise ScanError("the fitted identity has no surface in the bounding box")
-        identity_code = code.tolist()
-        results = {
-            canonical: Reconstruction(mesh.vertices, mesh.faces, None, time.perf_counter() - started, {"identity": identity_code})
-        }
+        shared = identity_model_name(model)
+        if shared not in identity_fits:
+            started = time.perf_counter()
+            points = torch.as_tensor(scans[canonical].points, dtype=torch.float32)
+            code = fit_identity(identity.network, points, identity.codes.mean(dim=0), fit_params, self.seed).code
+            mesh = reconstruct(identity.network, code, identity.bounds, self.params.mesh_resolution)
+            if len(mesh.faces) == 0:
+                raise ScanError("the fitted identity has no surface in the bounding box")
+            seconds = time.perf_counter() - started
+            identity_fits[shared] = code, Reconstruction(mesh.vertices, mesh.faces, None, seconds, {"identity": code.tolist()})
+        code, mesh = identity_fits[shared]
+        identity_code = mesh.codes["identity"]
+        results = {canonical: mesh}
         features = identity.network.identity_features(code[None]).detach()
         canonical_vertices = torch.as_tensor(mesh.vertices[None], dtype=torch.float32)
         backward = model in BACKWARD_MODELS
@@ -277,7 +285,7 @@ class EvaluateStep:
         rng = np.random.default_rng([self.seed, int.from_bytes(subject.subject.encode(), "little") % 2**32])
         topology = registration_topology(layout)
         results: dict[str, dict] = {str(scan_id): {} for scan_id in scan_ids}
-        inputs, truths = {}, {}
+        inputs, truths, scan_layers = {}, {}, {}
         for scan_id in scan_ids:
             scan = load_canonical_scan(layout, scan_id)
             try:
@@ -292,8 +300,10 @@ class EvaluateStep:
                 landmarks=inputs[scan_id].landmarks,
             )
             truths[scan_id] = scan_truth(layout, scan_id, scan, params.metric_points, rng)
+            scan_layers[scan_id] = scan_layer(scan)
 
         meshes: dict[ScanId, dict[str, tuple[np.ndarray, np.ndarray]]] = {scan_id: {} for scan_id in inputs}
+        identity_fits: dict[str, tuple[torch.Tensor, Reconstruction]] = {}
 
         def score(scan_id: ScanId, method: str, reconstruction: Reconstruction) -> None:
             meshes[scan_id][method] = (reconstruction.vertices, reconstruction.faces)
@@ -313,7 +323,7 @@ class EvaluateStep:
                     canonical = self.canonical[subject.subject]
                     if not any(s.expression == canonical for s in inputs):
                         raise ScanError(f"no usable {canonical} scan to fit the identity to")
-                    fitted = self._neural(method, inputs)
+                    fitted = self._neural(method, inputs, identity_fits)
                 else:
                     fitted = {}
                     for scan_id, observed in inputs.items():
@@ -332,9 +342,7 @@ class EvaluateStep:
                     results[str(scan_id)].setdefault(method, {"error": f"{method}: {_one_line(error)}"})
         for scan_id, observed in inputs.items():
             try:
-                write_scan_page(
-                    layout, scan_id, observed.points, load_canonical_scan(layout, scan_id), meshes[scan_id], results[str(scan_id)]
-                )
+                write_scan_page(layout, scan_id, observed.points, scan_layers[scan_id], meshes[scan_id], results[str(scan_id)])
             except ViewerError as error:  # the figures stand without their page
                 logger.warning("%s: no 3D page: %s", scan_id, error)
         for scan_id, by_method in results.items():
@@ -351,9 +359,10 @@ def _one_line(error: BaseException) -> str:
 def model_artifacts_fingerprint(layout: Layout, methods: list[str]) -> str:
     """Hash of the trained artifacts the methods read, so retrained models refit."""
     paths = {
-        "nphm": [layout.checkpoint("identity", "nphm"), layout.checkpoint("expression", "nphm")],
-        "npm": [layout.checkpoint("identity", "npm"), layout.checkpoint("expression", "npm")],
-        "imface": [layout.checkpoint("identity", identity_model_name("imface")), layout.checkpoint("expression", "imface")],
+        **{
+            model: [layout.checkpoint("identity", identity_model_name(model)), layout.checkpoint("expression", model)]
+            for model in NEURAL
+        },
         "global_pca": [layout.pca_model("global_pca"), layout.pca_regularisation()],
         "local_pca": [layout.pca_model("local_pca"), layout.pca_regularisation()],
         "flame": [layout.template_model()],

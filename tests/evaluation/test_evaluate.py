@@ -19,7 +19,7 @@ from nphm_core.evaluation.config import EvaluateParams
 from nphm_core.evaluation.evaluate import Reconstruction, ScanTruth, compare, depth_input
 from nphm_core.evaluation.metrics import EVALUATION_KEYS, evaluate_metrics
 from nphm_core.evaluation.report import PAPER_EXPRESSION, PAPER_IDENTITY, _table, direction_lines, ordering_verdict
-from nphm_core.evaluation.scan_pages import write_scan_page
+from nphm_core.evaluation.scan_pages import scan_layer, write_scan_page
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.surface_metrics import sample_surface
 
@@ -190,6 +190,6 @@ def test_a_held_out_scans_page_titles_each_fit_with_its_face_chamfer(tmp_path):
     mesh = (np.asarray(sphere.vertices), np.asarray(sphere.faces))
     scan = Scan(vertices=mesh[0], faces=mesh[1])
     results = {"nphm": {"face": {"chamfer_l1_mm": 0.731}, "head": {"chamfer_l1_mm": 2.3}}, "npm": {"error": "npm: diverged"}}
-    write_scan_page(layout, scan_id, mesh[0][:10], scan, {"nphm": mesh, "npm": mesh}, results)
+    write_scan_page(layout, scan_id, mesh[0][:10], scan_layer(scan), {"nphm": mesh, "npm": mesh}, results)
     page = layout.evaluation_viewer(scan_id).read_text()
     assert re.findall(r'"title":"([^"]*)","layers"', page) == ["input points", "NPM", "NPHM: 0.73 mm", "scan"]
