@@ -174,19 +174,14 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
     return len(scans)
 
 
-def _pick(names: list[str], codes: torch.Tensor, wanted: str, what: str) -> torch.Tensor:
-    """The code of ``wanted``: a name in ``names`` or an index."""
+def _pick(names: list[str], codes: torch.Tensor, wanted: str, what: str) -> tuple[str, torch.Tensor]:
+    """The name and code of ``wanted``: a name in ``names`` or an index."""
     if wanted in names:
-        return codes[names.index(wanted)]
+        return wanted, codes[names.index(wanted)]
     if wanted.isdigit() and int(wanted) < len(names):
-        return codes[int(wanted)]
+        return names[int(wanted)], codes[int(wanted)]
     shown = ", ".join(names[:8]) + (" ..." if len(names) > 8 else "")
     raise ParamsError(f"no training {what} {wanted!r}; the model has {len(names)}: {shown}")
-
-
-def _name(names: list[str], wanted: str) -> str:
-    """The name ``wanted`` stands for (itself, or the name at that index)."""
-    return wanted if wanted in names or not wanted.isdigit() else names[int(wanted)]
 
 
 def _heads(model: HeadModel, args: argparse.Namespace) -> dict[str, tuple[torch.Tensor, torch.Tensor | None, str]]:
@@ -198,21 +193,18 @@ def _heads(model: HeadModel, args: argparse.Namespace) -> dict[str, tuple[torch.
             f"sample_{i:03d}": (identity, expression, f"sample {i}" + ("" if expression is None else " + expression"))
             for i, (identity, expression) in enumerate(zip(identities, expressions))
         }
-    identity = _pick(model.subjects, model.identity_codes, args.identity, "subject")
-    subject = _name(model.subjects, args.identity)
+    subject, identity = _pick(model.subjects, model.identity_codes, args.identity, "subject")
     if args.command == "interpolate":
-        other = _pick(model.subjects, model.identity_codes, args.to, "subject")
+        to, other = _pick(model.subjects, model.identity_codes, args.to, "subject")
         weights = torch.linspace(0.0, 1.0, args.steps).numpy()
         path = model.interpolate(identity, other, weights)
-        to = _name(model.subjects, args.to)
         return {f"step_{i:03d}": (code, None, f"{subject}->{to} t={t:.2f}") for i, (code, t) in enumerate(zip(path, weights))}
     if not args.expression:
         return {"head": (identity, None, subject)}
-    expression = _pick(model.scans, model.expression_codes, args.expression, "scan")
-    scan = _name(model.scans, args.expression)
+    scan, expression = _pick(model.scans, model.expression_codes, args.expression, "scan")
     if args.command == "mesh":
         return {"head": (identity, expression, f"{subject}, {scan}")}
-    source = _pick(model.subjects, model.identity_codes, scan.split("/")[0], "subject")
+    _, source = _pick(model.subjects, model.identity_codes, scan.split("/")[0], "subject")
     return {
         "source": (source, expression, f"source: {scan}"),
         "target": (identity, None, f"target: {subject}"),
