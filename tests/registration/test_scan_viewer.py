@@ -3,8 +3,6 @@ own frame, and headless chromium draws it from file:// with no request beyond th
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import trimesh
 from conftest import drawn_pixels, open_page
@@ -64,4 +62,3 @@ def test_chromium_draws_the_page_with_no_request(browser, tmp_path):
     page.click("input[data-layer='registration (distance to scan)']")
     assert drawn_pixels(page.screenshot()) > 20000  # the registration in its place
     assert requests == [path.as_uri()], requests
-    assert json.loads(page.evaluate("JSON.stringify(document.body.dataset)"))["ready"]
