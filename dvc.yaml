@@ -1,6 +1,6 @@
 # The pipeline DAG. Per-scan outputs persist between runs: each stage's runner reuses a
 # scan's result when its params, code and upstream result are unchanged, so a killed or
-# partly failed run redoes only what is missing (see nphm_core/core/runner.py). Every
+# partly failed run redoes only what is missing (see nphm_core/pipeline/runner.py). Every
 # command runs the project's interpreter through tools/python, whichever `dvc` started it.
 stages:
   # The folder source's scans, listed by a stage that checks each entry before opening it:
@@ -13,14 +13,14 @@ stages:
     deps:
       - stages/_common.py
       - stages/scan_manifest.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/process.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/threads.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/threads.py
       - nphm_core/sources/config.py
       - nphm_core/sources/folder_manifest.py
     params:
@@ -35,19 +35,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/acquire.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/process.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_cleanup.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/stage_metrics.py
-      - nphm_core/core/threads.py
       - nphm_core/geometry/components.py
       - nphm_core/geometry/exterior.py
       - nphm_core/geometry/noise.py
@@ -55,6 +42,19 @@ stages:
       - nphm_core/geometry/raycast.py
       - nphm_core/geometry/subdivide.py
       - nphm_core/geometry/units.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/stage_metrics.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_cleanup.py
+      - nphm_core/scans/scan_io.py
       - nphm_core/sources/acquire.py
       - nphm_core/sources/albedo.py
       - nphm_core/sources/config.py
@@ -92,20 +92,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/render.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
-      - nphm_core/core/process.py
-      - nphm_core/core/render.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/stage_metrics.py
-      - nphm_core/core/threads.py
       - nphm_core/frontend/alignment.py
       - nphm_core/frontend/backproject.py
       - nphm_core/frontend/config.py
@@ -119,6 +105,20 @@ stages:
       - nphm_core/geometry/raycast.py
       - nphm_core/geometry/similarity.py
       - nphm_core/geometry/units.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/stage_metrics.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/previews.py
+      - nphm_core/scans/render.py
+      - nphm_core/scans/scan_io.py
       - data/acquire
     params:
       - base.threads
@@ -137,20 +137,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/landmarks.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
-      - nphm_core/core/process.py
-      - nphm_core/core/render.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/stage_metrics.py
-      - nphm_core/core/threads.py
       - nphm_core/frontend/alignment.py
       - nphm_core/frontend/backproject.py
       - nphm_core/frontend/config.py
@@ -165,6 +151,20 @@ stages:
       - nphm_core/geometry/raycast.py
       - nphm_core/geometry/similarity.py
       - nphm_core/geometry/units.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/stage_metrics.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/previews.py
+      - nphm_core/scans/render.py
+      - nphm_core/scans/scan_io.py
       - data/acquire
       - data/render
     params:
@@ -186,20 +186,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/backproject.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
-      - nphm_core/core/process.py
-      - nphm_core/core/render.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/stage_metrics.py
-      - nphm_core/core/threads.py
       - nphm_core/frontend/alignment.py
       - nphm_core/frontend/backproject.py
       - nphm_core/frontend/config.py
@@ -214,6 +200,20 @@ stages:
       - nphm_core/geometry/raycast.py
       - nphm_core/geometry/similarity.py
       - nphm_core/geometry/units.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/stage_metrics.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/previews.py
+      - nphm_core/scans/render.py
+      - nphm_core/scans/scan_io.py
       - nphm_core/sources/config.py
       - data/acquire
       - data/render
@@ -237,20 +237,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/rigid_align.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
-      - nphm_core/core/process.py
-      - nphm_core/core/render.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/stage_metrics.py
-      - nphm_core/core/threads.py
       - nphm_core/frontend/alignment.py
       - nphm_core/frontend/backproject.py
       - nphm_core/frontend/config.py
@@ -265,6 +251,20 @@ stages:
       - nphm_core/geometry/raycast.py
       - nphm_core/geometry/similarity.py
       - nphm_core/geometry/units.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/stage_metrics.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/previews.py
+      - nphm_core/scans/render.py
+      - nphm_core/scans/scan_io.py
       - data/acquire
       - data/render
       - data/landmarks
@@ -287,21 +287,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/flame_fit.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/canonical.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
-      - nphm_core/core/process.py
-      - nphm_core/core/render.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/stage_metrics.py
-      - nphm_core/core/threads.py
       - nphm_core/frontend/alignment.py
       - nphm_core/frontend/backproject.py
       - nphm_core/frontend/config.py
@@ -318,6 +303,15 @@ stages:
       - nphm_core/geometry/similarity.py
       - nphm_core/geometry/subdivide.py
       - nphm_core/geometry/units.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/stage_metrics.py
+      - nphm_core/pipeline/threads.py
       - nphm_core/registration/arap.py
       - nphm_core/registration/arap_refine.py
       - nphm_core/registration/config.py
@@ -325,6 +319,12 @@ stages:
       - nphm_core/registration/flame_layer.py
       - nphm_core/registration/hair.py
       - nphm_core/registration/metrics.py
+      - nphm_core/scans/canonical.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/previews.py
+      - nphm_core/scans/render.py
+      - nphm_core/scans/scan_io.py
       - data/acquire
       - data/render
       - data/landmarks
@@ -349,21 +349,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/arap_refine.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/canonical.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
-      - nphm_core/core/process.py
-      - nphm_core/core/render.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/stage_metrics.py
-      - nphm_core/core/threads.py
       - nphm_core/frontend/alignment.py
       - nphm_core/frontend/backproject.py
       - nphm_core/frontend/config.py
@@ -380,6 +365,15 @@ stages:
       - nphm_core/geometry/similarity.py
       - nphm_core/geometry/subdivide.py
       - nphm_core/geometry/units.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/stage_metrics.py
+      - nphm_core/pipeline/threads.py
       - nphm_core/registration/arap.py
       - nphm_core/registration/arap_refine.py
       - nphm_core/registration/config.py
@@ -387,6 +381,12 @@ stages:
       - nphm_core/registration/flame_layer.py
       - nphm_core/registration/hair.py
       - nphm_core/registration/metrics.py
+      - nphm_core/scans/canonical.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/previews.py
+      - nphm_core/scans/render.py
+      - nphm_core/scans/scan_io.py
       - data/acquire
       - data/backproject
       - data/flame_fit
@@ -409,19 +409,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/sample_sdf.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/canonical.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/process.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/split.py
-      - nphm_core/core/threads.py
       - nphm_core/geometry/normals.py
       - nphm_core/geometry/regions.py
       - nphm_core/geometry/sampling.py
@@ -430,6 +417,19 @@ stages:
       - nphm_core/geometry/units.py
       - nphm_core/models/config.py
       - nphm_core/models/sample_sdf.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/canonical.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_io.py
+      - nphm_core/scans/split.py
       - data/acquire
       - data/flame_fit
       - data/arap_refine
@@ -450,18 +450,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/train_pca.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/canonical.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/process.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/threads.py
       - nphm_core/geometry/normals.py
       - nphm_core/geometry/regions.py
       - nphm_core/geometry/sampling.py
@@ -477,6 +465,18 @@ stages:
       - nphm_core/models/train_identity.py
       - nphm_core/models/train_pca.py
       - nphm_core/models/training.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/canonical.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_io.py
       - data/acquire
       - data/arap_refine
       - data/sample_sdf
@@ -499,22 +499,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/tune_pca.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/canonical.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
-      - nphm_core/core/process.py
-      - nphm_core/core/provenance.py
-      - nphm_core/core/render.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/threads.py
-      - nphm_core/core/viewer.py
       - nphm_core/evaluation/config.py
       - nphm_core/evaluation/evaluate.py
       - nphm_core/evaluation/fit_linear.py
@@ -554,10 +538,26 @@ stages:
       - nphm_core/models/train_identity.py
       - nphm_core/models/train_pca.py
       - nphm_core/models/training.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/provenance.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/threads.py
       - nphm_core/registration/config.py
       - nphm_core/registration/flame_fit.py
       - nphm_core/registration/flame_layer.py
       - nphm_core/registration/hair.py
+      - nphm_core/scans/canonical.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/previews.py
+      - nphm_core/scans/render.py
+      - nphm_core/scans/scan_io.py
+      - nphm_core/scans/viewer.py
       - viewer/package-lock.json
       - viewer/src/viewer.js
       - data/acquire
@@ -600,20 +600,6 @@ stages:
       - stages/_torchrun.py
       - stages/_training.py
       - stages/train_identity.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/canonical.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
-      - nphm_core/core/process.py
-      - nphm_core/core/render.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/threads.py
       - nphm_core/geometry/normals.py
       - nphm_core/geometry/rasterise.py
       - nphm_core/geometry/raycast.py
@@ -633,6 +619,20 @@ stages:
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_identity.py
       - nphm_core/models/training.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/canonical.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/previews.py
+      - nphm_core/scans/render.py
+      - nphm_core/scans/scan_io.py
       - data/acquire
       - data/flame_fit
       - data/arap_refine
@@ -718,18 +718,6 @@ stages:
       - stages/_torchrun.py
       - stages/_training.py
       - stages/train_expression.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/canonical.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/process.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/threads.py
       - nphm_core/geometry/normals.py
       - nphm_core/geometry/regions.py
       - nphm_core/geometry/sampling.py
@@ -746,6 +734,18 @@ stages:
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_expression.py
       - nphm_core/models/training.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/canonical.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_io.py
       - data/sample_sdf
       - data/train_identity
     params:
@@ -782,18 +782,6 @@ stages:
       - stages/_torchrun.py
       - stages/_training.py
       - stages/train_expression.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/canonical.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/process.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/threads.py
       - nphm_core/geometry/normals.py
       - nphm_core/geometry/regions.py
       - nphm_core/geometry/sampling.py
@@ -810,6 +798,18 @@ stages:
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_expression.py
       - nphm_core/models/training.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/canonical.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_io.py
       - data/sample_sdf
       - data/train_identity_npm
     params:
@@ -847,18 +847,6 @@ stages:
       - stages/_torchrun.py
       - stages/_training.py
       - stages/train_expression.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/canonical.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/process.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/threads.py
       - nphm_core/geometry/normals.py
       - nphm_core/geometry/regions.py
       - nphm_core/geometry/sampling.py
@@ -875,6 +863,18 @@ stages:
       - nphm_core/models/sample_sdf.py
       - nphm_core/models/train_expression.py
       - nphm_core/models/training.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/threads.py
+      - nphm_core/scans/canonical.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_io.py
       - data/sample_sdf
       - data/train_identity_npm
     params:
@@ -910,23 +910,6 @@ stages:
     deps:
       - stages/_common.py
       - stages/evaluate.py
-      - nphm_core/core/atomic.py
-      - nphm_core/core/canonical.py
-      - nphm_core/core/errors.py
-      - nphm_core/core/flame_pickle.py
-      - nphm_core/core/layout.py
-      - nphm_core/core/morphable.py
-      - nphm_core/core/params.py
-      - nphm_core/core/pipeline.py
-      - nphm_core/core/previews.py
-      - nphm_core/core/process.py
-      - nphm_core/core/provenance.py
-      - nphm_core/core/render.py
-      - nphm_core/core/runner.py
-      - nphm_core/core/scan_io.py
-      - nphm_core/core/split.py
-      - nphm_core/core/threads.py
-      - nphm_core/core/viewer.py
       - nphm_core/evaluation/config.py
       - nphm_core/evaluation/evaluate.py
       - nphm_core/evaluation/fit_linear.py
@@ -966,10 +949,27 @@ stages:
       - nphm_core/models/train_identity.py
       - nphm_core/models/train_pca.py
       - nphm_core/models/training.py
+      - nphm_core/pipeline/atomic.py
+      - nphm_core/pipeline/errors.py
+      - nphm_core/pipeline/layout.py
+      - nphm_core/pipeline/params.py
+      - nphm_core/pipeline/process.py
+      - nphm_core/pipeline/provenance.py
+      - nphm_core/pipeline/runner.py
+      - nphm_core/pipeline/stage_code.py
+      - nphm_core/pipeline/threads.py
       - nphm_core/registration/config.py
       - nphm_core/registration/flame_fit.py
       - nphm_core/registration/flame_layer.py
       - nphm_core/registration/hair.py
+      - nphm_core/scans/canonical.py
+      - nphm_core/scans/flame_pickle.py
+      - nphm_core/scans/morphable.py
+      - nphm_core/scans/previews.py
+      - nphm_core/scans/render.py
+      - nphm_core/scans/scan_io.py
+      - nphm_core/scans/split.py
+      - nphm_core/scans/viewer.py
       - viewer/package-lock.json
       - viewer/src/viewer.js
       - data/acquire

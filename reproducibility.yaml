@@ -1,5 +1,5 @@
 # How far `make check-repro` lets each metric of a run sit from the committed one
-# (nphm_core/core/reproducibility.py; fnmatch on "<stage>.<key>...", first match wins;
+# (nphm_core/pipeline/reproducibility.py; fnmatch on "<stage>.<key>...", first match wins;
 # timings are not compared). On the machine that made the committed run every metric
 # repeats to the bit (two fresh clones, every output hash equal). These tolerances are for
 # another CPU or BLAS. They come from one measurement: the whole pipeline run twice on one

@@ -32,7 +32,6 @@ import torch
 import trimesh
 
 from bench.identity_network import template_head
-from nphm_core.core.atomic import write_json
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
 from nphm_core.models.anchors import choose_anchors
@@ -40,6 +39,7 @@ from nphm_core.models.config import PAPER_IDENTITY, ExpressionModelParams, Ident
 from nphm_core.models.expression_network import ExpressionNetwork
 from nphm_core.models.identity_model import reconstruct
 from nphm_core.models.identity_network import IdentityNetwork, sdf_with_gradient
+from nphm_core.pipeline.atomic import write_json
 
 logger = logging.getLogger("bench.fitting")
 

@@ -20,10 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.render import Camera, Render, RenderParams, frame_hits, frontal_camera, render_scan
-from nphm_core.core.scan_io import Scan, load_scan
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
 from nphm_core.frontend.steps import (
     BackprojectStep,
@@ -34,6 +30,10 @@ from nphm_core.frontend.steps import (
     write_landmark_calibration,
 )
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.scans.render import Camera, Render, RenderParams, frame_hits, frontal_camera, render_scan
+from nphm_core.scans.scan_io import Scan, load_scan
 from nphm_core.sources.acquire import SimulatedAcquisition, build_template_model
 from nphm_core.sources.config import DataParams, ScannerParams
 

@@ -23,8 +23,8 @@ import torch
 
 from bench.fitting import template_network
 from nphm_core.api import HeadModel
-from nphm_core.core.atomic import write_json
-from nphm_core.core.errors import ParamsError
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.errors import ParamsError
 
 logger = logging.getLogger("bench.head_model")
 

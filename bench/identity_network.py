@@ -32,12 +32,12 @@ import numpy as np
 import torch
 import trimesh
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.morphable import Region
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
 from nphm_core.models.anchors import choose_anchors
 from nphm_core.models.config import PAPER_IDENTITY, IdentityModelParams
 from nphm_core.models.identity_network import IdentityNetwork, sdf_with_gradient
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.scans.morphable import Region
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 THRESHOLD_SWEEP = (1e-3, 1e-4, 1e-5, 1e-6)

@@ -32,8 +32,8 @@ import cv2
 import numpy as np
 import yaml
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.previews import save_png
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.scans.previews import save_png
 from nphm_core.sources.config import DataParams
 
 logger = logging.getLogger("bench.identity_spread")

@@ -25,15 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.errors import ScanError
-from nphm_core.core.render import RenderParams
-from nphm_core.core.scan_io import load_observation
 from nphm_core.frontend.backproject import MM_PER_UNIT
 from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, calibrate_landmarks
 from nphm_core.frontend.scan_landmarks import scan_landmarks
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.render import RenderParams
+from nphm_core.scans.scan_io import load_observation
 from nphm_core.sources.config import DataParams
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 

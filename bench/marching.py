@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.morphable import Region
 from nphm_core.models.marching import ExtractedMesh, extract_mesh, extract_mesh_dense
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.scans.morphable import Region
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 _LOG = logging.getLogger("bench.marching")

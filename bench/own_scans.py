@@ -39,15 +39,15 @@ import trimesh
 import yaml
 from scipy.spatial.transform import Rotation
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.morphable import LANDMARKS_USED
-from nphm_core.core.scan_io import Scan, load_scan, save_scan
-from nphm_core.core.stage_metrics import read_truth
 from nphm_core.frontend.backproject import MM_PER_UNIT
 from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.normals import vertex_normals
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.stage_metrics import read_truth
 from nphm_core.registration.metrics import scan_quality
+from nphm_core.scans.morphable import LANDMARKS_USED
+from nphm_core.scans.scan_io import Scan, load_scan, save_scan
 
 logger = logging.getLogger("bench.own_scans")
 

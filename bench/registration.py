@@ -18,10 +18,6 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.morphable import template_model
-from nphm_core.core.render import RenderParams
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
 from nphm_core.frontend.steps import (
     BackprojectStep,
@@ -30,9 +26,13 @@ from nphm_core.frontend.steps import (
     RigidAlignStep,
     write_landmark_calibration,
 )
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
 from nphm_core.registration.arap_refine import ArapRefineStep, registration_topology
 from nphm_core.registration.config import ArapRefineParams, FlameFitParams
 from nphm_core.registration.flame_fit import FlameFitStep
+from nphm_core.scans.morphable import template_model
+from nphm_core.scans.render import RenderParams
 from nphm_core.sources.acquire import SimulatedAcquisition, build_template_model
 from nphm_core.sources.config import DataParams
 from nphm_core.sources.expressions import EXPRESSIONS

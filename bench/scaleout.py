@@ -3,7 +3,7 @@ Dask; identity training under ``torchrun``; the paper's 3,700 scans projected on
 
 The ``render`` stage's work (:class:`~nphm_core.frontend.steps.RenderStep`, the project's
 render params, on the scans in ``data/acquire``) runs through
-:func:`~nphm_core.core.runner.run_stage` over the same scans three ways: in-process
+:func:`~nphm_core.pipeline.runner.run_stage` over the same scans three ways: in-process
 (``workers: 1``), a local pool of 2 workers, and Dask (``scheduler``: a ``dask scheduler``
 and two ``dask worker`` processes, each one process of one thread behind its nanny, that
 the benchmark starts and stops). ``--scheduler`` (default: ``base.executor.scheduler`` of
@@ -39,13 +39,13 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.layout import Layout
-from nphm_core.core.params import BaseParams, ExecutorParams, load_params_file, parse_section
-from nphm_core.core.render import RenderParams
-from nphm_core.core.runner import ItemRecord, fingerprint, read_report, run_stage
-from nphm_core.core.threads import pin_threads
 from nphm_core.frontend.steps import RenderStep
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.layout import Layout
+from nphm_core.pipeline.params import BaseParams, ExecutorParams, load_params_file, parse_section
+from nphm_core.pipeline.runner import ItemRecord, fingerprint, read_report, run_stage
+from nphm_core.pipeline.threads import pin_threads
+from nphm_core.scans.render import RenderParams
 
 logger = logging.getLogger("bench.scaleout")
 

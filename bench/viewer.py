@@ -2,7 +2,7 @@
 how long headless chromium takes from opening it (file://) to the first drawn frame.
 
 The mesh is the synthetic head's template subdivided past 300k faces and decimated back to
-the viewer's budget (``nphm_core.core.viewer.MAX_FACES``) as every page does. Loading is
+the viewer's budget (``nphm_core.scans.viewer.MAX_FACES``) as every page does. Loading is
 timed by the wall clock around Playwright's ``goto`` and the page's ready flag (set after
 the first frame), in fresh pages of one browser; the median is the figure, and the first
 load (the browser's own start-up work included) is kept beside it.
@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.viewer import MAX_FACES, Layer, Panel, write_viewer
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.scans.viewer import MAX_FACES, Layer, Panel, write_viewer
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 _LOG = logging.getLogger("bench.viewer")

@@ -12,14 +12,14 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.errors import ParamsError, WriteError
-from nphm_core.core.layout import Layout
-from nphm_core.core.params import BaseParams, Section, describe_section, load_params_file, parse_section
-from nphm_core.core.pipeline import code_deps, code_fingerprint, params_keys
-from nphm_core.core.process import FolderBusy, Stopped, end_with_parent, stop_on_signals
-from nphm_core.core.runner import FAILED, StageReport, fingerprint
-from nphm_core.core.threads import pin_threads
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.errors import ParamsError, WriteError
+from nphm_core.pipeline.layout import Layout
+from nphm_core.pipeline.params import BaseParams, Section, describe_section, load_params_file, parse_section
+from nphm_core.pipeline.process import FolderBusy, Stopped, end_with_parent, stop_on_signals
+from nphm_core.pipeline.runner import FAILED, StageReport, fingerprint
+from nphm_core.pipeline.stage_code import code_deps, code_fingerprint, params_keys
+from nphm_core.pipeline.threads import pin_threads
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 

@@ -14,7 +14,7 @@ import sys
 from torch.distributed.elastic.multiprocessing.api import SignalException
 from torch.distributed.run import main as torchrun
 
-from nphm_core.core.process import end_with_parent
+from nphm_core.pipeline.process import end_with_parent
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -9,8 +9,8 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-from nphm_core.core.process import FolderBusy, end_with_parent, hold_folder
 from nphm_core.models.training import Distributed, TrainingError, close_distributed, init_distributed
+from nphm_core.pipeline.process import FolderBusy, end_with_parent, hold_folder
 from stages._common import StageContext
 
 

@@ -10,8 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from nphm_core.core.layout import Layout
 from nphm_core.evaluation.ablations import named_runs, write_ablation_report
+from nphm_core.pipeline.layout import Layout
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,8 +1,8 @@
 """Stage ``acquire``: scans from the chosen source into data/acquire (truth into data/ground_truth)."""
 from __future__ import annotations
 
-from nphm_core.core.runner import ItemRecord, fingerprint, run_stage
-from nphm_core.core.stage_metrics import basic_metrics
+from nphm_core.pipeline.runner import ItemRecord, fingerprint, run_stage
+from nphm_core.pipeline.stage_metrics import basic_metrics
 from nphm_core.sources.acquire import (
     FolderAcquisition,
     SimulatedAcquisition,

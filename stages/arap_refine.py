@@ -1,11 +1,11 @@
 """Stage ``arap_refine``: per-scan ARAP refinement of the FLAME fit on an upsampled face."""
 from __future__ import annotations
 
-from nphm_core.core.morphable import template_model
-from nphm_core.core.runner import fingerprint, run_stage
+from nphm_core.pipeline.runner import fingerprint, run_stage
 from nphm_core.registration.arap_refine import ArapRefineStep, refinement_items, registration_topology, write_topology
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.metrics import arap_refine_metrics
+from nphm_core.scans.morphable import template_model
 from stages._common import finish, stage_main, start
 
 SECTIONS = {"arap_refine": ArapRefineParams}

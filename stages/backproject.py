@@ -2,10 +2,10 @@
 landmarks stage's calibration onto the template's landmark convention."""
 from __future__ import annotations
 
-from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.frontend.config import BackprojectParams
 from nphm_core.frontend.metrics import backproject_metrics
 from nphm_core.frontend.steps import BackprojectStep, read_landmark_calibration
+from nphm_core.pipeline.runner import fingerprint, run_stage
 from nphm_core.sources.config import DataParams
 from stages._common import finish, stage_main, start
 

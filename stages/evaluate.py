@@ -5,9 +5,6 @@ from __future__ import annotations
 
 import sys
 
-from nphm_core.core.provenance import provenance
-from nphm_core.core.runner import fingerprint, run_stage, scans_by_subject
-from nphm_core.core.split import SplitParams, split_subjects
 from nphm_core.evaluation.config import EvaluateParams
 from nphm_core.evaluation.evaluate import EvaluateStep, model_artifacts_fingerprint
 from nphm_core.evaluation.metrics import evaluate_metrics
@@ -15,7 +12,10 @@ from nphm_core.evaluation.report import write_report
 from nphm_core.evaluation.tune_pca import read_regularisation
 from nphm_core.models.config import SampleSdfParams
 from nphm_core.models.sample_sdf import canonical_expressions
+from nphm_core.pipeline.provenance import provenance
+from nphm_core.pipeline.runner import fingerprint, run_stage, scans_by_subject
 from nphm_core.registration.config import FlameFitParams
+from nphm_core.scans.split import SplitParams, split_subjects
 from stages._common import finish, stage_main, start
 
 SECTIONS = {"evaluate": EvaluateParams, "split": SplitParams, "sample_sdf": SampleSdfParams, "flame_fit": FlameFitParams}

@@ -20,15 +20,15 @@ import logging
 import sys
 from pathlib import Path
 
-from nphm_core.core.errors import ParamsError, WriteError
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.morphable import template_model
-from nphm_core.core.params import load_params_file, parse_section
-from nphm_core.core.runner import read_report
 from nphm_core.models.anchors import AnchorLayout
 from nphm_core.models.config import SampleSdfParams
 from nphm_core.models.sample_sdf import canonical_expressions
+from nphm_core.pipeline.errors import ParamsError, WriteError
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.pipeline.params import load_params_file, parse_section
+from nphm_core.pipeline.runner import read_report
 from nphm_core.registration.export import export_flame, export_indices, export_release
+from nphm_core.scans.morphable import template_model
 
 
 def _neutrals(layout: Layout, params_path: Path) -> dict[str, str]:

@@ -12,8 +12,8 @@ import logging
 import sys
 from pathlib import Path
 
-from nphm_core.core.layout import Layout
 from nphm_core.evaluation.experiments import export_experiment
+from nphm_core.pipeline.layout import Layout
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,7 +1,7 @@
 """Stage ``flame_fit``: a FLAME-format model fitted jointly to each subject's expression scans."""
 from __future__ import annotations
 
-from nphm_core.core.runner import fingerprint, run_stage
+from nphm_core.pipeline.runner import fingerprint, run_stage
 from nphm_core.registration.config import FlameFitParams
 from nphm_core.registration.flame_fit import FlameFitStep, subject_items
 from nphm_core.registration.metrics import flame_fit_metrics

@@ -38,13 +38,13 @@ import trimesh
 from nphm_core.api import HeadModel
 from nphm_core.api.head_model import check_count, check_resolution
 from nphm_core.api.observations import observation_files, read_observation
-from nphm_core.core.atomic import atomic_path, write_json
-from nphm_core.core.errors import ParamsError, ScanError, WriteError
-from nphm_core.core.previews import grid, label, render_mesh, save_png, side_by_side, splat_points
-from nphm_core.core.render import RenderParams, frontal_camera
-from nphm_core.core.scan_io import Scan
-from nphm_core.core.viewer import Layer, Panel, ViewerError, write_viewer
 from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.pipeline.atomic import atomic_path, write_json
+from nphm_core.pipeline.errors import ParamsError, ScanError, WriteError
+from nphm_core.scans.previews import grid, label, render_mesh, save_png, side_by_side, splat_points
+from nphm_core.scans.render import RenderParams, frontal_camera
+from nphm_core.scans.scan_io import Scan
+from nphm_core.scans.viewer import Layer, Panel, ViewerError, write_viewer
 
 HTML_HELP = "also write heads.html: the heads in 3D side by side, one shared camera (opens offline)"
 

@@ -11,14 +11,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from nphm_core.core.inspect import format_summary, summarise, write_contact_sheet
-from nphm_core.core.layout import Layout, ScanId, safe_name
-from nphm_core.core.params import load_params_file, parse_section
-from nphm_core.core.runner import read_report
-from nphm_core.core.viewer import ViewerError
+from nphm_core.pipeline.layout import Layout, ScanId, safe_name
+from nphm_core.pipeline.params import load_params_file, parse_section
+from nphm_core.pipeline.runner import read_report
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.metrics import scan_quality
 from nphm_core.registration.scan_viewer import write_scan_viewer
+from nphm_core.scans.inspect import format_summary, summarise, write_contact_sheet
+from nphm_core.scans.viewer import ViewerError
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -2,11 +2,11 @@
 detector's offsets from the template's own landmarks, measured on the template's heads."""
 from __future__ import annotations
 
-from nphm_core.core.render import RenderParams
-from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.metrics import landmark_metrics
 from nphm_core.frontend.steps import LandmarkStep, write_landmark_calibration
+from nphm_core.pipeline.runner import fingerprint, run_stage
+from nphm_core.scans.render import RenderParams
 from stages._common import finish, stage_main, start
 
 SECTIONS = {"landmarks": LandmarksParams, "render": RenderParams}

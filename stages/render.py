@@ -1,10 +1,10 @@
 """Stage ``render``: a frontal view of each scan (RGB, depth, camera JSON, preview)."""
 from __future__ import annotations
 
-from nphm_core.core.render import RenderParams
-from nphm_core.core.runner import fingerprint, run_stage
-from nphm_core.core.stage_metrics import basic_metrics
 from nphm_core.frontend.steps import RenderStep
+from nphm_core.pipeline.runner import fingerprint, run_stage
+from nphm_core.pipeline.stage_metrics import basic_metrics
+from nphm_core.scans.render import RenderParams
 from stages._common import finish, stage_main, start
 
 SECTIONS = {"render": RenderParams}

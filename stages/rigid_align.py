@@ -1,10 +1,10 @@
 """Stage ``rigid_align``: robust similarity from back-projected landmarks to the canonical frame."""
 from __future__ import annotations
 
-from nphm_core.core.runner import fingerprint, run_stage
 from nphm_core.frontend.config import RigidAlignParams
 from nphm_core.frontend.metrics import rigid_align_metrics
 from nphm_core.frontend.steps import RigidAlignStep
+from nphm_core.pipeline.runner import fingerprint, run_stage
 from stages._common import finish, stage_main, start
 
 SECTIONS = {"rigid_align": RigidAlignParams}

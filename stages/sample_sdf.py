@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from nphm_core.core.runner import fingerprint, run_stage, scans_by_subject
-from nphm_core.core.split import SplitParams, split_subjects
 from nphm_core.models.config import SampleSdfParams
 from nphm_core.models.sample_sdf import SampleSdfStep, canonical_expressions, sample_sdf_metrics
+from nphm_core.pipeline.runner import fingerprint, run_stage, scans_by_subject
+from nphm_core.scans.split import SplitParams, split_subjects
 from stages._common import finish, stage_main, start
 
 SECTIONS = {"sample_sdf": SampleSdfParams, "split": SplitParams}

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import logging
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.errors import ParamsError
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.errors import ParamsError
 from nphm_core.sources.config import DataParams, resolve_path
 from nphm_core.sources.folder_manifest import FolderManifest, list_folder_cached
 from stages._common import stage_main, start

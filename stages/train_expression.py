@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import logging
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.runner import fingerprint
 from nphm_core.models.config import (
     BACKWARD_MODELS,
     EXPRESSION_MODEL_SECTIONS,
@@ -19,6 +17,8 @@ from nphm_core.models.config import (
 )
 from nphm_core.models.identity_model import load_identity_model
 from nphm_core.models.train_expression import expression_training_metrics, train_expression_model
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.runner import fingerprint
 from stages._common import stage_main, start
 from stages._training import training_session
 

@@ -10,11 +10,11 @@ from __future__ import annotations
 import logging
 import sys
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.runner import fingerprint, read_report
 from nphm_core.models.config import MODEL_SECTIONS, TrainIdentityParams
 from nphm_core.models.identity_report import TrainedIdentity, identity_training_metrics, write_previews
 from nphm_core.models.train_identity import train_identity_model
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.runner import fingerprint, read_report
 from stages._common import stage_main, start
 from stages._training import training_session
 

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.runner import read_report
 from nphm_core.models.config import ModelParams, TrainPcaParams
 from nphm_core.models.train_pca import fit_baselines
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.runner import read_report
 from stages._common import stage_main, start
 
 SECTIONS = {"train_pca": TrainPcaParams, "nphm": ModelParams}

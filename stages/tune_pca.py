@@ -6,13 +6,13 @@ from __future__ import annotations
 import hashlib
 import sys
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.params import select
-from nphm_core.core.runner import fingerprint, read_report, run_stage, scans_by_subject
 from nphm_core.evaluation.config import EvaluateParams, TunePcaParams
 from nphm_core.evaluation.tune_pca import TunePcaStep, choose_regularisation, split_validation
 from nphm_core.models.config import ModelParams, TrainPcaParams
 from nphm_core.models.train_pca import PCA_MODELS, fit_baselines
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.params import select
+from nphm_core.pipeline.runner import fingerprint, read_report, run_stage, scans_by_subject
 from stages._common import finish, stage_main, start
 
 SECTIONS = {"tune_pca": TunePcaParams, "train_pca": TrainPcaParams, "nphm": ModelParams, "evaluate": EvaluateParams}

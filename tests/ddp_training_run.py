@@ -11,8 +11,8 @@ from pathlib import Path
 import torch
 from toy_training import RADII, identity_trainer
 
-from nphm_core.core.layout import Layout, SubjectId
 from nphm_core.models.training import close_distributed, init_distributed
+from nphm_core.pipeline.layout import Layout, SubjectId
 
 
 def main() -> None:

@@ -8,8 +8,8 @@ from pathlib import Path
 
 from toy_training import RADII, identity_trainer
 
-from nphm_core.core.layout import Layout, SubjectId
-from nphm_core.core.threads import pin_threads
+from nphm_core.pipeline.layout import Layout, SubjectId
+from nphm_core.pipeline.threads import pin_threads
 
 
 def main() -> None:

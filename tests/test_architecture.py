@@ -100,7 +100,7 @@ def test_the_check_finds_a_planted_upward_import(tmp_path, planted):
         (root / package / "__init__.py").write_text("")
     (root / "__init__.py").write_text("")
     (root / "geometry" / "ops.py").write_text("from . import units\nimport numpy\n")
-    (root / "models" / "fit.py").write_text("from ..geometry import ops\nfrom nphm_core import core\n")
+    (root / "models" / "fit.py").write_text("from ..geometry import ops\nfrom nphm_core import pipeline\n")
     assert upward_imports(root) == [], "downward and sideways imports are allowed"
     (root / "geometry" / "planted.py").write_text(planted + "\n")
     found = upward_imports(root)

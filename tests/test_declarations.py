@@ -10,8 +10,6 @@ import pytest
 import yaml
 from conftest import PROJECT_ROOT
 
-from nphm_core.core.params import SECTION_NAMES, BaseParams, Section, result_keys
-from nphm_core.core.pipeline import code_deps, entry_module, stage_code_files, stage_entries
 from nphm_core.models.config import (
     EXPRESSION_MODEL_SECTIONS,
     PAPER_EXPRESSION,
@@ -19,6 +17,8 @@ from nphm_core.models.config import (
     ExpressionModelParams,
     IdentityModelParams,
 )
+from nphm_core.pipeline.params import SECTION_NAMES, BaseParams, Section, result_keys
+from nphm_core.pipeline.stage_code import code_deps, entry_module, stage_code_files, stage_entries
 
 DVC_YAML = PROJECT_ROOT / "dvc.yaml"
 _spec = importlib.util.spec_from_file_location("code_deps_tool", PROJECT_ROOT / "tools" / "code_deps.py")
@@ -93,13 +93,13 @@ def test_code_deps_are_exactly_the_files_the_stage_imports(stage):
 
 def test_the_code_deps_writer_replaces_code_entries_only():
     text = (
-        "stages:\n  a:\n    cmd: x\n    deps: &shared\n      - stages/a.py\n      - nphm_core/core\n"
+        "stages:\n  a:\n    cmd: x\n    deps: &shared\n      - stages/a.py\n      - nphm_core/pipeline\n"
         "      - data/in\n    outs:\n      - data/a\n  b:\n    cmd: y\n    deps: *shared\n"
     )
-    wanted = {"a": ["stages/a.py", "nphm_core/core/x.py"], "b": ["stages/a.py", "nphm_core/core/x.py"]}
+    wanted = {"a": ["stages/a.py", "nphm_core/pipeline/x.py"], "b": ["stages/a.py", "nphm_core/pipeline/x.py"]}
     written, changed = code_deps_tool.rewritten(text, wanted)
     assert changed == ["a"]
-    assert "      - stages/a.py\n      - nphm_core/core/x.py\n      - data/in\n    outs:\n      - data/a\n" in written
+    assert "      - stages/a.py\n      - nphm_core/pipeline/x.py\n      - data/in\n    outs:\n      - data/a\n" in written
     assert code_deps_tool.rewritten(written, wanted) == (written, [])
     with pytest.raises(ValueError, match="b shares a's deps"):
         code_deps_tool.rewritten(text, {**wanted, "b": ["stages/b.py"]})

@@ -11,15 +11,15 @@ every bad scan beside good ones; the rest need their own fixtures):
 | scan in other axes, false colours | found on a retried view | here |
 | names the layout cannot hold (``Zoë Smith/neutral open``) | safe id, original kept | here |
 | a scan's content replaced under the same name | acquired again, alone | here; through DVC: ``test_pipeline_dvc`` |
-| an output deleted or truncated | that item computed again | here; ``core/test_runner`` |
+| an output deleted or truncated | that item computed again | here; ``pipeline/test_runner`` |
 | a split leaving no training subject, a missing ``data.root``, unknown expressions, ``cuda`` without a GPU | params, status 2 | ``test_stage_cli`` |
-| a full disk under a stage, under a checkpoint write; an unwritable folder | one line naming the file, status 1, the other items kept | here (render); ``models/test_training``; ``core/test_runner``, ``core/test_atomic``, ``test_stage_cli`` |
+| a full disk under a stage, under a checkpoint write; an unwritable folder | one line naming the file, status 1, the other items kept | here (render); ``models/test_training``; ``pipeline/test_runner``, ``pipeline/test_atomic``, ``test_stage_cli`` |
 | ``held_out: 0`` | status 1, the last report kept | ``test_stage_cli`` |
 | a PCA refit with too few scans | that baseline fails with the reason, the rest goes on | ``models/test_pca_models``, ``evaluation/test_tune_pca`` |
-| ``torchrun`` killed; two runs on one checkpoint | the trainer ends with it; the second run stops, status 1 | ``core/test_process`` |
-| SIGTERM or Ctrl-C to a stage or ``torchrun``; ``dvc`` killed under them; a second run of a per-scan stage | one line, status 128 + signal, workers and trainers end, finished items kept; the second run stops, status 1 | ``core/test_process`` |
-| kill -9 mid-stage / mid-training; a corrupt checkpoint or sample chunk | resumes to identical results; named | ``core/test_runner``, ``models/test_training`` |
-| artifacts' file mode | the umask's (0666 less it) | ``core/test_atomic`` |
+| ``torchrun`` killed; two runs on one checkpoint | the trainer ends with it; the second run stops, status 1 | ``pipeline/test_process`` |
+| SIGTERM or Ctrl-C to a stage or ``torchrun``; ``dvc`` killed under them; a second run of a per-scan stage | one line, status 128 + signal, workers and trainers end, finished items kept; the second run stops, status 1 | ``pipeline/test_process`` |
+| kill -9 mid-stage / mid-training; a corrupt checkpoint or sample chunk | resumes to identical results; named | ``pipeline/test_runner``, ``models/test_training`` |
+| artifacts' file mode | the umask's (0666 less it) | ``pipeline/test_atomic`` |
 """
 from __future__ import annotations
 
@@ -33,12 +33,12 @@ import pytest
 import trimesh
 import yaml
 
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.runner import read_report
-from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.frontend.landmarks.views import FACING
 from nphm_core.frontend.steps import read_transform
 from nphm_core.geometry.angles import rotation_angle_deg
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.runner import read_report
+from nphm_core.scans.scan_io import Scan, load_scan, save_scan
 from nphm_core.sources.acquire import folder_scan_ids
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters

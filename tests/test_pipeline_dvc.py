@@ -19,16 +19,16 @@ from conftest import PROJECT_ROOT
 from scipy.spatial import cKDTree
 
 from nphm_core.api import DepthMap, HeadModel
-from nphm_core.core.canonical import load_canonical_scan, read_canonical_transform
-from nphm_core.core.errors import ScanError
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.render import Camera
-from nphm_core.core.scan_io import load_scan, save_scan
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.frontend.steps import read_lifted, read_rgb, read_transform
 from nphm_core.geometry.angles import rotation_angle_deg
 from nphm_core.geometry.surface_metrics import sample_surface
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.scans.canonical import load_canonical_scan, read_canonical_transform
+from nphm_core.scans.render import Camera
+from nphm_core.scans.scan_io import load_scan, save_scan
 from nphm_core.sources.acquire import build_template_model
 from nphm_core.sources.config import DataParams, ScannerParams
 from nphm_core.sources.expressions import expression_parameters

@@ -7,11 +7,11 @@ import pytest
 import torch
 import yaml
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.errors import ParamsError, WriteError
-from nphm_core.core.layout import Layout
-from nphm_core.core.runner import OK, ItemRecord, StageReport
 from nphm_core.models.training import resolve_device
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.errors import ParamsError, WriteError
+from nphm_core.pipeline.layout import Layout
+from nphm_core.pipeline.runner import OK, ItemRecord, StageReport
 from stages import acquire, evaluate, sample_sdf
 from stages._common import stage_main
 

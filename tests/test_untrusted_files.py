@@ -14,10 +14,10 @@ import torch
 
 from nphm_core.api import HeadModel
 from nphm_core.api.head_model import FORMAT
-from nphm_core.core.errors import ParamsError
-from nphm_core.core.flame_pickle import read_flame_pickle, read_landmark_embedding
-from nphm_core.core.morphable import load_model
 from nphm_core.models.training import TrainingError, load_checkpoint
+from nphm_core.pipeline.errors import ParamsError
+from nphm_core.scans.flame_pickle import read_flame_pickle, read_landmark_embedding
+from nphm_core.scans.morphable import load_model
 
 
 class Payload:

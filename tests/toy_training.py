@@ -13,9 +13,6 @@ import numpy as np
 import torch
 import trimesh
 
-from nphm_core.core.atomic import write_json, write_npz
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.scan_io import Scan, save_scan
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.models.anchors import choose_anchors
 from nphm_core.models.config import IdentityModelParams, OptimiserParams, SampleSdfParams, TrainIdentityParams
@@ -23,6 +20,9 @@ from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.models.sample_sdf import SampleSdfStep
 from nphm_core.models.train_identity import IdentityData, IdentityObjective, load_identity_data
 from nphm_core.models.training import CodeTable, Distributed, Trainer
+from nphm_core.pipeline.atomic import write_json, write_npz
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.scans.scan_io import Scan, save_scan
 
 RADII = (0.30, 0.34, 0.38, 0.42)
 EXPRESSIONS = ("neutral_open", "smile")

@@ -18,8 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from nphm_core.core.errors import ParamsError
-from nphm_core.core.reproducibility import compare, load_tolerances
+from nphm_core.pipeline.errors import ParamsError
+from nphm_core.pipeline.reproducibility import compare, load_tolerances
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -2,7 +2,7 @@
 
 A stage whose deps named whole packages reran whenever any module of them changed: a
 docstring in the evaluation report reran registration. Listing the files the stage's
-modules import (``nphm_core.core.pipeline.stage_code_files``) reruns exactly the stages
+modules import (``nphm_core.pipeline.stage_code.stage_code_files``) reruns exactly the stages
 that run the changed code, and the per-item fingerprints hash the same list.
 
     python tools/code_deps.py           # rewrite dvc.yaml's code deps in place (atomically)
@@ -20,8 +20,8 @@ import re
 import sys
 from pathlib import Path
 
-from nphm_core.core.atomic import atomic_path
-from nphm_core.core.pipeline import CODE_ROOTS, stage_code_files, stage_entries
+from nphm_core.pipeline.atomic import atomic_path
+from nphm_core.pipeline.stage_code import CODE_ROOTS, stage_code_files, stage_entries
 
 ROOT = Path(__file__).resolve().parents[1]
 DVC_YAML = ROOT / "dvc.yaml"

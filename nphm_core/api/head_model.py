@@ -29,11 +29,6 @@ import torch
 import trimesh
 
 from nphm_core.api.observations import Observation, as_scan, sample_points
-from nphm_core.core.atomic import write_json, write_torch
-from nphm_core.core.errors import ParamsError, ScanError
-from nphm_core.core.layout import Layout
-from nphm_core.core.provenance import provenance
-from nphm_core.core.scan_io import Scan
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity, fit_jointly
 from nphm_core.frontend.alignment import align_landmarks
@@ -53,6 +48,11 @@ from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.models.marching import extract_mesh
 from nphm_core.models.train_expression import load_expression_model
 from nphm_core.models.training import TrainingError
+from nphm_core.pipeline.atomic import write_json, write_torch
+from nphm_core.pipeline.errors import ParamsError, ScanError
+from nphm_core.pipeline.layout import Layout
+from nphm_core.pipeline.provenance import provenance
+from nphm_core.scans.scan_io import Scan
 
 logger = logging.getLogger(__name__)
 
@@ -543,7 +543,7 @@ class HeadModel:
 
 def _card_from_project(layout: Layout, model: str) -> dict:
     """What a model folder says of its origin: the params the stages ran with, the code
-    version and the machine (:func:`~nphm_core.core.provenance.provenance`), the training
+    version and the machine (:func:`~nphm_core.pipeline.provenance.provenance`), the training
     metrics."""
 
     def read(path: Path):

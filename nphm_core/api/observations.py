@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from nphm_core.core.errors import ParamsError, ScanError
-from nphm_core.core.render import Camera
-from nphm_core.core.scan_cleanup import clean_scan
-from nphm_core.core.scan_io import SCAN_SUFFIXES, Scan, load_observation
+from nphm_core.pipeline.errors import ParamsError, ScanError
+from nphm_core.scans.render import Camera
+from nphm_core.scans.scan_cleanup import clean_scan
+from nphm_core.scans.scan_io import SCAN_SUFFIXES, Scan, load_observation
 
 
 @dataclasses.dataclass
@@ -85,7 +85,7 @@ Observation = np.ndarray | trimesh.Trimesh | Scan | DepthMap
 def as_scan(observation: Observation) -> Scan | None:
     """The observation as a mesh the front half can render, or None for a point cloud. A
     mesh loses what no scanner of the head gives, as a folder scan does at ``acquire``
-    (:func:`~nphm_core.core.scan_cleanup.clean_scan`: loose vertices, the room around the
+    (:func:`~nphm_core.scans.scan_cleanup.clean_scan`: loose vertices, the room around the
     head, a rig's teeth and eyeballs)."""
     if isinstance(observation, DepthMap):
         return observation.mesh()
@@ -138,7 +138,7 @@ def sample_points(observation: Observation, count: int, seed: int) -> np.ndarray
 
 
 OBSERVATION_SUFFIXES = (*SCAN_SUFFIXES, ".npy")
-"""The files :func:`read_observation` reads: meshes and point clouds as :mod:`~nphm_core.core.scan_io` does, and (N, 3) ``.npy`` points."""
+"""The files :func:`read_observation` reads: meshes and point clouds as :mod:`~nphm_core.scans.scan_io` does, and (N, 3) ``.npy`` points."""
 
 
 def observation_files(paths: list[Path]) -> list[Path]:

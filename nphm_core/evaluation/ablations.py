@@ -10,8 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from nphm_core.core.atomic import write_bytes
-from nphm_core.core.layout import Layout
+from nphm_core.pipeline.atomic import write_bytes
+from nphm_core.pipeline.layout import Layout
 
 PAPER_TABLE4 = {(1, False): 0.254, (12, True): 0.289, (26, True): 0.237, (39, False): 0.230, (39, True): 0.206}
 """Paper Table 4, identity L1-Chamfer (x 1e-2 as printed), keyed by (K, symmetric)."""

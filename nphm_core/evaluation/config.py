@@ -8,7 +8,7 @@ from typing import Literal
 import pydantic
 from pydantic import Field
 
-from nphm_core.core.params import Section
+from nphm_core.pipeline.params import Section
 
 
 class TunePcaParams(Section):

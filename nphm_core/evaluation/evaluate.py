@@ -28,15 +28,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from nphm_core.core.atomic import write_json, write_npz
-from nphm_core.core.canonical import load_canonical_scan, read_canonical_transform
-from nphm_core.core.errors import ScanError
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.morphable import Region, template_model
-from nphm_core.core.render import RenderParams, frame_hits, frontal_camera
-from nphm_core.core.scan_io import Scan, load_scan, save_scan
-from nphm_core.core.threads import pin_threads
-from nphm_core.core.viewer import ViewerError
 from nphm_core.evaluation.config import EvaluateFitParams, EvaluateParams
 from nphm_core.evaluation.fit_linear import PointObservation, fit_linear_model
 from nphm_core.evaluation.fit_neural import fit_backward_expression, fit_expression, fit_identity
@@ -51,8 +42,17 @@ from nphm_core.models.pca_models import HeadPCA
 from nphm_core.models.registration_regions import outer_faces
 from nphm_core.models.train_expression import load_expression_model
 from nphm_core.models.training import TrainingError
+from nphm_core.pipeline.atomic import write_json, write_npz
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.pipeline.threads import pin_threads
 from nphm_core.registration.config import FlameFitParams
 from nphm_core.registration.flame_fit import ScanTarget, fit_subject
+from nphm_core.scans.canonical import load_canonical_scan, read_canonical_transform
+from nphm_core.scans.morphable import Region, template_model
+from nphm_core.scans.render import RenderParams, frame_hits, frontal_camera
+from nphm_core.scans.scan_io import Scan, load_scan, save_scan
+from nphm_core.scans.viewer import ViewerError
 
 logger = logging.getLogger(__name__)
 

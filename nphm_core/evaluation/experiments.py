@@ -9,7 +9,7 @@ import logging
 import subprocess
 from pathlib import Path
 
-from nphm_core.core.atomic import write_bytes
+from nphm_core.pipeline.atomic import write_bytes
 
 logger = logging.getLogger(__name__)
 

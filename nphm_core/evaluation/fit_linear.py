@@ -6,7 +6,7 @@ expression coefficients of a :class:`~nphm_core.models.pca_models.HeadPCA` are f
 
 Frame and units: inputs and outputs are in the NPHM canonical frame (FLAME frame x 4,
 +y up, +z out of the face), NPHM units (1 unit = 250 mm). Internally every residual is
-in millimetres (coordinates times :data:`~nphm_core.core.morphable.MM_PER_CANONICAL_UNIT`),
+in millimetres (coordinates times :data:`~nphm_core.scans.morphable.MM_PER_CANONICAL_UNIT`),
 so the regularisation weights compare a mean squared residual in mm^2 with squared
 coefficients that are ~N(0, 1), whatever the scale of the units.
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from nphm_core.core.layout import ScanId
-from nphm_core.core.runner import StageReport
+from nphm_core.pipeline.layout import ScanId
+from nphm_core.pipeline.runner import StageReport
 
 EVALUATION_KEYS = ("chamfer_l1_mm", "normal_consistency", "fscore_1.5mm", "fscore_1mm", "fscore_5mm", "seconds_per_fit")
 

@@ -8,17 +8,17 @@ import logging
 
 import numpy as np
 
-from nphm_core.core.atomic import write_bytes
-from nphm_core.core.canonical import load_canonical_scan
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.previews import grid, render_mesh, save_png, splat_points
-from nphm_core.core.provenance import provenance_lines
-from nphm_core.core.render import RenderParams, frontal_camera
-from nphm_core.core.runner import StageReport
-from nphm_core.core.scan_io import load_scan
 from nphm_core.evaluation.metrics import evaluation_rows
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.config import identity_model_name
+from nphm_core.pipeline.atomic import write_bytes
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.provenance import provenance_lines
+from nphm_core.pipeline.runner import StageReport
+from nphm_core.scans.canonical import load_canonical_scan
+from nphm_core.scans.previews import grid, render_mesh, save_png, splat_points
+from nphm_core.scans.render import RenderParams, frontal_camera
+from nphm_core.scans.scan_io import load_scan
 
 logger = logging.getLogger(__name__)
 
@@ -165,7 +165,7 @@ def write_report(
 ) -> None:
     """``reports/evaluation.md`` and its figure; ``linear_regularisation``: the PCA fits'
     ridge weight per model, as chosen by ``tune_pca``; ``origin``: the run's
-    :func:`~nphm_core.core.provenance.provenance`. Wall times stay in the metrics, so that a
+    :func:`~nphm_core.pipeline.provenance.provenance`. Wall times stay in the metrics, so that a
     rerun on the same machine writes the same report."""
     rows = evaluation_rows(report)
     failures = [

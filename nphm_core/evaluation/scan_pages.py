@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.scan_io import Scan
-from nphm_core.core.viewer import Layer, Panel, decimated, write_viewer
 from nphm_core.evaluation.report import NAMES, ORDER
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.scans.scan_io import Scan
+from nphm_core.scans.viewer import Layer, Panel, decimated, write_viewer
 
 PAGE_FACES = 50_000
 """Triangles each mesh keeps on the page (eight panels of a page stay a few MB)."""

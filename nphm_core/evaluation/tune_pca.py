@@ -20,11 +20,6 @@ import logging
 
 import numpy as np
 
-from nphm_core.core.canonical import load_canonical_scan
-from nphm_core.core.errors import ScanError
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.runner import StageReport
-from nphm_core.core.threads import pin_threads
 from nphm_core.evaluation.config import EvaluateParams
 from nphm_core.evaluation.evaluate import (
     compare,
@@ -35,6 +30,11 @@ from nphm_core.evaluation.evaluate import (
 )
 from nphm_core.models.pca_models import HeadPCA
 from nphm_core.models.train_pca import PCA_MODELS
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.pipeline.runner import StageReport
+from nphm_core.pipeline.threads import pin_threads
+from nphm_core.scans.canonical import load_canonical_scan
 
 logger = logging.getLogger(__name__)
 

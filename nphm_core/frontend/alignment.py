@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from nphm_core.core.errors import ScanError
-from nphm_core.core.morphable import LANDMARKS_USED
 from nphm_core.frontend.config import LandmarkGroupWeights, RigidAlignParams
 from nphm_core.geometry.similarity import RobustFit, robust_umeyama
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.morphable import LANDMARKS_USED
 
 
 def landmark_weights(groups: LandmarkGroupWeights) -> np.ndarray:

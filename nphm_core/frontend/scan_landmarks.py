@@ -11,13 +11,13 @@ import dataclasses
 
 import numpy as np
 
-from nphm_core.core.errors import ScanError
-from nphm_core.core.render import RenderParams, frontal_camera, render_scan, screen_faces
-from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.backproject import lift_landmarks
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, apply_calibration
 from nphm_core.frontend.landmarks.views import FoundFace, find_face
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.render import RenderParams, frontal_camera, render_scan, screen_faces
+from nphm_core.scans.scan_io import Scan
 
 
 @dataclasses.dataclass

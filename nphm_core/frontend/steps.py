@@ -16,14 +16,6 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from nphm_core.core.atomic import atomic_path, write_json
-from nphm_core.core.errors import ScanError
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.morphable import LANDMARKS_USED, load_model_cached
-from nphm_core.core.previews import depth_to_rgb, draw_points, save_png, side_by_side
-from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, render_scan, screen_faces
-from nphm_core.core.runner import fingerprint
-from nphm_core.core.scan_io import Scan, load_scan
 from nphm_core.frontend.alignment import align_landmarks
 from nphm_core.frontend.backproject import MM_PER_UNIT, check_units, lift_landmarks
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
@@ -32,6 +24,14 @@ from nphm_core.frontend.landmarks.views import find_face
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
+from nphm_core.pipeline.atomic import atomic_path, write_json
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.runner import fingerprint
+from nphm_core.scans.morphable import LANDMARKS_USED, load_model_cached
+from nphm_core.scans.previews import depth_to_rgb, draw_points, save_png, side_by_side
+from nphm_core.scans.render import Camera, Render, RenderParams, frontal_camera, render_scan, screen_faces
+from nphm_core.scans.scan_io import Scan, load_scan
 
 logger = logging.getLogger(__name__)
 

@@ -9,7 +9,7 @@ thousand to ~100k of a 3.3M-face scan, by how far the rays or balls reach). Both
 give the full ray cast's answer, up to float rounding and which of two triangles sharing
 an edge a pixel centre on that edge reports.
 
-Camera convention (OpenCV, as :mod:`nphm_core.core.render`): ``x_cam = R x_world + t``,
+Camera convention (OpenCV, as :mod:`nphm_core.scans.render`): ``x_cam = R x_world + t``,
 pixel ``(u, v) = K x_cam / z``, (0, 0) the centre of the top-left pixel.
 """
 from __future__ import annotations

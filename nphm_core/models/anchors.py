@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nphm_core.core.atomic import write_npz
+from nphm_core.pipeline.atomic import write_npz
 
 logger = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pydantic
 from pydantic import Field
 
-from nphm_core.core.params import NOT_A_RESULT, OUTSIDE_RUN, Section
+from nphm_core.pipeline.params import NOT_A_RESULT, OUTSIDE_RUN, Section
 
 
 class SampleSdfParams(Section):

@@ -10,13 +10,13 @@ import json
 import numpy as np
 import torch
 
-from nphm_core.core.layout import Layout
-from nphm_core.core.runner import fingerprint
 from nphm_core.models.anchors import AnchorLayout
 from nphm_core.models.config import IdentityModelParams
 from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.models.marching import ExtractedMesh, extract_mesh
 from nphm_core.models.training import TrainingError, load_checkpoint
+from nphm_core.pipeline.layout import Layout
+from nphm_core.pipeline.runner import fingerprint
 
 
 @dataclasses.dataclass

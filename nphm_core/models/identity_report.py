@@ -8,10 +8,6 @@ import dataclasses
 import numpy as np
 import torch
 
-from nphm_core.core.canonical import load_canonical_scan
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.previews import grid, label, render_mesh, save_png, side_by_side
-from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.geometry.surface_metrics import sample_surface, surface_comparison
 from nphm_core.models.config import TrainIdentityParams
 from nphm_core.models.identity_model import reconstruct, sample_codes
@@ -20,6 +16,10 @@ from nphm_core.models.pca_models import HeadPCA
 from nphm_core.models.registration_regions import outer_faces
 from nphm_core.models.train_identity import IdentityData
 from nphm_core.models.training import Distributed, TrainingError, TrainingResult
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.scans.canonical import load_canonical_scan
+from nphm_core.scans.previews import grid, label, render_mesh, save_png, side_by_side
+from nphm_core.scans.scan_io import Scan, load_scan, save_scan
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,7 +29,7 @@ import numpy as np
 import scipy.spatial.distance
 import scipy.special
 
-from nphm_core.core.atomic import write_npz
+from nphm_core.pipeline.atomic import write_npz
 
 logger = logging.getLogger(__name__)
 

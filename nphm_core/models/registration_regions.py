@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from nphm_core.core.layout import Layout
-from nphm_core.core.morphable import Region, template_model
+from nphm_core.pipeline.layout import Layout
+from nphm_core.scans.morphable import Region, template_model
 
 
 def registration_regions(layout: Layout, vertex_count: int) -> np.ndarray:

@@ -27,18 +27,18 @@ import logging
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nphm_core.core.atomic import write_json, write_npy
-from nphm_core.core.canonical import load_canonical_scan
-from nphm_core.core.errors import ScanError
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.morphable import barycentric_points
-from nphm_core.core.runner import SKIPPED, ItemRecord, StageReport, read_report
-from nphm_core.core.scan_io import load_scan
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.sampling import sample_barycentric
 from nphm_core.geometry.surface_metrics import sample_surface
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.config import SampleSdfParams
+from nphm_core.pipeline.atomic import write_json, write_npy
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.pipeline.runner import SKIPPED, ItemRecord, StageReport, read_report
+from nphm_core.scans.canonical import load_canonical_scan
+from nphm_core.scans.morphable import barycentric_points
+from nphm_core.scans.scan_io import load_scan
 
 logger = logging.getLogger(__name__)
 

@@ -22,8 +22,6 @@ import json
 import numpy as np
 import torch
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.layout import Layout, SubjectId
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.backward_deformation import posed_sdf
 from nphm_core.models.config import (
@@ -37,6 +35,8 @@ from nphm_core.models.identity_model import IdentityModel
 from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.models.sample_sdf import SubjectSamples
 from nphm_core.models.training import CodeTable, Distributed, Trainer, TrainingError, TrainingResult, load_checkpoint
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.layout import Layout, SubjectId
 
 
 @dataclasses.dataclass

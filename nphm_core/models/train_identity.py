@@ -18,15 +18,15 @@ import logging
 import numpy as np
 import torch
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.scan_io import load_scan
 from nphm_core.models.anchors import AnchorLayout, choose_anchors
 from nphm_core.models.config import IdentityModelParams, TrainIdentityParams
 from nphm_core.models.identity_network import IdentityNetwork, sdf_with_gradient
 from nphm_core.models.registration_regions import anchor_regions
 from nphm_core.models.sample_sdf import SubjectSamples
 from nphm_core.models.training import CodeTable, Distributed, Trainer, TrainingError, TrainingResult
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.scans.scan_io import load_scan
 
 logger = logging.getLogger(__name__)
 

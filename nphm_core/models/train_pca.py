@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.scan_io import load_scan
 from nphm_core.models.config import IdentityModelParams, TrainPcaParams
 from nphm_core.models.pca_models import HeadPCA, expression_deltas, fit_local_pca, fit_pca
 from nphm_core.models.train_identity import training_anchors
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.scans.scan_io import load_scan
 
 logger = logging.getLogger(__name__)
 

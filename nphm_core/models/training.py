@@ -34,9 +34,9 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from nphm_core.core.atomic import write_torch
-from nphm_core.core.errors import ParamsError
 from nphm_core.models.config import OptimiserParams
+from nphm_core.pipeline.atomic import write_torch
+from nphm_core.pipeline.errors import ParamsError
 
 logger = logging.getLogger(__name__)
 

@@ -20,19 +20,19 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from nphm_core.core.atomic import write_npz
-from nphm_core.core.canonical import load_canonical_scan, read_canonical_transform
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.morphable import LANDMARKS_USED, MorphableModel, Region, template_model
-from nphm_core.core.previews import save_png
-from nphm_core.core.runner import SKIPPED, ItemRecord, fingerprint, read_report
-from nphm_core.core.scan_io import Scan, load_scan, save_scan
-from nphm_core.core.threads import pin_threads
 from nphm_core.geometry.subdivide import midpoint_subdivide
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.pipeline.atomic import write_npz
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.runner import SKIPPED, ItemRecord, fingerprint, read_report
+from nphm_core.pipeline.threads import pin_threads
 from nphm_core.registration.arap import arap_energy, best_rotations, directed_edges
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.flame_fit import ScanTarget, distance_preview, scan_target
+from nphm_core.scans.canonical import load_canonical_scan, read_canonical_transform
+from nphm_core.scans.morphable import LANDMARKS_USED, MorphableModel, Region, template_model
+from nphm_core.scans.previews import save_png
+from nphm_core.scans.scan_io import Scan, load_scan, save_scan
 
 
 @dataclasses.dataclass(frozen=True)

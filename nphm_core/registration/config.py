@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from nphm_core.core.params import Section
+from nphm_core.pipeline.params import Section
 
 
 class FlameFitParams(Section):

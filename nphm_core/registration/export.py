@@ -28,12 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.atomic import atomic_path, write_json, write_npy, write_npz
-from nphm_core.core.canonical import load_canonical_scan, read_canonical_transform
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.morphable import IBUG68_INNER, MorphableModel
-from nphm_core.core.runner import read_report
-from nphm_core.core.scan_io import save_scan
+from nphm_core.pipeline.atomic import atomic_path, write_json, write_npy, write_npz
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.runner import read_report
+from nphm_core.scans.canonical import load_canonical_scan, read_canonical_transform
+from nphm_core.scans.morphable import IBUG68_INNER, MorphableModel
+from nphm_core.scans.scan_io import save_scan
 
 logger = logging.getLogger(__name__)
 

@@ -22,29 +22,29 @@ import torch
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from nphm_core.core.atomic import atomic_path, write_json
-from nphm_core.core.errors import ScanError
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.morphable import (
+from nphm_core.frontend.steps import load_aligned_scan, read_lifted, read_transform, read_view
+from nphm_core.geometry.normals import vertex_normals
+from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.geometry.similarity import Similarity
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
+from nphm_core.pipeline.atomic import atomic_path, write_json
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.pipeline.runner import ItemRecord, fingerprint, upstream_items
+from nphm_core.pipeline.threads import pin_threads
+from nphm_core.registration.config import FlameFitParams
+from nphm_core.registration.flame_layer import FlameLayer, batch_rodrigues
+from nphm_core.registration.hair import hair_mask_2d, vertices_under_mask
+from nphm_core.scans.morphable import (
     JOINT_NAMES,
     LANDMARKS_USED,
     MorphableModel,
     Region,
     template_model,
 )
-from nphm_core.core.previews import colour_bar, distance_colours, save_png, side_by_side
-from nphm_core.core.render import RenderParams, frontal_camera, render_scan
-from nphm_core.core.runner import ItemRecord, fingerprint, upstream_items
-from nphm_core.core.scan_io import Scan, save_scan
-from nphm_core.core.threads import pin_threads
-from nphm_core.frontend.steps import load_aligned_scan, read_lifted, read_transform, read_view
-from nphm_core.geometry.normals import vertex_normals
-from nphm_core.geometry.raycast import MeshRaycaster, closest_points
-from nphm_core.geometry.similarity import Similarity
-from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
-from nphm_core.registration.config import FlameFitParams
-from nphm_core.registration.flame_layer import FlameLayer, batch_rodrigues
-from nphm_core.registration.hair import hair_mask_2d, vertices_under_mask
+from nphm_core.scans.previews import colour_bar, distance_colours, save_png, side_by_side
+from nphm_core.scans.render import RenderParams, frontal_camera, render_scan
+from nphm_core.scans.scan_io import Scan, save_scan
 
 logger = logging.getLogger(__name__)
 

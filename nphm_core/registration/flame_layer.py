@@ -1,6 +1,6 @@
 """FLAME's linear blend skinning in torch: batched and differentiable, for model fitting.
 
-Same maths as :func:`nphm_core.core.morphable.linear_blend_skinning` (the numpy reference):
+Same maths as :func:`nphm_core.scans.morphable.linear_blend_skinning` (the numpy reference):
 shape + expression blendshapes, pose correctives on concat_{j>=1}(R_j - I), joint
 regression, the kinematic chain, skinning, and landmarks from a barycentric embedding.
 Frame and units: those of the model (FLAME frame, metres).
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from nphm_core.core.morphable import MorphableModel
+from nphm_core.scans.morphable import MorphableModel
 
 
 def batch_rodrigues(axis_angle: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:

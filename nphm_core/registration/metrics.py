@@ -12,17 +12,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from nphm_core.core.canonical import read_canonical_transform
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.morphable import LANDMARKS_USED, Region, template_model
-from nphm_core.core.runner import StageReport
-from nphm_core.core.scan_io import load_scan
-from nphm_core.core.stage_metrics import ok_scans, percentile, read_truth
 from nphm_core.frontend.backproject import MM_PER_UNIT
 from nphm_core.frontend.metrics import RIGID_ERRORS, rigid_errors
 from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.pipeline.runner import StageReport
+from nphm_core.pipeline.stage_metrics import ok_scans, percentile, read_truth
 from nphm_core.registration.arap_refine import registration_topology
+from nphm_core.scans.canonical import read_canonical_transform
+from nphm_core.scans.morphable import LANDMARKS_USED, Region, template_model
+from nphm_core.scans.scan_io import load_scan
 
 BEYOND_MM = 1.0
 """A registration's face vertex farther than this from the scan counts as off the scan."""
@@ -127,7 +127,7 @@ def flame_fit_metrics(layout: Layout, report: StageReport) -> dict:
     truth: correspondence, each fitted face vertex (away from true hair) to its true
     position; landmark_error, the fitted landmarks to the true ones; canonical rotation,
     translation and scale errors, the canonical frame the fit refined (see
-    :mod:`nphm_core.core.canonical`) against the scanner's pose, as rigid_align's are.
+    :mod:`nphm_core.scans.canonical`) against the scanner's pose, as rigid_align's are.
     """
     scan_to_model, residual, correspondence, landmark, pose = [], [], [], [], []
     model = template_model(layout) if report.ok_items else None

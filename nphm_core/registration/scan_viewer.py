@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.previews import distance_colours
-from nphm_core.core.scan_io import load_scan
-from nphm_core.core.viewer import ColourBar, Layer, Panel, write_viewer
 from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.pipeline.layout import Layout, ScanId
 from nphm_core.registration.metrics import ScanFrame
+from nphm_core.scans.previews import distance_colours
+from nphm_core.scans.scan_io import load_scan
+from nphm_core.scans.viewer import ColourBar, Layer, Panel, write_viewer
 
 logger = logging.getLogger(__name__)
 

@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.atomic import write_json, write_npz
-from nphm_core.core.errors import ParamsError, ScanError
-from nphm_core.core.layout import Layout, ScanId, safe_name
-from nphm_core.core.morphable import MorphableModel, load_model_cached
-from nphm_core.core.runner import FAILED, ItemRecord
-from nphm_core.core.scan_cleanup import clean_scan
-from nphm_core.core.scan_io import load_scan, save_scan
+from nphm_core.pipeline.atomic import write_json, write_npz
+from nphm_core.pipeline.errors import ParamsError, ScanError
+from nphm_core.pipeline.layout import Layout, ScanId, safe_name
+from nphm_core.pipeline.runner import FAILED, ItemRecord
+from nphm_core.scans.morphable import MorphableModel, load_model_cached
+from nphm_core.scans.scan_cleanup import clean_scan
+from nphm_core.scans.scan_io import load_scan, save_scan
 from nphm_core.sources.albedo import paint_albedo
 from nphm_core.sources.config import DataParams, resolve_path
 from nphm_core.sources.expressions import EXPRESSIONS, expression_parameters
@@ -76,7 +76,7 @@ def folder_scan_ids(
     folder of each scan id.
 
     A folder name the layout cannot hold (spaces, accents, ...) gets a safe id
-    (:func:`~nphm_core.core.layout.safe_name`; ``Zoë Smith/neutral open`` ->
+    (:func:`~nphm_core.pipeline.layout.safe_name`; ``Zoë Smith/neutral open`` ->
     ``Zoe_Smith/neutral_open``) and keeps its name in the map; a name with no safe id, or
     one whose safe id another folder already has, fails with the reason. An expression
     folder without a scan file is listed: its failure is reported with the other scans'

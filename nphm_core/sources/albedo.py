@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.path import Path as Polygon
 
-from nphm_core.core.morphable import Region
 from nphm_core.geometry.noise import fourier_noise
+from nphm_core.scans.morphable import Region
 from nphm_core.sources import palette
 
 

@@ -11,7 +11,7 @@ import dataclasses
 
 import numpy as np
 
-from nphm_core.core.morphable import JOINT_NAMES, MorphableModel
+from nphm_core.scans.morphable import JOINT_NAMES, MorphableModel
 
 JAW_OPEN_RADIANS = 0.32
 """Jaw joint rotation (about +x, FLAME's opening direction) of a fully open mouth."""

@@ -22,7 +22,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import TypeVar
 
-from nphm_core.core.atomic import write_json
+from nphm_core.pipeline.atomic import write_json
 
 logger = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""ICT-FaceKit Light as a FLAME-format :class:`~nphm_core.core.morphable.MorphableModel`.
+"""ICT-FaceKit Light as a FLAME-format :class:`~nphm_core.scans.morphable.MorphableModel`.
 
 Two inputs give the same model:
 
@@ -41,7 +41,7 @@ import numpy as np
 import scipy.sparse
 import trimesh
 
-from nphm_core.core.morphable import JOINT_NAMES, MorphableModel, Region
+from nphm_core.scans.morphable import JOINT_NAMES, MorphableModel, Region
 
 log = logging.getLogger(__name__)
 

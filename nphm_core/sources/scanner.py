@@ -23,13 +23,13 @@ import scipy.sparse.csgraph
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from nphm_core.core.morphable import MorphableModel, Region
-from nphm_core.core.scan_io import Scan
 from nphm_core.geometry.noise import fourier_noise
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, visible_vertices
 from nphm_core.geometry.subdivide import midpoint_subdivide
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
+from nphm_core.scans.morphable import MorphableModel, Region
+from nphm_core.scans.scan_io import Scan
 from nphm_core.sources.config import ScannerParams
 
 logger = logging.getLogger(__name__)

@@ -21,9 +21,6 @@ from toy_training import identity_trainer, sphere_project
 from nphm_core.api import DepthMap, HeadModel
 from nphm_core.api.head_model import lattice_for
 from nphm_core.api.observations import as_scan, observation_files, observation_points, read_observation
-from nphm_core.core.errors import ParamsError, ScanError
-from nphm_core.core.render import RenderParams, frontal_camera, render_scan
-from nphm_core.core.scan_io import Scan, load_scan
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
@@ -33,6 +30,9 @@ from nphm_core.models.config import ExpressionModelParams
 from nphm_core.models.expression_network import ExpressionNetwork
 from nphm_core.models.identity_model import sdf_function
 from nphm_core.models.marching import extract_mesh_dense
+from nphm_core.pipeline.errors import ParamsError, ScanError
+from nphm_core.scans.render import RenderParams, frontal_camera, render_scan
+from nphm_core.scans.scan_io import Scan, load_scan
 from stages import head_model
 
 
@@ -166,7 +166,7 @@ def test_the_cli_round_trips_a_model_folder_copied_elsewhere(toy_model, tmp_path
     head_model.main(["--model-dir", str(moved), "sample", str(out / "sampled"), "--count", "2", "--resolution", "33", "--expressions", "--html"])
     codes = json.loads((out / "sampled" / "codes.json").read_text())["heads"]
     assert sorted(codes) == ["sample_000", "sample_001"] and (out / "sampled" / "sheet.png").exists()
-    page = _scene((out / "sampled" / "heads.html").read_text())  # tests/core/test_viewer.py opens pages
+    page = _scene((out / "sampled" / "heads.html").read_text())  # tests/scans/test_viewer.py opens pages
     assert [panel["title"] for panel in page["panels"]] == ["sample 0 + expression", "sample 1 + expression"]
     assert torch.allclose(torch.tensor(codes["sample_001"]["identity"]), toy_model.sample_identity(2, 0)[1])
     subject = toy_model.subjects[1]

@@ -9,11 +9,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.errors import ScanError
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.runner import OK, ItemRecord, StageReport
-from nphm_core.core.scan_io import Scan, save_scan
 from nphm_core.evaluation.ablations import ablation_report, ablation_runs
 from nphm_core.evaluation.config import EvaluateParams
 from nphm_core.evaluation.evaluate import Reconstruction, ScanTruth, compare, depth_input
@@ -22,6 +17,11 @@ from nphm_core.evaluation.report import PAPER_EXPRESSION, PAPER_IDENTITY, _table
 from nphm_core.evaluation.scan_pages import scan_layer, write_scan_page
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.surface_metrics import sample_surface
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.runner import OK, ItemRecord, StageReport
+from nphm_core.scans.scan_io import Scan, save_scan
 
 SCAN = ScanId("000", "neutral_open")
 

@@ -7,10 +7,10 @@ import json
 import pydantic
 import pytest
 
-from nphm_core.core.layout import Layout, SubjectId
-from nphm_core.core.runner import FAILED, OK, ItemRecord, StageReport
 from nphm_core.evaluation.config import TunePcaParams
 from nphm_core.evaluation.tune_pca import choose_regularisation, read_regularisation, split_validation
+from nphm_core.pipeline.layout import Layout, SubjectId
+from nphm_core.pipeline.runner import FAILED, OK, ItemRecord, StageReport
 
 GRID = (0.1, 1.0, 10.0)
 REFITTED = {"global_pca": {"identity_components": 3}, "local_pca": {"identity_components": 3}}

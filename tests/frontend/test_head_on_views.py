@@ -6,13 +6,13 @@ import pytest
 from conftest import random_rotation
 from scipy.spatial.transform import Rotation
 
-from nphm_core.core.errors import ScanError
-from nphm_core.core.morphable import LANDMARKS_USED
-from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.frontend.landmarks import views
 from nphm_core.frontend.landmarks.detectors import Detection
 from nphm_core.frontend.scan_landmarks import scan_landmarks
 from nphm_core.geometry.angles import rotation_angle_deg
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.morphable import LANDMARKS_USED
+from nphm_core.scans.render import RenderParams, frontal_camera, render_scan
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan

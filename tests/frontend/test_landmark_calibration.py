@@ -7,15 +7,15 @@ import pytest
 import trimesh
 from conftest import random_rotation
 
-from nphm_core.core.morphable import LANDMARKS_USED
-from nphm_core.core.render import RenderParams
-from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, apply_calibration, calibrate_landmarks
 from nphm_core.frontend.scan_landmarks import scan_landmarks
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
+from nphm_core.scans.morphable import LANDMARKS_USED
+from nphm_core.scans.render import RenderParams
+from nphm_core.scans.scan_io import Scan
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from conftest import ICT_NPZ, requires_ict
 
-from nphm_core.core.errors import ScanError
-from nphm_core.core.morphable import LANDMARKS_USED
-from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.frontend.landmarks.detectors import detect_landmarks
 from nphm_core.frontend.landmarks.ibug import MEDIAPIPE_TO_IBUG68, mediapipe_to_ibug68
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.morphable import LANDMARKS_USED
+from nphm_core.scans.render import RenderParams, frontal_camera, render_scan
 from nphm_core.sources.albedo import paint_albedo
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters

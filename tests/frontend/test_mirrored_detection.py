@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nphm_core.core.errors import ScanError
 from nphm_core.frontend.landmarks import detectors
 from nphm_core.frontend.landmarks.detectors import IBUG68_MIRROR, Detection, detect_landmarks
+from nphm_core.pipeline.errors import ScanError
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 WIDTH = 200

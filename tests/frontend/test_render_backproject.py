@@ -3,12 +3,12 @@ import pytest
 import trimesh
 from PIL import Image
 
-from nphm_core.core.errors import ScanError
-from nphm_core.core.render import Camera, RenderParams, frontal_camera, render_scan
-from nphm_core.core.scan_io import Scan, load_scan, save_scan
 from nphm_core.frontend.backproject import GRAZING, MISSED, OK, SILHOUETTE, backproject, check_units
 from nphm_core.frontend.config import BackprojectParams
 from nphm_core.geometry.raycast import MeshRaycaster
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.render import Camera, RenderParams, frontal_camera, render_scan
+from nphm_core.scans.scan_io import Scan, load_scan, save_scan
 
 
 def _scan(mesh: trimesh.Trimesh, colours=None) -> Scan:

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nphm_core.core.errors import ScanError
-from nphm_core.core.render import Camera, Render
 from nphm_core.frontend.backproject import MM_PER_UNIT, estimate_units
 from nphm_core.frontend.landmarks.views import FACING, shows_colours, turned_camera, unturn_pixels
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.render import Camera, Render
 
 
 @pytest.mark.parametrize("turns", [0, 1, 2, 3])

@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from nphm_core.core.scan_io import Scan, submesh
 from nphm_core.geometry.angles import angle_between_deg
 from nphm_core.geometry.exterior import exterior_vertices, sphere_directions
 from nphm_core.geometry.normals import vertex_normals
+from nphm_core.scans.scan_io import Scan, submesh
 
 
 def _nested_spheres() -> tuple[np.ndarray, np.ndarray, int]:

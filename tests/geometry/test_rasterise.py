@@ -6,9 +6,9 @@ import pytest
 import trimesh
 from conftest import random_rotation
 
-from nphm_core.core.render import RenderParams, frame_hits, frontal_camera, screen_faces
 from nphm_core.geometry import rasterise
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.scans.render import RenderParams, frame_hits, frontal_camera, screen_faces
 
 
 @pytest.fixture

@@ -10,11 +10,11 @@ import pytest
 import trimesh
 from toy_training import EXPRESSIONS, FACE_SHIFT, sphere_project
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.layout import Layout, SubjectId
-from nphm_core.core.runner import FAILED, OK
-from nphm_core.core.split import split_subjects
 from nphm_core.models.sample_sdf import SubjectSamples, canonical_expressions, expression_pairs
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.layout import Layout, SubjectId
+from nphm_core.pipeline.runner import FAILED, OK
+from nphm_core.scans.split import split_subjects
 
 
 def test_pairs_carry_points_by_barycentrics_and_offset_along_normals():

@@ -14,11 +14,11 @@ import torch
 from conftest import PROJECT_ROOT
 from toy_training import identity_trainer, sphere_project
 
-from nphm_core.core import atomic
-from nphm_core.core.errors import WriteError
 from nphm_core.models.sample_sdf import SubjectSamples
 from nphm_core.models.train_identity import IDENTITY_TERMS, load_identity_data
 from nphm_core.models.training import TrainingError
+from nphm_core.pipeline import atomic
+from nphm_core.pipeline.errors import WriteError
 
 
 @pytest.fixture(scope="module")

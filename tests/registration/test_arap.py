@@ -3,13 +3,13 @@ import torch
 import trimesh
 from conftest import random_rotation
 
-from nphm_core.core.morphable import Region
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
 from nphm_core.registration.arap import arap_energy, best_rotations, directed_edges
 from nphm_core.registration.arap_refine import refine, registration_topology
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.flame_fit import ScanTarget
+from nphm_core.scans.morphable import Region
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 

@@ -9,11 +9,11 @@ import pytest
 import torch
 from conftest import random_rotation
 
-from nphm_core.core.atomic import write_json, write_npz
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.runner import OK
-from nphm_core.core.scan_io import Scan, load_scan, save_scan
+from nphm_core.pipeline.atomic import write_json, write_npz
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.runner import OK
 from nphm_core.registration.export import export_flame, export_indices, export_release
+from nphm_core.scans.scan_io import Scan, load_scan, save_scan
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 

@@ -12,8 +12,8 @@ import scipy.sparse
 import torch
 from scipy.spatial.transform import Rotation
 
-from nphm_core.core.morphable import MorphableModel, linear_blend_skinning, load_model
 from nphm_core.registration.flame_layer import FlameLayer, batch_rodrigues
+from nphm_core.scans.morphable import MorphableModel, linear_blend_skinning, load_model
 
 NUM_VERTICES, NUM_JOINTS, NUM_SHAPE, NUM_EXPRESSION = 40, 5, 6, 4
 PARENTS = np.array([-1, 0, 1, 1, 1])

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from nphm_core.core.morphable import JOINT_NAMES, Region
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
 from nphm_core.registration.config import FlameFitParams
 from nphm_core.registration.flame_fit import ScanTarget, fit_subject, frame_correction
+from nphm_core.scans.morphable import JOINT_NAMES, Region
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 
@@ -57,7 +57,7 @@ def test_fit_recovers_known_coefficients_on_noise_free_scans(model):
 
 
 def test_a_fit_far_from_its_landmarks_is_reported_as_failed(model):
-    from nphm_core.core.errors import ScanError
+    from nphm_core.pipeline.errors import ScanError
 
     targets = _scans(model, np.zeros(model.num_shape), np.zeros((1, model.num_expression)), [0.0])
     targets[0].landmarks = targets[0].landmarks + np.random.default_rng(0).normal(scale=0.2, size=(68, 3))  # 50 mm noise

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from nphm_core.core.render import RenderParams, frontal_camera, render_scan
 from nphm_core.frontend.landmarks.detectors import detect_landmarks
 from nphm_core.registration.hair import hair_mask_2d, vertices_under_mask
+from nphm_core.scans.render import RenderParams, frontal_camera, render_scan
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan

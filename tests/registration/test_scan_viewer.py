@@ -7,11 +7,11 @@ import numpy as np
 import trimesh
 from conftest import drawn_pixels, open_page
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.scan_io import Scan, save_scan
 from nphm_core.geometry.similarity import Similarity
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.layout import Layout, ScanId
 from nphm_core.registration.scan_viewer import scan_panels, write_scan_viewer
+from nphm_core.scans.scan_io import Scan, save_scan
 
 SCAN = ScanId("000", "neutral_open")
 MM_PER_UNIT = 250.0

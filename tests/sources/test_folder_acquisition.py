@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.scan_io import load_scan
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.scans.scan_io import load_scan
 from nphm_core.sources.acquire import FolderAcquisition, folder_scan_ids
 
 

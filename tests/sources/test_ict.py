@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import ICT_DIR, ICT_NPZ
 
-from nphm_core.core.morphable import JOINT_NAMES, Region, load_model
+from nphm_core.scans.morphable import JOINT_NAMES, Region, load_model
 from nphm_core.sources.ict import KEPT_VERTEX_COUNT, load_ict_model
 
 ICT_KIT_SAMPLE = ICT_DIR / "original"

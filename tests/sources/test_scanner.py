@@ -6,8 +6,8 @@ import pytest
 from conftest import ICT_NPZ, requires_ict
 from scipy.spatial import cKDTree
 
-from nphm_core.core.morphable import Region
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
+from nphm_core.scans.morphable import Region
 from nphm_core.sources.albedo import paint_albedo
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import EXPRESSIONS, expression_parameters

@@ -8,8 +8,8 @@ import pytest
 import scipy.sparse
 from scipy.spatial import cKDTree
 
-from nphm_core.core.morphable import LANDMARKS_USED, Region, load_model
 from nphm_core.frontend.landmarks.ibug import MEDIAPIPE_TO_IBUG68 as _MEDIAPIPE_TO_IBUG68
+from nphm_core.scans.morphable import LANDMARKS_USED, Region, load_model
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 _HAS_MEDIAPIPE = importlib.util.find_spec("mediapipe") is not None

@@ -1,4 +1,4 @@
-// The offline viewer of the pipeline's HTML pages. nphm_core/core/viewer.py writes a page
+// The offline viewer of the pipeline's HTML pages. nphm_core/scans/viewer.py writes a page
 // with this bundle inlined and the scene as JSON in <script id="nphm-scene">: panels side
 // by side, each a list of layers (meshes or points), all seen by one camera, so orbiting
 // one panel orbits every panel. Nothing is fetched: the page works from file://.

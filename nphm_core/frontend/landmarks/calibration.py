@@ -27,15 +27,15 @@ from collections.abc import Callable
 
 import numpy as np
 
-from nphm_core.core.errors import ScanError
-from nphm_core.core.morphable import MorphableModel
-from nphm_core.core.render import Camera, RenderParams, frontal_camera, render_scan
-from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.landmarks.detectors import detect_landmarks
 from nphm_core.frontend.landmarks.views import face_similarity
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.morphable import MorphableModel
+from nphm_core.scans.render import Camera, RenderParams, frontal_camera, render_scan
+from nphm_core.scans.scan_io import Scan
 
 logger = logging.getLogger(__name__)
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.errors import ScanError
 from nphm_core.frontend.landmarks.ibug import mediapipe_to_ibug68
+from nphm_core.pipeline.errors import ScanError
 
 
 @dataclasses.dataclass

@@ -26,14 +26,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from nphm_core.core.errors import ScanError
-from nphm_core.core.morphable import LANDMARKS_USED
-from nphm_core.core.render import Camera, Render, RenderParams, frontal_camera, render_scan
-from nphm_core.core.scan_io import Scan
 from nphm_core.frontend.landmarks.detectors import Detection, detect_landmarks, with_mirror
 from nphm_core.geometry.angles import angle_between_deg
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.similarity import Similarity, umeyama
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.morphable import LANDMARKS_USED
+from nphm_core.scans.render import Camera, Render, RenderParams, frontal_camera, render_scan
+from nphm_core.scans.scan_io import Scan
 
 FACING = {
     "+z": np.eye(3),
@@ -44,7 +44,7 @@ FACING = {
     "-y": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
 }
 """The face's direction in the scanner frame -> the rotation that turns it towards +z
-(where :func:`~nphm_core.core.render.frontal_camera` looks from)."""
+(where :func:`~nphm_core.scans.render.frontal_camera` looks from)."""
 
 TURNS = (0, 1, 2, 3)
 """Quarter turns of the image (counter-clockwise) tried on each view."""

@@ -56,7 +56,7 @@ How the parts are made:
 ``seed`` drives the random identity components, the skin variation and the iris colour;
 the template, rig, expressions and landmarks do not depend on it. A build takes about
 5 s on two cores: callers that need the model often should cache it
-(:meth:`MorphableModel.save` / :func:`nphm_core.core.morphable.load_model`).
+(:meth:`MorphableModel.save` / :func:`nphm_core.scans.morphable.load_model`).
 """
 
 from nphm_core.sources.synthetic_head.model import build_synthetic_head_model

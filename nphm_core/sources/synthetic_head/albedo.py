@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nphm_core.core.morphable import Region
+from nphm_core.scans.morphable import Region
 from nphm_core.sources import palette
 from nphm_core.sources.synthetic_head.design import (
     EYE_CENTRE,

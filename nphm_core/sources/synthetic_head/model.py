@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nphm_core.core.morphable import MorphableModel
+from nphm_core.scans.morphable import MorphableModel
 from nphm_core.sources.synthetic_head.albedo import paint_albedo
 from nphm_core.sources.synthetic_head.expression_basis import expression_fields
 from nphm_core.sources.synthetic_head.identity_basis import identity_basis

@@ -6,7 +6,7 @@ import scipy.sparse
 from scipy.optimize import nnls
 from scipy.spatial import cKDTree
 
-from nphm_core.core.morphable import Region
+from nphm_core.scans.morphable import Region
 from nphm_core.sources.synthetic_head.design import MIRROR, smoothstep
 from nphm_core.sources.synthetic_head.identity_basis import kernel, side_sign
 from nphm_core.sources.synthetic_head.surface import HeadParts, jaw_side_of

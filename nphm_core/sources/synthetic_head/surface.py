@@ -9,7 +9,7 @@ import numpy as np
 import trimesh
 from skimage.measure import marching_cubes
 
-from nphm_core.core.morphable import Region
+from nphm_core.scans.morphable import Region
 from nphm_core.sources.synthetic_head.design import (
     EYE_RADIUS,
     EYEBALL_CENTRE,

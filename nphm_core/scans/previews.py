@@ -7,9 +7,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nphm_core.core.atomic import atomic_path
-from nphm_core.core.render import Camera, RenderParams, frontal_camera, render_scan
-from nphm_core.core.scan_io import Scan
+from nphm_core.pipeline.atomic import atomic_path
+from nphm_core.scans.render import Camera, RenderParams, frontal_camera, render_scan
+from nphm_core.scans.scan_io import Scan
 
 
 def save_png(path: Path, rgb: np.ndarray) -> None:

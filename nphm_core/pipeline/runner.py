@@ -24,12 +24,12 @@ from typing import Any
 
 from tqdm import tqdm
 
-from nphm_core.core.atomic import recording_writes, remove_leftovers, write_json
-from nphm_core.core.errors import ScanError, WriteError
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.params import ExecutorParams, Section
-from nphm_core.core.process import hold_folder, start_pool_worker
-from nphm_core.core.threads import pin_threads, pinned_threads
+from nphm_core.pipeline.atomic import recording_writes, remove_leftovers, write_json
+from nphm_core.pipeline.errors import ScanError, WriteError
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.pipeline.params import ExecutorParams, Section
+from nphm_core.pipeline.process import hold_folder, start_pool_worker
+from nphm_core.pipeline.threads import pin_threads, pinned_threads
 
 logger = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ class ItemRecord:
     Its results (:meth:`to_json`: status, values, fingerprint, outputs) are written inside
     the stage's DVC output and depend only on the inputs; what this machine measured
     (:meth:`run_json`: wall time, timing values, file modification times) is written apart,
-    under ``runs/`` (:meth:`~nphm_core.core.layout.Layout.run_log`), so that equal results
+    under ``runs/`` (:meth:`~nphm_core.pipeline.layout.Layout.run_log`), so that equal results
     are equal bytes, and equal DVC hashes, on every run and in every clone.
 
     Attributes:
@@ -192,7 +192,7 @@ class StageReport:
 
 def fingerprint(*parts: Any) -> str:
     """Short stable hash of JSON-able parts; a params section counts by the values that change
-    a result (:meth:`~nphm_core.core.params.Section.result_dump`)."""
+    a result (:meth:`~nphm_core.pipeline.params.Section.result_dump`)."""
     normalised = [part.result_dump() if isinstance(part, Section) else part for part in parts]
     payload = json.dumps(normalised, sort_keys=True, default=str)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]

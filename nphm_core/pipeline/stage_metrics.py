@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.runner import FAILED, SKIPPED, StageReport
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.runner import FAILED, SKIPPED, StageReport
 
 TRUTH_UNITS_MM = 1.0
 """The simulated scanner writes scans and truth in millimetres."""

@@ -16,7 +16,7 @@ import pydantic
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
-from nphm_core.core.errors import ParamsError
+from nphm_core.pipeline.errors import ParamsError
 
 SectionT = TypeVar("SectionT", bound="Section")
 

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import json
 
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.scan_io import Scan, load_scan
 from nphm_core.geometry.similarity import Similarity
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.scans.scan_io import Scan, load_scan
 
 
 def read_canonical_transform(layout: Layout, scan_id: ScanId) -> Similarity:

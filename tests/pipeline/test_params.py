@@ -5,10 +5,10 @@ import pytest
 import yaml
 from conftest import PROJECT_ROOT
 
-from nphm_core.core.errors import ParamsError
-from nphm_core.core.params import BaseParams, describe_section, load_params_file, parse_section
-from nphm_core.core.render import RenderParams
 from nphm_core.frontend.config import LandmarksParams
+from nphm_core.pipeline.errors import ParamsError
+from nphm_core.pipeline.params import BaseParams, describe_section, load_params_file, parse_section
+from nphm_core.scans.render import RenderParams
 from nphm_core.sources.config import DataParams
 
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from nphm_core.core.previews import label
+from nphm_core.scans.previews import label
 
 
 @pytest.mark.parametrize("text", ["a", "generic_neutral_mesh_of_the_kit 2.09 mm", "x" * 300])

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from nphm_core.core.errors import WriteError
+from nphm_core.pipeline.errors import WriteError
 
 _WRITTEN: contextvars.ContextVar[list[Path] | None] = contextvars.ContextVar("written", default=None)
 

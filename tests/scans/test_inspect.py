@@ -1,10 +1,10 @@
 import numpy as np
 
-from nphm_core.core.inspect import StageSummary, contact_sheet
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.params import ExecutorParams
-from nphm_core.core.previews import save_png
-from nphm_core.core.runner import run_stage
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.params import ExecutorParams
+from nphm_core.pipeline.runner import run_stage
+from nphm_core.scans.inspect import StageSummary, contact_sheet
+from nphm_core.scans.previews import save_png
 from stages import inspect
 
 

@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from nphm_core.core.layout import Layout, ScanId
+from nphm_core.pipeline.layout import Layout, ScanId
 
 
 def test_scan_id_round_trips():

@@ -13,10 +13,10 @@ from pathlib import Path
 import pytest
 from conftest import PROJECT_ROOT
 
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.params import ExecutorParams
-from nphm_core.core.process import FolderBusy, hold_folder
-from nphm_core.core.runner import read_record, run_stage
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.params import ExecutorParams
+from nphm_core.pipeline.process import FolderBusy, hold_folder
+from nphm_core.pipeline.runner import read_record, run_stage
 from stages._training import training_session
 
 
@@ -55,7 +55,7 @@ def test_a_worker_in_its_own_session_ends_when_its_launcher_is_killed(tmp_path):
     """As torchrun does: the worker is started in a new session; kill -9 the launcher."""
     armed = tmp_path / "armed"
     worker = (
-        "import pathlib, time; from nphm_core.core.process import end_with_parent; "
+        "import pathlib, time; from nphm_core.pipeline.process import end_with_parent; "
         f"end_with_parent(); pathlib.Path({str(armed)!r}).write_text('1'); time.sleep(120)"
     )
     launcher = (
@@ -86,9 +86,9 @@ def test_a_worker_in_its_own_session_ends_when_its_launcher_is_killed(tmp_path):
 SLOW_STAGE = """
 import os, sys, time
 from pathlib import Path
-from nphm_core.core.layout import Layout, ScanId
-from nphm_core.core.params import ExecutorParams
-from nphm_core.core.runner import run_stage
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.params import ExecutorParams
+from nphm_core.pipeline.runner import run_stage
 from stages._common import stage_main
 
 ROOT = Path(sys.argv[1])

@@ -14,7 +14,7 @@ rule with the measurement behind it::
         why: "..."
 
 A metric passes when ``|fresh - committed| <= max(abs, rel * |committed|)``. Timing keys
-(:func:`~nphm_core.core.runner.is_timing_key`) are not compared; a key present on one
+(:func:`~nphm_core.pipeline.runner.is_timing_key`) are not compared; a key present on one
 side only, or null on one side only, fails.
 """
 
@@ -28,8 +28,8 @@ from typing import Any
 
 import yaml
 
-from nphm_core.core.errors import ParamsError
-from nphm_core.core.runner import is_timing_key
+from nphm_core.pipeline.errors import ParamsError
+from nphm_core.pipeline.runner import is_timing_key
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.params import Section
-from nphm_core.core.scan_io import Scan, sample_texture_bilinear
 from nphm_core.geometry.rasterise import ScreenFaces
 from nphm_core.geometry.raycast import MeshRaycaster, RayHits
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.params import Section
+from nphm_core.scans.scan_io import Scan, sample_texture_bilinear
 
 BACKGROUND = np.array([96, 96, 96], dtype=np.uint8)
 UNCOLOURED_ALBEDO = np.array([200.0, 200.0, 200.0])

@@ -6,7 +6,7 @@ with per-vertex ``texture_u``/``texture_v`` or ``s``/``t`` and a
 ``comment TextureFile <name>`` header line), or is absent. Scans are written as binary
 PLY with vertex colours, textures baked into those colours.
 
-Anything wrong with the file itself raises :class:`~nphm_core.core.errors.ScanError` with one
+Anything wrong with the file itself raises :class:`~nphm_core.pipeline.errors.ScanError` with one
 line naming the file; a missing texture image only logs a warning and leaves the scan
 uncoloured.
 """
@@ -20,8 +20,8 @@ import numpy as np
 import PIL.Image
 import trimesh
 
-from nphm_core.core.atomic import write_bytes
-from nphm_core.core.errors import ScanError
+from nphm_core.pipeline.atomic import write_bytes
+from nphm_core.pipeline.errors import ScanError
 
 log = logging.getLogger(__name__)
 

@@ -6,9 +6,9 @@ from collections.abc import Iterable
 
 from pydantic import Field
 
-from nphm_core.core.errors import ParamsError
-from nphm_core.core.layout import SubjectId
-from nphm_core.core.params import Section
+from nphm_core.pipeline.errors import ParamsError
+from nphm_core.pipeline.layout import SubjectId
+from nphm_core.pipeline.params import Section
 
 
 def split_subjects(subjects: Iterable[SubjectId], held_out: int) -> tuple[list[SubjectId], list[SubjectId]]:

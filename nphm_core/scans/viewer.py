@@ -28,7 +28,7 @@ import fast_simplification
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nphm_core.core.atomic import write_bytes
+from nphm_core.pipeline.atomic import write_bytes
 
 logger = logging.getLogger(__name__)
 
@@ -37,7 +37,7 @@ BUNDLE = Path(__file__).resolve().parents[2] / "viewer" / "dist" / "viewer.js"
 
 CODE_ASSETS = ("viewer/package-lock.json", "viewer/src/viewer.js")
 """What the bundle is built from: a stage that writes pages depends on them as on its code
-(``nphm_core.core.pipeline.stage_code_files``)."""
+(``nphm_core.pipeline.stage_code.stage_code_files``)."""
 
 MAX_FACES = 300_000
 """Triangles a mesh layer keeps at most; more are decimated before writing."""

@@ -5,11 +5,11 @@ from pathlib import Path
 
 import pytest
 
-from nphm_core.core.atomic import write_json
-from nphm_core.core.errors import ScanError, WriteError
-from nphm_core.core.layout import Layout, ScanId, SubjectId
-from nphm_core.core.params import ExecutorParams
-from nphm_core.core.runner import (
+from nphm_core.pipeline.atomic import write_json
+from nphm_core.pipeline.errors import ScanError, WriteError
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
+from nphm_core.pipeline.params import ExecutorParams
+from nphm_core.pipeline.runner import (
     FAILED,
     OK,
     SKIPPED,
@@ -21,7 +21,7 @@ from nphm_core.core.runner import (
     run_stage,
     split_timings,
 )
-from nphm_core.core.threads import THREAD_VARIABLES
+from nphm_core.pipeline.threads import THREAD_VARIABLES
 
 ITEMS = [ScanId(f"{i:03d}", "neutral_open") for i in range(6)]
 

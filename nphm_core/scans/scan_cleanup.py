@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.core.errors import ScanError
-from nphm_core.core.scan_io import Scan, submesh
 from nphm_core.geometry.components import subject_vertices
 from nphm_core.geometry.exterior import exterior_vertices
 from nphm_core.geometry.normals import vertex_normals
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.scan_io import Scan, submesh
 
 
 def clean_scan(scan: Scan, interior: str, clutter: str, source: Path | str) -> tuple[Scan, dict[str, int]]:

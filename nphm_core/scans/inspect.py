@@ -7,9 +7,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nphm_core.core.layout import STAGES, Layout, ScanId, SubjectId
-from nphm_core.core.previews import grid, save_png
-from nphm_core.core.runner import read_record
+from nphm_core.pipeline.layout import STAGES, Layout, ScanId, SubjectId
+from nphm_core.pipeline.runner import read_record
+from nphm_core.scans.previews import grid, save_png
 
 SHEET_TILE = 320
 SHEET_COLUMNS = 3

@@ -8,7 +8,7 @@ The pickle keys are FLAME's own (``v_template``, ``f``, ``shapedirs``, ``posedir
 ``J_regressor``, ``weights``, ``kintree_table``, ``J``) plus a ``landmark_embedding``
 dict in the layout of FLAME's ``landmark_embedding.npy`` and a few extra keys that FLAME
 loaders ignore (component counts and names, albedo, vertex regions). :func:`load_model`
-also reads FLAME's own 2020 and 2023 pickles (see :mod:`nphm_core.core.flame_pickle`).
+also reads FLAME's own 2020 and 2023 pickles (see :mod:`nphm_core.scans.flame_pickle`).
 """
 from __future__ import annotations
 
@@ -21,15 +21,15 @@ import numpy as np
 import scipy.sparse
 from scipy.spatial.transform import Rotation
 
-from nphm_core.core.atomic import atomic_path
-from nphm_core.core.flame_pickle import (
+from nphm_core.pipeline.atomic import atomic_path
+from nphm_core.pipeline.layout import Layout
+from nphm_core.scans.flame_pickle import (
     FLAME_EXPRESSION_COMPONENTS,
     check_flame_arrays,
     embedded_landmarks,
     read_flame_pickle,
     read_landmark_embedding,
 )
-from nphm_core.core.layout import Layout
 
 JOINT_NAMES = ("global", "neck", "jaw", "left_eye", "right_eye")
 """FLAME's five joints; a pose is 15 axis-angle values in this order."""

@@ -6,8 +6,8 @@ import pytest
 import yaml
 from conftest import PROJECT_ROOT
 
-from nphm_core.core.errors import ParamsError
-from nphm_core.core.reproducibility import Tolerance, Tolerances, compare, load_tolerances, metric_leaves
+from nphm_core.pipeline.errors import ParamsError
+from nphm_core.pipeline.reproducibility import Tolerance, Tolerances, compare, load_tolerances, metric_leaves
 
 TOLERANCES = Tolerances(
     default=Tolerance("*", abs=1e-6),

@@ -5,9 +5,9 @@ import os
 import numpy as np
 import pytest
 
-from nphm_core.core import atomic
-from nphm_core.core.atomic import atomic_path, write_json, write_npz, write_torch
-from nphm_core.core.errors import WriteError
+from nphm_core.pipeline import atomic
+from nphm_core.pipeline.atomic import atomic_path, write_json, write_npz, write_torch
+from nphm_core.pipeline.errors import WriteError
 
 
 def test_write_json_and_npz_round_trip(tmp_path):

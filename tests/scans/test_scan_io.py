@@ -1,4 +1,4 @@
-"""Tests of nphm_core.core.scan_io: round trips of coloured, textured and plain scans, and one-line
+"""Tests of nphm_core.scans.scan_io: round trips of coloured, textured and plain scans, and one-line
 ScanErrors for broken files. Every mesh is built here, in a temporary folder."""
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 import trimesh
 from PIL import Image
 
-from nphm_core.core.errors import ScanError
-from nphm_core.core.scan_io import (
+from nphm_core.pipeline.errors import ScanError
+from nphm_core.scans.scan_io import (
     Scan,
     bake_texture_to_vertex_colors,
     load_observation,
@@ -179,10 +179,10 @@ def test_obj_quads_are_split_into_triangles(tmp_path):
 def test_missing_obj_texture_image_warns_and_leaves_scan_uncoloured(tmp_path, caplog):
     obj_path, _, _ = _write_textured_obj(tmp_path)
     (tmp_path / "skin.png").unlink()
-    with caplog.at_level(logging.WARNING, logger="nphm_core.core.scan_io"):
+    with caplog.at_level(logging.WARNING, logger="nphm_core.scans.scan_io"):
         scan = load_scan(obj_path)
     assert scan.texture is None and scan.vertex_colors is None
-    messages = [record.getMessage() for record in caplog.records if record.name == "nphm_core.core.scan_io"]
+    messages = [record.getMessage() for record in caplog.records if record.name == "nphm_core.scans.scan_io"]
     assert any("head.obj" in message and "skin.png" in message and "not beside it" in message for message in messages)
 
 
@@ -190,7 +190,7 @@ def test_obj_without_material_library_gets_no_placeholder_texture(tmp_path, capl
     sphere = _sphere()
     uv, _ = _texel_centre_uv(len(sphere.vertices))
     path = _write_obj(tmp_path / "head.obj", sphere.vertices, sphere.faces, uv, material_library="absent.mtl")
-    with caplog.at_level(logging.WARNING, logger="nphm_core.core.scan_io"):
+    with caplog.at_level(logging.WARNING, logger="nphm_core.scans.scan_io"):
         scan = load_scan(path)
     assert scan.texture is None and scan.vertex_colors is None
 
@@ -200,10 +200,10 @@ def test_missing_ply_texture_image_warns_and_leaves_scan_uncoloured(tmp_path, ca
     uv, _ = _texel_centre_uv(len(sphere.vertices))
     properties = {"texture_u": uv[:, 0], "texture_v": uv[:, 1]}
     path = _write_ascii_ply(tmp_path / "scan.ply", sphere.vertices, sphere.faces, properties, ("TextureFile gone.png",))
-    with caplog.at_level(logging.WARNING, logger="nphm_core.core.scan_io"):
+    with caplog.at_level(logging.WARNING, logger="nphm_core.scans.scan_io"):
         scan = load_scan(path)
     assert scan.texture is None and scan.vertex_colors is None
-    messages = [record.getMessage() for record in caplog.records if record.name == "nphm_core.core.scan_io"]
+    messages = [record.getMessage() for record in caplog.records if record.name == "nphm_core.scans.scan_io"]
     assert any("gone.png" in message and "scan.ply" in message for message in messages)
 
 

@@ -17,8 +17,8 @@ import pytest
 import trimesh
 from conftest import drawn_pixels, open_page
 
-from nphm_core.core import viewer
-from nphm_core.core.viewer import ColourBar, Layer, Panel, ViewerError, page_html, write_viewer
+from nphm_core.scans import viewer
+from nphm_core.scans.viewer import ColourBar, Layer, Panel, ViewerError, page_html, write_viewer
 
 needs_bundle = pytest.mark.skipif(
     not viewer.BUNDLE.is_file(), reason=f"{viewer.BUNDLE}: the viewer is not built (make setup builds it with npm)"

@@ -1,1 +1,0 @@
-"""The house: artifact layout, params, the runner, file formats, renders and previews."""
