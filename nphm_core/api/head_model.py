@@ -49,7 +49,7 @@ from nphm_core.models.marching import extract_mesh
 from nphm_core.models.train_expression import load_expression_model
 from nphm_core.models.training import TrainingError
 from nphm_core.pipeline.atomic import write_json, write_torch
-from nphm_core.pipeline.errors import ParamsError, ScanError
+from nphm_core.pipeline.errors import ParamsError, ScanError, one_line
 from nphm_core.pipeline.layout import Layout
 from nphm_core.pipeline.provenance import provenance
 from nphm_core.scans.scan_io import Scan
@@ -262,14 +262,14 @@ class HeadModel:
         try:
             description = json.loads(card_path.read_text())
         except (OSError, ValueError) as error:
-            raise ParamsError(f"{card_path}: not a model card ({' '.join(str(error).split())[:200]})") from None
+            raise ParamsError(f"{card_path}: not a model card ({one_line(error, 200)})") from None
         if not isinstance(description, dict) or description.get("format") != FORMAT:
             found = description.get("format") if isinstance(description, dict) else type(description).__name__
             raise ParamsError(f"{card_path}: format {found!r}, expected {FORMAT!r}")
         try:
             weights = torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
         except Exception as error:  # noqa: BLE001 - torch raises many types for a damaged or refused file
-            raise ParamsError(f"{folder / 'weights.pt'}: not a weights file ({' '.join(str(error).split())[:200]})") from None
+            raise ParamsError(f"{folder / 'weights.pt'}: not a weights file ({one_line(error, 200)})") from None
         try:
             anchors = AnchorLayout.load(folder / "anchors.npz")
             identity_config = IdentityModelParams.model_validate(description["identity"]["network"])
@@ -291,7 +291,7 @@ class HeadModel:
         except KeyError as error:
             raise ParamsError(f"{folder}: the model folder has no {error}") from None
         except (OSError, TypeError, ValueError, RuntimeError, zipfile.BadZipFile, pydantic.ValidationError) as error:
-            raise ParamsError(f"{folder}: not a usable model folder ({' '.join(str(error).split())[:300]})") from None
+            raise ParamsError(f"{folder}: not a usable model folder ({one_line(error, 300)})") from None
 
     def save(self, folder: Path | str) -> Path:
         """Write a model folder that :meth:`load` reads anywhere, without the pipeline's data:

@@ -43,7 +43,7 @@ from nphm_core.models.registration_regions import outer_faces
 from nphm_core.models.train_expression import load_expression_model
 from nphm_core.models.training import TrainingError
 from nphm_core.pipeline.atomic import write_json, write_npz
-from nphm_core.pipeline.errors import ScanError
+from nphm_core.pipeline.errors import ScanError, one_line
 from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
 from nphm_core.pipeline.threads import pin_threads
 from nphm_core.registration.config import FlameFitParams
@@ -334,12 +334,12 @@ class EvaluateStep:
                                 else self._flame(observed)
                             )
                         except (ScanError, ValueError) as error:
-                            results[str(scan_id)][method] = {"error": _one_line(error)}
+                            results[str(scan_id)][method] = {"error": one_line(error)}
                 for scan_id, reconstruction in fitted.items():
                     score(scan_id, method, reconstruction)
             except (ScanError, TrainingError, ValueError, OSError) as error:
                 for scan_id in inputs:
-                    results[str(scan_id)].setdefault(method, {"error": f"{method}: {_one_line(error)}"})
+                    results[str(scan_id)].setdefault(method, {"error": f"{method}: {one_line(error)}"})
         for scan_id, observed in inputs.items():
             try:
                 write_scan_page(layout, scan_id, observed.points, scan_layers[scan_id], meshes[scan_id], results[str(scan_id)])
@@ -350,10 +350,6 @@ class EvaluateStep:
                 if "error" in value:
                     logger.warning("%s %s: %s", scan_id, method, value["error"])
         return {"scans": results, "canonical_expression": self.canonical[subject.subject]}
-
-
-def _one_line(error: BaseException) -> str:
-    return " ".join(str(error).split())
 
 
 def model_artifacts_fingerprint(layout: Layout, methods: list[str]) -> str:

@@ -30,6 +30,7 @@ import scipy.spatial.distance
 import scipy.special
 
 from nphm_core.pipeline.atomic import write_npz
+from nphm_core.pipeline.errors import one_line
 
 logger = logging.getLogger(__name__)
 
@@ -464,7 +465,7 @@ def _read_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     try:
         archive = np.load(path, allow_pickle=False)
     except unreadable as error:
-        raise ValueError(f"{path}: not a readable npz archive ({_one_line(error)})") from error
+        raise ValueError(f"{path}: not a readable npz archive ({one_line(error) or type(error).__name__})") from error
     if not isinstance(archive, np.lib.npyio.NpzFile):
         raise ValueError(f"{path}: a single .npy array, not an npz archive of {', '.join(keys)}")
     with archive:
@@ -474,7 +475,7 @@ def _read_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
         try:
             return {key: archive[key] for key in keys}
         except unreadable as error:  # a truncated or damaged member shows up only when read
-            raise ValueError(f"{path}: unreadable array ({_one_line(error)})") from error
+            raise ValueError(f"{path}: unreadable array ({one_line(error) or type(error).__name__})") from error
 
 
 def _model_from_arrays(path: Path, mean: np.ndarray, basis: np.ndarray, prefix: str) -> LinearShapeModel:
@@ -489,5 +490,3 @@ def _model_from_arrays(path: Path, mean: np.ndarray, basis: np.ndarray, prefix: 
         raise ValueError(f"{path}: arrays '{prefix}mean'/'{prefix}basis': {error}") from error
 
 
-def _one_line(error: BaseException) -> str:
-    return " ".join(str(error).split()) or type(error).__name__

@@ -33,7 +33,7 @@ from nphm_core.geometry.surface_metrics import sample_surface
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.config import SampleSdfParams
 from nphm_core.pipeline.atomic import write_json, write_npy
-from nphm_core.pipeline.errors import ScanError
+from nphm_core.pipeline.errors import ScanError, one_line
 from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
 from nphm_core.pipeline.runner import SKIPPED, ItemRecord, StageReport, read_report
 from nphm_core.scans.canonical import load_canonical_scan
@@ -263,7 +263,7 @@ class SubjectSamples:
         except FileNotFoundError:
             raise ValueError(f"{path}: missing sample chunk") from None
         except (OSError, ValueError) as error:
-            raise ValueError(f"{path}: corrupt sample chunk ({' '.join(str(error).split())})") from None
+            raise ValueError(f"{path}: corrupt sample chunk ({one_line(error)})") from None
         if array.ndim != ndim or array.shape[-1] != 6 or array.dtype != np.float32 or array.shape[-2] == 0:
             raise ValueError(f"{path}: expected a float32 array (..., N, 6), got {array.dtype} {array.shape}")
         return array

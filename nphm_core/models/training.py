@@ -36,7 +36,7 @@ import torch.distributed as dist
 
 from nphm_core.models.config import OptimiserParams
 from nphm_core.pipeline.atomic import write_torch
-from nphm_core.pipeline.errors import ParamsError
+from nphm_core.pipeline.errors import ParamsError, one_line
 
 logger = logging.getLogger(__name__)
 
@@ -230,7 +230,7 @@ class Trainer:
             state = torch.load(self.checkpoint, map_location=self.context.device, weights_only=True)
         except Exception as error:  # noqa: BLE001 - torch raises many types for a damaged file
             raise TrainingError(
-                f"{self.checkpoint}: unreadable checkpoint ({' '.join(str(error).split())[:200]}); delete it to start over"
+                f"{self.checkpoint}: unreadable checkpoint ({one_line(error, 200)}); delete it to start over"
             ) from None
         if state.get("fingerprint") != self.run_fingerprint:
             logger.info("%s belongs to other params or data; starting over", self.checkpoint)
@@ -347,4 +347,4 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> dict:
     try:
         return torch.load(path, map_location=device, weights_only=True)
     except Exception as error:  # noqa: BLE001 - torch raises many types for a damaged file
-        raise TrainingError(f"{path}: unreadable checkpoint ({' '.join(str(error).split())[:200]})") from None
+        raise TrainingError(f"{path}: unreadable checkpoint ({one_line(error, 200)})") from None

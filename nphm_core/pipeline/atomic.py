@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from nphm_core.pipeline.errors import WriteError
+from nphm_core.pipeline.errors import WriteError, one_line
 
 _WRITTEN: contextvars.ContextVar[list[Path] | None] = contextvars.ContextVar("written", default=None)
 
@@ -112,7 +112,7 @@ def _write_failure(path: Path, error: BaseException) -> str:
     elif code == errno.EROFS:
         why = "read-only file system"
     else:
-        why = " ".join((getattr(error, "strerror", None) or str(error)).split())
+        why = one_line(getattr(error, "strerror", None) or error)
     return f"{path}: cannot write ({why})"
 
 

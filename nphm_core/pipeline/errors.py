@@ -16,3 +16,11 @@ class ParamsError(ValueError):
 class WriteError(OSError):
     """An artifact could not be written; the message names the file and says why (disk
     full, permission denied, ...) in one line."""
+
+
+def one_line(message: object, limit: int | None = None) -> str:
+    """``str(message)`` (an exception's text, a path, ...) with every run of whitespace,
+    newlines included, as one space, cut to ``limit`` characters: what a report or an error
+    line shows of a message written for a terminal."""
+    text = " ".join(str(message).split())
+    return text if limit is None else text[:limit]

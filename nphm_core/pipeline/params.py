@@ -16,7 +16,7 @@ import pydantic
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
-from nphm_core.pipeline.errors import ParamsError
+from nphm_core.pipeline.errors import ParamsError, one_line
 
 SectionT = TypeVar("SectionT", bound="Section")
 
@@ -135,7 +135,7 @@ def load_params_file(path: Path | str) -> dict:
     try:
         data = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as error:
-        raise ParamsError(f"{path}: cannot read params ({' '.join(str(error).split())})") from error
+        raise ParamsError(f"{path}: cannot read params ({one_line(error)})") from error
     if not isinstance(data, dict):
         raise ParamsError(f"{path}: expected a mapping of sections at the top level")
     for name in data:

@@ -28,7 +28,7 @@ from typing import Any
 
 import yaml
 
-from nphm_core.pipeline.errors import ParamsError
+from nphm_core.pipeline.errors import ParamsError, one_line
 from nphm_core.pipeline.runner import is_timing_key
 
 
@@ -61,7 +61,7 @@ def load_tolerances(path: Path) -> Tolerances:
         default = Tolerance(match="*", **data["default"])
         rules = tuple(Tolerance(**rule) for rule in data.get("rules", []))
     except (OSError, yaml.YAMLError, KeyError, TypeError) as error:
-        raise ParamsError(f"{path}: not a tolerance file ({' '.join(str(error).split())})") from None
+        raise ParamsError(f"{path}: not a tolerance file ({one_line(error)})") from None
     return Tolerances(default, rules)
 
 

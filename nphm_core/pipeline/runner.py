@@ -25,7 +25,7 @@ from typing import Any
 from tqdm import tqdm
 
 from nphm_core.pipeline.atomic import recording_writes, remove_leftovers, write_json
-from nphm_core.pipeline.errors import ScanError, WriteError
+from nphm_core.pipeline.errors import ScanError, WriteError, one_line
 from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
 from nphm_core.pipeline.params import ExecutorParams, Section
 from nphm_core.pipeline.process import hold_folder, start_pool_worker
@@ -41,6 +41,9 @@ CANNOT_WRITE = "cannot_write"
 """Set in the values of an item that failed because an artifact could not be written (disk
 full, permission): a fault of the machine, not of the item, so the stage does not end as
 done (:func:`run_stage` raises once every other item has run)."""
+
+REASON_CHARS = 500
+"""The longest failure reason a report keeps of an error message."""
 
 
 TIMING_SUFFIXES = ("seconds", "per_second")
@@ -296,12 +299,12 @@ def _run_one(work: Callable[[Any], dict | None], item: Any, item_fingerprint: st
             values = work(item) or {}
             status, reason = OK, ""
         except ScanError as error:
-            values, status, reason = {}, FAILED, _one_line(str(error))
+            values, status, reason = {}, FAILED, one_line(error, REASON_CHARS)
         except WriteError as error:
-            values, status, reason = {CANNOT_WRITE: True}, FAILED, _one_line(str(error))
+            values, status, reason = {CANNOT_WRITE: True}, FAILED, one_line(error, REASON_CHARS)
         except Exception as error:  # noqa: BLE001 - one bad item must not stop thousands; logged with traceback
             logger.debug("item %s failed:\n%s", item, traceback.format_exc())
-            values, status, reason = {}, FAILED, _one_line(f"{type(error).__name__}: {error}")
+            values, status, reason = {}, FAILED, one_line(f"{type(error).__name__}: {error}")
     paths = [path for path in dict.fromkeys(written) if path.exists()]
     outputs = {str(path): describe_output(path) for path in paths}
     mtimes = {str(path): path.stat().st_mtime_ns for path in paths}
@@ -341,10 +344,6 @@ def _missing_output(layout: Layout, record: ItemRecord) -> str | None:
         if stat.st_mtime_ns != record.mtime_ns.get(relative) and file_digest(path) != output["sha256"]:
             return relative
     return None
-
-
-def _one_line(text: str) -> str:
-    return " ".join(text.split())[:500]
 
 
 def run_stage(
@@ -546,6 +545,6 @@ def _dispatch_dask(todo: Todo, work: Callable, address: str, finish: Callable, p
             try:
                 record = future.result()
             except Exception as error:  # noqa: BLE001 - a lost worker fails its item, not the stage
-                record = ItemRecord(str(item), FAILED, _one_line(f"dask: {type(error).__name__}: {error}"))
+                record = ItemRecord(str(item), FAILED, one_line(f"dask: {type(error).__name__}: {error}"))
             finish(record, item)
             progress.update()

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse
 
+from nphm_core.pipeline.errors import one_line
+
 FLAME_EXPRESSION_COMPONENTS = 100
 """FLAME 2020/2023 shapedirs: 300 identity then 100 expression components."""
 
@@ -92,7 +94,7 @@ def read_flame_pickle(path: Path | str) -> dict[str, Any]:
         with open(path, "rb") as handle:
             data = _SafeUnpickler(handle, encoding="latin1").load()
     except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ModuleNotFoundError, ValueError) as error:
-        raise ValueError(f"{path}: cannot read FLAME pickle ({type(error).__name__}: {' '.join(str(error).split())})") from None
+        raise ValueError(f"{path}: cannot read FLAME pickle ({type(error).__name__}: {one_line(error)})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a dict of arrays, got {type(data).__name__}")
     return {key: _plain(value) for key, value in data.items()}
@@ -139,7 +141,7 @@ def read_landmark_embedding(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
                 raise ValueError(f"an array of {dtype}, not a dict")
             embedding = _SafeUnpickler(handle, encoding="latin1").load()
     except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ModuleNotFoundError, ValueError) as error:
-        raise ValueError(f"{path}: cannot read landmark embedding ({type(error).__name__}: {' '.join(str(error).split())})") from None
+        raise ValueError(f"{path}: cannot read landmark embedding ({type(error).__name__}: {one_line(error)})") from None
     embedding = embedding.item() if isinstance(embedding, np.ndarray) and embedding.shape == () else embedding
     if not isinstance(embedding, dict):
         raise ValueError(f"{path}: expected a landmark embedding dict, got {type(embedding).__name__}")

@@ -21,7 +21,7 @@ import PIL.Image
 import trimesh
 
 from nphm_core.pipeline.atomic import write_bytes
-from nphm_core.pipeline.errors import ScanError
+from nphm_core.pipeline.errors import ScanError, one_line
 
 log = logging.getLogger(__name__)
 
@@ -202,9 +202,9 @@ def _read_mesh(path: Path) -> tuple[trimesh.Trimesh, _AssetLog]:
             surfaces = [geometry for geometry in scene.geometry.values() if isinstance(geometry, trimesh.Trimesh)]
             mesh = scene.to_mesh() if surfaces else None
     except IndexError as error:
-        raise ScanError(f"{path}: faces index vertices that do not exist ({_one_line(error)})") from error
+        raise ScanError(f"{path}: faces index vertices that do not exist ({type(error).__name__}: {one_line(error)})") from error
     except Exception as error:  # trimesh's readers raise many types on malformed input
-        raise ScanError(f"{path}: unreadable mesh file ({_one_line(error)})") from error
+        raise ScanError(f"{path}: unreadable mesh file ({type(error).__name__}: {one_line(error)})") from error
     if mesh is None or len(mesh.faces) == 0:
         point_count = sum(len(getattr(geometry, "vertices", ())) for geometry in scene.geometry.values())
         if point_count == 0:
@@ -263,7 +263,7 @@ def _ply_texture(path: Path) -> np.ndarray | None:
         with PIL.Image.open(image_path) as image:
             return _rgb_array(image)
     except OSError as error:
-        log.warning("%s: texture image %s unreadable (%s); the scan has no colour", path, image_path, _one_line(error))
+        log.warning("%s: texture image %s unreadable (%s); the scan has no colour", path, image_path, f"{type(error).__name__}: {one_line(error)}")
         return None
 
 
@@ -305,7 +305,7 @@ def _obj_texture(path: Path, material: trimesh.visual.material.Material, assets:
     try:
         return _rgb_array(image)
     except OSError as error:
-        log.warning("%s: texture image unreadable (%s); the scan has no colour", path, _one_line(error))
+        log.warning("%s: texture image unreadable (%s); the scan has no colour", path, f"{type(error).__name__}: {one_line(error)}")
         return None
 
 
@@ -325,7 +325,3 @@ def _rgb_array(image: PIL.Image.Image) -> np.ndarray:
     return np.array(image.convert("RGB"), dtype=np.uint8)
 
 
-def _one_line(error: BaseException) -> str:
-    """``Type: message`` of an exception on a single line."""
-    message = " ".join(str(error).split())
-    return f"{type(error).__name__}: {message}" if message else type(error).__name__
