@@ -25,11 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from nphm_core.frontend.backproject import MM_PER_UNIT
 from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, calibrate_landmarks
 from nphm_core.frontend.scan_landmarks import scan_landmarks
-from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
+from nphm_core.geometry.units import MM_PER_UNIT, NPHM_UNITS_PER_METRE
 from nphm_core.pipeline.atomic import write_json
 from nphm_core.pipeline.errors import ScanError
 from nphm_core.scans.render import RenderParams

@@ -39,9 +39,9 @@ import trimesh
 import yaml
 from scipy.spatial.transform import Rotation
 
-from nphm_core.frontend.backproject import MM_PER_UNIT
 from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.normals import vertex_normals
+from nphm_core.geometry.units import MM_PER_UNIT
 from nphm_core.pipeline.atomic import write_json
 from nphm_core.pipeline.layout import Layout, ScanId
 from nphm_core.pipeline.stage_metrics import read_truth

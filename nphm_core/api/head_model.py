@@ -32,14 +32,14 @@ from nphm_core.api.observations import Observation, as_scan, sample_points
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity, fit_jointly
 from nphm_core.frontend.alignment import align_landmarks
-from nphm_core.frontend.backproject import MM_PER_UNIT, check_units
+from nphm_core.frontend.backproject import check_units
 from nphm_core.frontend.config import RigidAlignParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration
 from nphm_core.frontend.scan_landmarks import ScanLandmarks, scan_landmarks
 from nphm_core.frontend.steps import canonical_landmarks, read_landmark_calibration
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.similarity import Similarity
-from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, MM_PER_UNIT
 from nphm_core.models.anchors import AnchorLayout
 from nphm_core.models.config import ExpressionModelParams, IdentityModelParams
 from nphm_core.models.expression_network import ExpressionNetwork, invert_deformation

@@ -7,13 +7,10 @@ import numpy as np
 
 from nphm_core.frontend.config import BackprojectParams
 from nphm_core.geometry.raycast import MeshRaycaster
-from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, MM_PER_UNIT
 from nphm_core.pipeline.errors import ScanError
 from nphm_core.scans.morphable import LANDMARKS_USED
 from nphm_core.scans.render import Camera
-
-MM_PER_UNIT = {"um": 0.001, "mm": 1.0, "cm": 10.0, "m": 1000.0}
-"""Millimetres per unit of each ``data.scan_units`` a scan can be in."""
 
 UNIT_TOLERANCE = 2.5
 """A scan's size may differ from the template face's by this factor either way (heads

@@ -11,12 +11,11 @@ from collections import Counter
 import numpy as np
 
 from nphm_core.frontend.alignment import align_landmarks
-from nphm_core.frontend.backproject import MM_PER_UNIT
 from nphm_core.frontend.config import RigidAlignParams
 from nphm_core.frontend.steps import canonical_landmarks, read_lifted, read_transform
 from nphm_core.geometry.angles import rotation_angle_deg
 from nphm_core.geometry.similarity import umeyama
-from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, MM_PER_UNIT, NPHM_UNITS_PER_METRE
 from nphm_core.pipeline.layout import Layout
 from nphm_core.pipeline.runner import SKIPPED, StageReport
 from nphm_core.pipeline.stage_metrics import TRUTH_UNITS_MM, ok_scans, percentile, read_truth

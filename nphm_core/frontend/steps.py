@@ -17,13 +17,13 @@ import cv2
 import numpy as np
 
 from nphm_core.frontend.alignment import align_landmarks
-from nphm_core.frontend.backproject import MM_PER_UNIT, check_units, lift_landmarks
+from nphm_core.frontend.backproject import check_units, lift_landmarks
 from nphm_core.frontend.config import BackprojectParams, LandmarksParams, RigidAlignParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration, apply_calibration, calibrate_landmarks
 from nphm_core.frontend.landmarks.views import find_face
 from nphm_core.geometry.raycast import MeshRaycaster
 from nphm_core.geometry.similarity import Similarity
-from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, MM_PER_UNIT, NPHM_UNITS_PER_METRE
 from nphm_core.pipeline.atomic import atomic_path, write_json
 from nphm_core.pipeline.errors import ScanError
 from nphm_core.pipeline.layout import Layout, ScanId

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from nphm_core.frontend.backproject import MM_PER_UNIT
 from nphm_core.frontend.metrics import RIGID_ERRORS, rigid_errors
 from nphm_core.frontend.steps import read_lifted
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.geometry.units import MM_PER_UNIT
 from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
 from nphm_core.pipeline.runner import StageReport
 from nphm_core.pipeline.stage_metrics import ok_scans, percentile, read_truth

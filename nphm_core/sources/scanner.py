@@ -27,14 +27,12 @@ from nphm_core.geometry.noise import fourier_noise
 from nphm_core.geometry.normals import vertex_normals
 from nphm_core.geometry.raycast import MeshRaycaster, visible_vertices
 from nphm_core.geometry.subdivide import midpoint_subdivide
-from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
+from nphm_core.geometry.units import MM_PER_METRE, NPHM_UNITS_PER_METRE
 from nphm_core.scans.morphable import MorphableModel, Region
 from nphm_core.scans.scan_io import Scan
 from nphm_core.sources.config import ScannerParams
 
 logger = logging.getLogger(__name__)
-
-MM_PER_METRE = 1000.0
 
 HAIR_VISIBLE_MM = 0.25
 """A model vertex counts as under hair (truth ``hair_mask``) where the hair lifts the

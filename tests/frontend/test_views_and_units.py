@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nphm_core.frontend.backproject import MM_PER_UNIT, estimate_units
+from nphm_core.frontend.backproject import estimate_units
 from nphm_core.frontend.landmarks.views import FACING, shows_colours, turned_camera, unturn_pixels
-from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, MM_PER_UNIT
 from nphm_core.pipeline.errors import ScanError
 from nphm_core.scans.render import Camera, Render
 

@@ -31,15 +31,13 @@ from nphm_core.frontend.config import LandmarksParams
 from nphm_core.frontend.landmarks.detectors import detect_landmarks
 from nphm_core.frontend.landmarks.views import face_similarity
 from nphm_core.geometry.raycast import MeshRaycaster
-from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
+from nphm_core.geometry.units import MM_PER_METRE, NPHM_UNITS_PER_METRE
 from nphm_core.pipeline.errors import ScanError
 from nphm_core.scans.morphable import MorphableModel
 from nphm_core.scans.render import Camera, RenderParams, frontal_camera, render_scan
 from nphm_core.scans.scan_io import Scan
 
 logger = logging.getLogger(__name__)
-
-MM_PER_METRE = 1000.0
 
 
 @dataclasses.dataclass
