@@ -96,7 +96,7 @@ class _WholeScanRender(RenderStep):
     """The render step as it was: a ray-casting scene over the whole scan for its frame."""
 
     def image(self, scan: Scan, camera: Camera) -> Render:
-        return render_scan(scan, camera, self.params.shading, MeshRaycaster(scan.vertices, scan.faces), self.params.key_light_deg)
+        return render_scan(scan, camera, self.params.shading, MeshRaycaster(scan.vertices, scan.faces), key_light_deg=self.params.key_light_deg)
 
 
 class _WholeScanBackproject(BackprojectStep):
@@ -117,7 +117,7 @@ def _render_split(layout: Layout, scan_id: ScanId) -> dict:
     raycaster = MeshRaycaster(scan.vertices, scan.faces)
     frame_hits(scan.vertices, scan.faces, camera, raycaster)
     built = time.perf_counter()
-    render_scan(scan, camera, RenderParams().shading, raycaster)
+    render_scan(scan, camera, RenderParams().shading, raycaster, key_light_deg=RenderParams().key_light_deg)
     framed = time.perf_counter()
     frame_hits(scan.vertices, scan.faces, camera)
     rasterised = time.perf_counter()

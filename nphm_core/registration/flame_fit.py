@@ -333,10 +333,10 @@ def distance_preview(scan: Scan, fitted: np.ndarray, faces: np.ndarray, max_mm: 
     """Scan and fitted mesh side by side (frontal, canonical frame); the fitted mesh is
     coloured by its distance to the scan, blue 0 to red ``max_mm``."""
     camera = frontal_camera(scan.vertices, RenderParams(width=400, height=400))
-    left = render_scan(scan, camera, shading=0.6).rgb
+    left = render_scan(scan, camera, shading=0.6, key_light_deg=0.0).rgb
     _, distance, _ = closest_points(MeshRaycaster(scan.vertices, scan.faces), fitted)
     colours = distance_colours(distance * MM_PER_CANONICAL_UNIT, max_mm)
-    right = render_scan(Scan(vertices=fitted, faces=faces, vertex_colors=colours), camera, shading=0.5).rgb
+    right = render_scan(Scan(vertices=fitted, faces=faces, vertex_colors=colours), camera, shading=0.5, key_light_deg=0.0).rgb
     return side_by_side(left, right, colour_bar(camera.height, max_mm), labels=["scan", "fit: distance to the scan", ""])
 
 

@@ -94,7 +94,7 @@ def render_mesh(vertices: np.ndarray, faces: np.ndarray, size: int = 256, camera
     if len(faces) == 0:
         return np.zeros((size, size, 3), dtype=np.uint8)
     camera = camera or frontal_camera(vertices, RenderParams(width=size, height=size))
-    return render_scan(Scan(vertices=vertices, faces=faces), camera, shading=1.0).rgb
+    return render_scan(Scan(vertices=vertices, faces=faces), camera, shading=1.0, key_light_deg=0.0).rgb
 
 
 def grid(

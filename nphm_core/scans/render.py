@@ -128,7 +128,7 @@ def screen_faces(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> Scr
 
 
 def render_scan(
-    scan: Scan, camera: Camera, shading: float, raycaster: MeshRaycaster | None = None, key_light_deg: float = 0.0
+    scan: Scan, camera: Camera, shading: float, raycaster: MeshRaycaster | None = None, *, key_light_deg: float
 ) -> Render:
     """Render a scan: its vertex colours, its texture, or grey, times Lambert shading.
 

@@ -237,7 +237,7 @@ def test_a_depth_maps_points_and_mesh_lie_on_the_surface_it_was_rendered_from(to
     mesh = toy_model.mesh(toy_model.identity_codes[0], resolution=33)
     scan = Scan(vertices=np.asarray(mesh.vertices) * 250.0, faces=np.asarray(mesh.faces))  # mm
     camera = frontal_camera(scan.vertices, RenderParams(width=96, height=96))
-    depth = render_scan(scan, camera, shading=0.0).depth
+    depth = render_scan(scan, camera, shading=0.0, key_light_deg=0.0).depth
     observed = DepthMap(depth, camera)
     points = observed.points()
     assert len(points) == int((depth > 0).sum()) > 500

@@ -70,9 +70,9 @@ def test_retried_views_show_the_scans_colours(head, monkeypatch):
 
     monkeypatch.setattr(views, "detect_landmarks", sure_only_of_colours)
     first_camera = frontal_camera(turned.vertices, RenderParams())
-    first = render_scan(turned, first_camera, 0.5)
-    found = views.find_face(lambda: turned, (first, first_camera), RenderParams(), "mediapipe", 0.5, 0.75, True, canonical)
+    first = render_scan(turned, first_camera, 0.5, key_light_deg=0.0)
+    found = views.find_face(lambda: turned, (first, first_camera), RenderParams(), "mediapipe", 0.5, 0.75, True, canonical, mirror=False)
     assert found.facing == "-y" and found.colours
     grey = type(scan)(vertices=turned.vertices, faces=turned.faces)
     with pytest.raises(ScanError, match="24 retried views .*grey; the best scored 0.60"):
-        views.find_face(lambda: grey, (render_scan(grey, first_camera, 1.0), first_camera), RenderParams(), "mediapipe", 0.5, 0.75, True, canonical)
+        views.find_face(lambda: grey, (render_scan(grey, first_camera, 1.0, key_light_deg=0.0), first_camera), RenderParams(), "mediapipe", 0.5, 0.75, True, canonical, mirror=False)

@@ -37,7 +37,7 @@ def ict_render():
         model, albedo, rng.normal(size=model.num_shape), expression, pose, SubjectStyle.random(rng), ScannerParams(vertices=30000), rng
     )
     camera = frontal_camera(scan.vertices, RenderParams())
-    image = render_scan(scan, camera, shading=0.5)
+    image = render_scan(scan, camera, shading=0.5, key_light_deg=0.0)
     return image.rgb, camera.project(truth.landmarks)[0]
 
 
@@ -45,7 +45,7 @@ def ict_render():
 @pytest.mark.parametrize("detector, tolerance_px", [("mediapipe", 8.0), ("dlib", 8.0)])
 def test_detector_finds_the_face_where_the_truth_is(ict_render, detector, tolerance_px):
     rgb, true_pixels = ict_render
-    detection = detect_landmarks(rgb, detector, 0.5)
+    detection = detect_landmarks(rgb, detector, 0.5, mirror=False)
     assert detection.ibug68.shape == (68, 2)
     error = np.linalg.norm(detection.ibug68[LANDMARKS_USED] - true_pixels[LANDMARKS_USED], axis=1)
     assert np.median(error) < tolerance_px
@@ -54,12 +54,12 @@ def test_detector_finds_the_face_where_the_truth_is(ict_render, detector, tolera
 @pytest.mark.parametrize("detector", ["mediapipe", "dlib"])
 def test_no_face_in_a_blank_image(detector):
     with pytest.raises(ScanError, match="no face found"):
-        detect_landmarks(np.full((480, 480, 3), 96, np.uint8), detector, 0.5)
+        detect_landmarks(np.full((480, 480, 3), 96, np.uint8), detector, 0.5, mirror=False)
 
 
 def test_unknown_detector_is_a_clear_error():
     with pytest.raises(ScanError, match="unknown landmark detector 'facepp'"):
-        detect_landmarks(np.zeros((8, 8, 3), np.uint8), "facepp", 0.5)
+        detect_landmarks(np.zeros((8, 8, 3), np.uint8), "facepp", 0.5, mirror=False)
 
 
 def test_mediapipe_finds_the_synthetic_head_in_an_uncoloured_shaded_render():
@@ -74,5 +74,5 @@ def test_mediapipe_finds_the_synthetic_head_in_an_uncoloured_shaded_render():
         ScannerParams(vertices=30000), rng,
     )
     scan.vertex_colors = None
-    image = render_scan(scan, frontal_camera(scan.vertices, RenderParams()), shading=1.0)
-    assert detect_landmarks(image.rgb, "mediapipe", 0.5).ibug68.shape == (68, 2)
+    image = render_scan(scan, frontal_camera(scan.vertices, RenderParams()), shading=1.0, key_light_deg=0.0)
+    assert detect_landmarks(image.rgb, "mediapipe", 0.5, mirror=False).ibug68.shape == (68, 2)

@@ -53,7 +53,7 @@ def test_each_landmark_is_the_mean_of_its_own_and_its_partners_flipped_back(rng,
     found = detect_landmarks(image, "fake", 0.5, mirror=True)
     np.testing.assert_allclose(found.ibug68, 0.5 * (own + truth))
     assert found.confidence == 0.9 and found.raw is own
-    assert detect_landmarks(image, "fake", 0.5).ibug68 is own
+    assert detect_landmarks(image, "fake", 0.5, mirror=False).ibug68 is own
 
 
 def test_a_mirror_without_the_face_or_with_another_one_is_ignored(rng, image, monkeypatch):

@@ -34,7 +34,7 @@ def test_camera_projects_its_own_rays(rng):
 def test_frontal_render_of_a_sphere(fine_sphere):
     scan = _scan(fine_sphere)
     camera = frontal_camera(scan.vertices, RenderParams(width=200, height=200))
-    image = render_scan(scan, camera, shading=1.0)
+    image = render_scan(scan, camera, shading=1.0, key_light_deg=0.0)
     assert image.rgb.shape == (200, 200, 3) and image.rgb.dtype == np.uint8
     centre_depth = image.depth[100, 100]
     # The pixel centre (99.5 offset) is ~on the optical axis: depth = distance - radius.
@@ -49,9 +49,9 @@ def test_frontal_render_of_a_sphere(fine_sphere):
 def test_a_key_light_above_the_camera_lights_a_colourless_sphere_from_the_top(fine_sphere):
     scan = _scan(fine_sphere)
     camera = frontal_camera(scan.vertices, RenderParams(width=200, height=200))
-    headlight = render_scan(scan, camera, shading=1.0).rgb[:, 100, 0].astype(int)
+    headlight = render_scan(scan, camera, shading=1.0, key_light_deg=0.0).rgb[:, 100, 0].astype(int)
     keyed = render_scan(scan, camera, shading=1.0, key_light_deg=30.0).rgb[:, 100, 0].astype(int)
-    seen = np.flatnonzero(render_scan(scan, camera, shading=1.0).depth[:, 100] > 0)
+    seen = np.flatnonzero(render_scan(scan, camera, shading=1.0, key_light_deg=0.0).depth[:, 100] > 0)
     top, bottom = seen[0] + 10, seen[-1] - 10
     assert abs(headlight[top] - headlight[bottom]) <= 2  # symmetric about the optical axis
     assert keyed[top] > keyed[bottom] + 30  # image row 0 is up: the light is above
@@ -67,7 +67,7 @@ def test_vertex_colours_reach_the_image(fine_sphere):
     colours[fine_sphere.vertices[:, 0] > 0] = [0, 0, 255]
     scan = _scan(fine_sphere, colours)
     camera = frontal_camera(scan.vertices, RenderParams(width=100, height=100))
-    rgb = render_scan(scan, camera, shading=0.0).rgb
+    rgb = render_scan(scan, camera, shading=0.0, key_light_deg=0.0).rgb
     assert tuple(rgb[50, 30]) == (255, 0, 0)  # image left = subject's right = -x
     assert tuple(rgb[50, 70]) == (0, 0, 255)
 
@@ -75,7 +75,7 @@ def test_vertex_colours_reach_the_image(fine_sphere):
 def test_backprojected_points_lie_on_the_surface(fine_sphere, rng):
     scan = _scan(fine_sphere)
     camera = frontal_camera(scan.vertices, RenderParams(width=400, height=400))
-    image = render_scan(scan, camera, shading=0.5)
+    image = render_scan(scan, camera, shading=0.5, key_light_deg=0.0)
     raycaster = MeshRaycaster(scan.vertices, scan.faces)
     pixels = rng.uniform(150, 250, size=(68, 2))
     lifted = backproject(raycaster, camera, image.depth, pixels, BackprojectParams(), mm_per_unit=1.0)
@@ -89,7 +89,7 @@ def test_backprojected_points_lie_on_the_surface(fine_sphere, rng):
 def test_silhouette_misses_and_grazing_are_dropped(fine_sphere):
     scan = _scan(fine_sphere)
     camera = frontal_camera(scan.vertices, RenderParams(width=400, height=400))
-    image = render_scan(scan, camera, shading=0.5)
+    image = render_scan(scan, camera, shading=0.5, key_light_deg=0.0)
     raycaster = MeshRaycaster(scan.vertices, scan.faces)
     row = image.depth[200]
     rim = np.flatnonzero(row > 0)[0]
@@ -131,9 +131,9 @@ def test_a_textured_scan_renders_with_its_texture(tmp_path, fine_sphere):
     scan = load_scan(tmp_path / "scan.obj")
     assert scan.texture is not None and scan.uv is not None
     camera = frontal_camera(scan.vertices, RenderParams(width=100, height=100))
-    direct = render_scan(scan, camera, shading=0.0).rgb
+    direct = render_scan(scan, camera, shading=0.0, key_light_deg=0.0).rgb
     save_scan(tmp_path / "baked.ply", scan)
-    baked = render_scan(load_scan(tmp_path / "baked.ply"), camera, shading=0.0).rgb
+    baked = render_scan(load_scan(tmp_path / "baked.ply"), camera, shading=0.0, key_light_deg=0.0).rgb
     for image in (direct, baked):
         assert image[50, 25, 0] > 200 and image[50, 25, 2] < 60
         assert image[50, 75, 2] > 200 and image[50, 75, 0] < 60

@@ -22,8 +22,8 @@ def scanned_head():
     expression, pose = expression_parameters(model, "neutral_open")
     scan, truth = simulate_scan(model, model.vertex_colors, np.zeros(model.num_shape), expression, pose, style, ScannerParams(vertices=40000, yaw_deg=5, pitch_deg=3), rng)
     camera = frontal_camera(scan.vertices, RenderParams())
-    image = render_scan(scan, camera, shading=0.5)
-    points = detect_landmarks(image.rgb, "mediapipe", 0.5).raw
+    image = render_scan(scan, camera, shading=0.5, key_light_deg=0.0)
+    points = detect_landmarks(image.rgb, "mediapipe", 0.5, mirror=False).raw
     return scan, truth, camera, image, points
 
 

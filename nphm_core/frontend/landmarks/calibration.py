@@ -103,7 +103,7 @@ def calibrate_landmarks(model: MorphableModel, render: RenderParams, landmarks: 
             head = Scan(vertices=vertices * MM_PER_METRE, faces=model.faces, vertex_colors=colours)
             camera = frontal_camera(head.vertices, render)
             raycaster = MeshRaycaster(head.vertices, head.faces)
-            view = render_scan(head, camera, render.shading, raycaster, render.key_light_deg)
+            view = render_scan(head, camera, render.shading, raycaster, key_light_deg=render.key_light_deg)
             try:
                 detection = detect_landmarks(view.rgb, landmarks.detector, landmarks.min_confidence, landmarks.mirror)
             except ScanError:

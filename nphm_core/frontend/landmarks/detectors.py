@@ -106,7 +106,7 @@ MIRROR_AGREEMENT = 0.25
 is below this share of the outer eye-corner distance (else it found another face)."""
 
 
-def detect_landmarks(rgb: np.ndarray, detector: str, min_confidence: float, mirror: bool = False) -> Detection:
+def detect_landmarks(rgb: np.ndarray, detector: str, min_confidence: float, mirror: bool) -> Detection:
     """Run ``detector`` on an (H, W, 3) uint8 RGB image; ScanError when no face is found.
 
     With ``mirror``, the detector also runs on the image flipped left to right, and each

@@ -117,7 +117,7 @@ def unturn_pixels(pixels: np.ndarray, turns: int, width: int, height: int) -> np
     return points
 
 
-def detect_turned(rgb: np.ndarray, detector: str, min_confidence: float, mirror: bool = False) -> tuple[Detection, int] | None:
+def detect_turned(rgb: np.ndarray, detector: str, min_confidence: float, mirror: bool) -> tuple[Detection, int] | None:
     """The most confident detection over the quarter turns of ``rgb``, pixels unturned; with
     ``mirror`` only the chosen turn is also detected mirrored (mirroring keeps the
     confidence, which alone chooses the turn)."""
@@ -126,7 +126,7 @@ def detect_turned(rgb: np.ndarray, detector: str, min_confidence: float, mirror:
     for turns in TURNS:
         image = np.ascontiguousarray(np.rot90(rgb, turns))
         try:
-            detection = detect_landmarks(image, detector, min_confidence)
+            detection = detect_landmarks(image, detector, min_confidence, mirror=False)
         except ScanError:
             continue
         if best is None or detection.confidence > best[0].confidence:
@@ -209,7 +209,7 @@ def aim_at_face(
     min_confidence: float,
     confident: float,
     raycaster: MeshRaycaster | None,
-    mirror: bool = False,
+    mirror: bool,
 ) -> FoundFace | None:
     """A confident detection on the view along ``frame`` (:func:`head_on_frame` of
     ``face``), shaded as ``face``'s view was, or None."""
@@ -228,8 +228,8 @@ def render_view(scan: Scan, view: Camera, colours: bool, params: RenderParams, r
     """The scan on ``view`` with its colours (the render stage's shading) or grey, fully
     shaded; cast with ``raycaster`` (many views of one scan) or rasterised (None)."""
     if colours:
-        return render_scan(scan, view, params.shading, raycaster, params.key_light_deg)
-    return render_scan(Scan(vertices=scan.vertices, faces=scan.faces), view, SHADED, raycaster, params.key_light_deg)
+        return render_scan(scan, view, params.shading, raycaster, key_light_deg=params.key_light_deg)
+    return render_scan(Scan(vertices=scan.vertices, faces=scan.faces), view, SHADED, raycaster, key_light_deg=params.key_light_deg)
 
 
 def find_face(
@@ -240,8 +240,8 @@ def find_face(
     min_confidence: float,
     confident: float,
     retry: bool,
-    canonical: np.ndarray | None = None,
-    mirror: bool = False,
+    canonical: np.ndarray | None,
+    mirror: bool,
 ) -> FoundFace:
     """The detection on the render stage's view, or on the best retried view.
 
