@@ -85,7 +85,7 @@ ICT_PROTOCOL := -S data.source=ict -S data.ict_path=$(abspath $(ICT_NPZ)) -S dat
 
 repro-ict: setup
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n ict-protocol $(ICT_PROTOCOL)
-	$(BIN)/python -m stages.export_experiment ict-protocol
+	$(BIN)/python -m tools.export_experiment ict-protocol
 
 # The paper's Table 4 ablations as DVC experiments on the current params (K = 39 with
 # symmetry is the workspace run itself); `dvc exp show --only-changed` compares them.
@@ -94,7 +94,7 @@ ablations: setup
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k12 -S nphm.identity.anchors=12
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k26 -S nphm.identity.anchors=26
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k39-no-symmetry -S nphm.identity.symmetric=false
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python -m stages.ablation_report
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python -m tools.ablation_report
 
 bench: setup
 	$(BIN)/python -m bench.frontend --out bench/results/frontend.json

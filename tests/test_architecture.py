@@ -121,3 +121,14 @@ def test_tests_mirror_the_packages():
     tests = PROJECT_ROOT / "tests"
     for package in LAYERS:
         assert list((tests / package).glob("test_*.py")), f"tests/{package}/ has no tests"
+
+
+def test_no_module_of_a_script_folder_shadows_the_standard_library():
+    """``python tools/code_deps.py`` puts ``tools/`` first on ``sys.path``: a
+    ``tools/inspect.py`` would then stand in for the standard library's ``inspect``
+    everywhere in that process."""
+    import sys
+
+    for folder in ("tools", "stages", "bench"):
+        clashes = [p.name for p in (PROJECT_ROOT / folder).glob("*.py") if p.stem in sys.stdlib_module_names]
+        assert not clashes, f"{folder}/: {clashes} shadow standard library modules"

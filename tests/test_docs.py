@@ -135,7 +135,7 @@ def test_every_documented_block_is_checked(page, language, check, body, monkeypa
 
 def test_the_block_check_fails_on_a_wrong_command(monkeypatch):
     with pytest.raises(SystemExit):
-        check_command([".venv/bin/python", "-m", "stages.head_model", "sample", "out/", "--no-such-flag"], monkeypatch)
+        check_command([".venv/bin/python", "-m", "tools.head_model", "sample", "out/", "--no-such-flag"], monkeypatch)
     with pytest.raises(AssertionError, match="no stage"):
         check_command([".venv/bin/dvc", "repro", "rendr"], monkeypatch)
     with pytest.raises(AssertionError, match="not a params.yaml key"):

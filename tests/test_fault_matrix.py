@@ -44,7 +44,8 @@ from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
-from stages import acquire, backproject, inspect, landmarks, render, rigid_align
+from stages import acquire, backproject, landmarks, render, rigid_align
+from tools import inspect_scan
 
 pytestmark = pytest.mark.slow
 
@@ -270,10 +271,10 @@ def test_a_scan_replaced_under_the_same_name_is_acquired_again(tmp_path):
 
 def test_inspect_takes_folder_names_says_why_a_subject_folder_failed_and_refuses_unknown_scans(folder_run, capsys):
     root = ["--root", str(folder_run.root)]
-    inspect.main(["Zoë Smith/neutral open", *root])  # the folder's own name: its safe id is inspected
+    inspect_scan.main(["Zoë Smith/neutral open", *root])  # the folder's own name: its safe id is inspected
     assert capsys.readouterr().out.startswith("scan Zoe_Smith/neutral_open")
-    inspect.main(["nothing", *root])
+    inspect_scan.main(["nothing", *root])
     assert "subject nothing: acquire: failed - " in capsys.readouterr().out
     with pytest.raises(SystemExit) as stopped:
-        inspect.main(["nosuch/x", *root])
+        inspect_scan.main(["nosuch/x", *root])
     assert stopped.value.code == 2 and "inspect: no scan 'nosuch/x'" in capsys.readouterr().err

@@ -369,7 +369,7 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     manifest = json.loads((root / "data/sample_sdf/person_0/samples.json").read_text())
     assert manifest["canonical_expression"] == "000"  # position 0 among the subject's folders
     inspected = subprocess.run(
-        [sys.executable, "-m", "stages.inspect", "person_0/001", "--html"], cwd=root, capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "tools.inspect_scan", "person_0/001", "--html"], cwd=root, capture_output=True, text=True, timeout=300
     )
     assert inspected.returncode == 0, inspected.stderr[-2000:]
     assert "arap_refine, from the scan alone" in inspected.stdout and "face_beyond_1mm_share" in inspected.stdout
@@ -475,7 +475,7 @@ def _export_is_read_at_this_topologys_indices(root: Path, out: Path) -> None:
     ones, in NPHM space); its anchors are the trained model's; neutrals.json names each
     subject's canonical expression folder."""
     exported = subprocess.run(
-        [sys.executable, "-m", "stages.export", str(out), "--numbered", "--root", str(root)],
+        [sys.executable, "-m", "tools.export", str(out), "--numbered", "--root", str(root)],
         cwd=root, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert exported.returncode == 0, exported.stderr[-2000:]

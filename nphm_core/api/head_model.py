@@ -255,7 +255,7 @@ class HeadModel:
         folder = Path(folder)
         if not (folder / "model.json").exists():
             raise ParamsError(
-                f"{folder}: no model folder (no model.json); `python -m stages.head_model save <folder>` makes one "
+                f"{folder}: no model folder (no model.json); `python -m tools.head_model save <folder>` makes one "
                 "from a trained project (HeadModel.from_project loads a project's model directly)"
             )
         card_path = folder / "model.json"

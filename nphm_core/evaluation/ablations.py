@@ -72,7 +72,7 @@ def ablation_report(runs: list[AblationRun]) -> str:
         "# Identity ablations (paper Table 4)",
         "",
         "NPHM identity fitted to a single depth map of each held-out neutral scan, per DVC experiment "
-        "(`make ablations`; K = 1 is the global member alone, i.e. NPM). Written by `python -m stages.ablation_report`.",
+        "(`make ablations`; K = 1 is the global member alone, i.e. NPM). Written by `python -m tools.ablation_report`.",
         "",
         "| run | K | symmetry | face L1-Chamfer (mm) | face N.C. | face F@1.5mm | head L1-Chamfer (mm) | paper L1-Chamfer (x1e-2) |",
         "|---|---|---|---|---|---|---|---|",

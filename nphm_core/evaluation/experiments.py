@@ -53,7 +53,7 @@ def export_experiment(root: Path, name: str, destination: Path) -> list[Path]:
         destination / "EXPERIMENT.md",
         (
             f"# DVC experiment `{name}`\n\nCopied from `{ref}` (experiment commit {commit}, run on the code of "
-            f"commit {baseline}) by `python -m stages.export_experiment {name}`.\n"
+            f"commit {baseline}) by `python -m tools.export_experiment {name}`.\n"
         ).encode(),
     )
     logger.info("%s: %d files from %s -> %s", name, len(written), ref, destination)

@@ -18,7 +18,7 @@ import unicodedata
 from pathlib import Path
 
 STAGES = ("acquire", "render", "landmarks", "backproject", "rigid_align", "flame_fit", "arap_refine")
-"""Per-scan stages in pipeline order; ``stages.inspect`` walks them (later stages add themselves)."""
+"""Per-scan stages in pipeline order; ``tools.inspect_scan`` walks them (later stages add themselves)."""
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -115,7 +115,7 @@ class Layout:
         return self.root / "previews" / "inspect" / f"{scan.subject}_{scan.expression}.png"
 
     def scan_viewer(self, scan: ScanId) -> Path:
-        """``stages.inspect --html``: the scan, its landmarks and fits in 3D, beside its contact sheet."""
+        """``tools.inspect_scan --html``: the scan, its landmarks and fits in 3D, beside its contact sheet."""
         return self.contact_sheet(scan).with_suffix(".html")
 
     # scan_manifest ------------------------------------------------------------------------

@@ -97,7 +97,7 @@ def arap_distances(layout: Layout, topology, scan_id: ScanId, frame: ScanFrame) 
 
 def scan_quality(layout: Layout, scan_id: ScanId, subdivisions: int) -> dict[str, dict[str, float]]:
     """The figures from the scan alone for one scan, per registration stage that has it done
-    (the same as in the stages' metrics, for ``stages.inspect``)."""
+    (the same as in the stages' metrics, for ``tools.inspect_scan``)."""
     quality: dict[str, dict[str, float]] = {}
     if not layout.flame_mesh(scan_id).exists():
         return quality

@@ -1,4 +1,4 @@
-"""One scan in 3D (``stages.inspect <scan> --html``): the raw scan in its colours, its
+"""One scan in 3D (``tools.inspect_scan <scan> --html``): the raw scan in its colours, its
 landmarks (as detected, and moved onto the template's convention), the FLAME-format fit
 and the registration, coloured by its distance to the scan with a mm colour bar.
 

@@ -33,7 +33,7 @@ from nphm_core.models.marching import extract_mesh_dense
 from nphm_core.pipeline.errors import ParamsError, ScanError
 from nphm_core.scans.render import RenderParams, frontal_camera, render_scan
 from nphm_core.scans.scan_io import Scan, load_scan
-from stages import head_model
+from tools import head_model
 
 
 @pytest.fixture(scope="module")
@@ -193,7 +193,7 @@ def test_the_cli_round_trips_a_model_folder_copied_elsewhere(toy_model, tmp_path
         assert stopped.value.code == 2 and err.count("\n") == 1 and ("10,000 heads" in err or "2 to 1024 lattice points" in err)
     with pytest.raises(SystemExit) as stopped:
         head_model.main(["--model-dir", str(tmp_path / "no_model"), "sample", str(out / "none")])
-    assert stopped.value.code == 2 and "`python -m stages.head_model save <folder>` makes one" in capsys.readouterr().err
+    assert stopped.value.code == 2 and "`python -m tools.head_model save <folder>` makes one" in capsys.readouterr().err
 
 
 def test_the_documented_example_runs_as_written(toy_model, tmp_path, monkeypatch):

@@ -1,4 +1,4 @@
-"""``stages.inspect --html``'s page on a small made-up scan: every layer is there in the scan's
+"""``tools.inspect_scan --html``'s page on a small made-up scan: every layer is there in the scan's
 own frame, and headless chromium draws it from file:// with no request beyond the page."""
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ from nphm_core.pipeline.params import ExecutorParams
 from nphm_core.pipeline.runner import run_stage
 from nphm_core.scans.inspect import StageSummary, contact_sheet
 from nphm_core.scans.previews import save_png
-from stages import inspect
+from tools import inspect_scan
 
 
 def _work_ok(scan):
@@ -24,7 +24,7 @@ def test_inspect_lists_outputs_failures_and_writes_a_contact_sheet(tmp_path, cap
     save_png(layout.preview("render", scan), np.full((40, 60, 3), 200, np.uint8))
     run_stage("render", layout, _work_ok, "fp", ExecutorParams(workers=1), upstream="acquire")
     run_stage("landmarks", layout, _work_fail, "fp", ExecutorParams(workers=1), upstream="render")
-    inspect.main([str(scan), "--root", str(tmp_path)])
+    inspect_scan.main([str(scan), "--root", str(tmp_path)])
     out = capsys.readouterr().out
     assert "acquire: ok" in out and "answer: 42" in out
     assert "data/acquire/000/neutral_open/scan.ply  (2.0 KiB)" in out

@@ -1,7 +1,7 @@
 """Export the registrations in the NPHM release's layout, and the template model as FLAME
 files, for the reference tooling and other people's code:
 
-    python -m stages.export <out> [--numbered]
+    python -m tools.export <out> [--numbered]
 
 writes ``<out>/<subject>/<expression>/{scan.ply, flame.ply, registration.ply, s.npy, R.npy,
 t.npy}`` (meshes in NPHM space, ``x_nphm = s * x_raw @ R.T + t``), ``<out>/ids.json`` and
@@ -44,7 +44,7 @@ def _neutrals(layout: Layout, params_path: Path) -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m stages.export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m tools.export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("out", type=Path, help="folder to write the tree into")
     parser.add_argument("--numbered", action="store_true", help="name folders 000, 001, ... (the reference code parses numbers)")
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root")

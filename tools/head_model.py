@@ -2,12 +2,12 @@
 random heads, mesh a training subject (with an expression), interpolate two identities,
 transfer an expression onto another head, fit the model to your own scans of a person.
 
-    python -m stages.head_model save my_model/              # from this project's data/
-    python -m stages.head_model sample out/ --count 8 --model-dir my_model/
-    python -m stages.head_model mesh out/ --identity 003 --expression 001/smile --resolution 256
-    python -m stages.head_model interpolate out/ --identity 000 --to 003 --steps 5
-    python -m stages.head_model transfer out/ --expression 001/smile --identity 003
-    python -m stages.head_model fit out/ person/ --units auto --mode joint
+    python -m tools.head_model save my_model/              # from this project's data/
+    python -m tools.head_model sample out/ --count 8 --model-dir my_model/
+    python -m tools.head_model mesh out/ --identity 003 --expression 001/smile --resolution 256
+    python -m tools.head_model interpolate out/ --identity 000 --to 003 --steps 5
+    python -m tools.head_model transfer out/ --expression 001/smile --identity 003
+    python -m tools.head_model fit out/ person/ --units auto --mode joint
 
 Meshes go to ``<out>/*.ply`` (canonical frame, NPHM units), the codes of each to
 ``<out>/codes.json``, renders of them all to ``<out>/sheet.png``, each captioned with what
@@ -51,7 +51,7 @@ HTML_HELP = "also write heads.html: the heads in 3D side by side, one shared cam
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m stages.head_model", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+        prog="python -m tools.head_model", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
         allow_abbrev=False,
     )  # fmt: skip
     parser.add_argument("--model-dir", type=Path, help="a model folder (from `save`); default: this project's trained model")

@@ -3,7 +3,7 @@ the registration's quality from the scan alone, and one contact-sheet PNG of the
 previews (the registration previews are heat maps of the distance to the scan, in mm);
 with ``--html``, a page that shows the scan, its landmarks and fits in 3D, offline.
 
-    python -m stages.inspect 000/neutral_open [--html]
+    python -m tools.inspect_scan 000/neutral_open [--html]
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from nphm_core.scans.viewer import ViewerError
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m stages.inspect", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m tools.inspect_scan", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("scan", help="<subject>/<expression> (the folder names or their safe ids; <subject>/- for a subject folder that failed)")
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root")
     parser.add_argument(
