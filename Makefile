@@ -64,37 +64,22 @@ repro: setup
 check-repro: repro
 	$(BIN)/python -m tools.check_repro
 
-ICT_NPZ := ../shared/data/ict-facekit/ict_facekit_light.npz
+# The kit's file, as params.yaml names it (data.ict_path), for the benchmarks that need it.
+ICT_NPZ := $(shell awk '$$1 == "ict_path:" {print $$2}' params.yaml)
 
-# The realistic protocol: ICT-FaceKit heads, 34 training and 6 held-out subjects, 5
-# expressions each, networks at the paper's code sizes with narrower members, trained
-# and evaluated end to end in about two hours on 2 CPU cores. It runs as a DVC experiment
-# in a temporary copy (`dvc exp show` lists it; `dvc exp apply ict-protocol` brings it
-# into the workspace); its params, metrics and report are then copied to reports/ict-protocol/.
-# The experiment runs in .dvc/tmp/exps/, so the kit's path is made absolute here.
-ICT_PROTOCOL := -S data.source=ict -S data.ict_path=$(abspath $(ICT_NPZ)) -S data.subjects=40 -S split.held_out=6 \
-	-S 'data.expressions=[neutral_open,smile,brow_raise,mouth_open,jaw_left]' \
-	-S nphm.identity.hidden=128 -S nphm.identity.global_dim=64 -S nphm.identity.local_dim=32 \
-	-S npm.identity.hidden=384 -S nphm.expression.hidden=256 -S npm.expression.hidden=256 \
-	-S imface.expression.hidden=256 \
-	-S train_identity.optimiser.steps=2000 -S train_identity.optimiser.halve_every=700 \
-	-S train_identity.batch_subjects=8 -S train_expression.optimiser.steps=2000 \
-	-S train_expression.optimiser.halve_every=700 -S train_expression.batch_scans=16 \
-	-S evaluate.fit.identity_steps=200 -S evaluate.fit.expression_steps=300 \
-	-S evaluate.fit.batch_points=1000
-
+# The realistic protocol (experiments/ict-protocol.yaml): ICT-FaceKit heads trained and
+# evaluated end to end as a DVC experiment in a temporary copy (`dvc exp show` lists it;
+# `dvc exp apply ict-protocol` brings it into the workspace); its params, metrics and
+# report are then copied to reports/ict-protocol/. A killed run continues where it stopped.
 repro-ict: setup
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n ict-protocol $(ICT_PROTOCOL)
+	$(BIN)/python -m tools.experiments experiments/ict-protocol.yaml
 	$(BIN)/python -m tools.export_experiment ict-protocol
 
-# The paper's Table 4 ablations as DVC experiments on the current params (K = 39 with
-# symmetry is the workspace run itself); `dvc exp show --only-changed` compares them.
+# The paper's Table 4 ablations (experiments/ablations.yaml) as DVC experiments on the
+# current params; `dvc exp show --only-changed` compares them.
 ablations: setup
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n npm-k1 -S nphm.identity.anchors=1 -S nphm.identity.symmetric=false
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k12 -S nphm.identity.anchors=12
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k26 -S nphm.identity.anchors=26
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp -n k39-no-symmetry -S nphm.identity.symmetric=false
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python -m tools.ablation_report
+	$(BIN)/python -m tools.experiments experiments/ablations.yaml
+	$(BIN)/python -m tools.ablation_report
 
 bench: setup
 	$(BIN)/python -m bench.frontend --out bench/results/frontend.json

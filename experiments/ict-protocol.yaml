@@ -1,0 +1,32 @@
+# The realistic protocol: ICT-FaceKit heads, 34 training and 6 held-out subjects, 5
+# expressions each, networks at the paper's code sizes with narrower members, trained and
+# evaluated end to end in about two hours on 2 CPU cores.
+#
+#   make repro-ict      # = python -m tools.experiments experiments/ict-protocol.yaml,
+#                       #   then python -m tools.export_experiment ict-protocol
+#
+# Each top-level key is one DVC experiment (`dvc exp run --temp -n <key>`); its entries are
+# the params it sets over params.yaml, as dotted keys. Params that name files outside the
+# project (data.ict_path) are given to the experiment as absolute paths, since it runs in a
+# copy under .dvc/tmp/exps/.
+ict-protocol:
+  data.source: ict
+  data.subjects: 40
+  split.held_out: 6
+  data.expressions: [neutral_open, smile, brow_raise, mouth_open, jaw_left]
+  nphm.identity.hidden: 128
+  nphm.identity.global_dim: 64
+  nphm.identity.local_dim: 32
+  npm.identity.hidden: 384
+  nphm.expression.hidden: 256
+  npm.expression.hidden: 256
+  imface.expression.hidden: 256
+  train_identity.optimiser.steps: 2000
+  train_identity.optimiser.halve_every: 700
+  train_identity.batch_subjects: 8
+  train_expression.optimiser.steps: 2000
+  train_expression.optimiser.halve_every: 700
+  train_expression.batch_scans: 16
+  evaluate.fit.identity_steps: 200
+  evaluate.fit.expression_steps: 300
+  evaluate.fit.batch_points: 1000
