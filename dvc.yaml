@@ -507,6 +507,7 @@ stages:
       - nphm_core/evaluation/report.py
       - nphm_core/evaluation/scan_pages.py
       - nphm_core/evaluation/tune_pca.py
+      - nphm_core/evaluation/uncertainty.py
       - nphm_core/frontend/alignment.py
       - nphm_core/frontend/backproject.py
       - nphm_core/frontend/config.py
@@ -918,6 +919,7 @@ stages:
       - nphm_core/evaluation/report.py
       - nphm_core/evaluation/scan_pages.py
       - nphm_core/evaluation/tune_pca.py
+      - nphm_core/evaluation/uncertainty.py
       - nphm_core/frontend/alignment.py
       - nphm_core/frontend/backproject.py
       - nphm_core/frontend/config.py

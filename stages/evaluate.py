@@ -66,9 +66,11 @@ def main(argv: list[str] | None = None) -> None:
         "evaluate", layout, step, stage_fingerprint, context.base.executor,
         items=items, skipped=skipped + unresolved, record_path=lambda subject: layout.subject_record("evaluate", subject),
     )  # fmt: skip
-    metrics = evaluate_metrics(report, params.methods)
+    metrics = evaluate_metrics(report, params.methods, context.base.seed)
     origin = provenance(layout.root, context.params_path, context.base.threads)
-    write_report(layout, metrics, report, params.methods, [s.subject for s in held_out], regularisation, origin)
+    write_report(
+        layout, metrics, report, params.methods, [s.subject for s in held_out], regularisation, origin, context.base.seed
+    )
     finish(context, report, metrics)
 
 

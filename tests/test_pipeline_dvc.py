@@ -407,8 +407,10 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
     assert set(evaluation) == {"identity", "expression", "head"}
     assert set(evaluation["head"]) == {"identity", "expression"}
     for table in (evaluation["identity"], evaluation["expression"], *evaluation["head"].values()):
-        assert set(table) == methods and all(set(row) == keys for row in table.values())
+        assert set(table) == methods and all(set(row) == {*keys, "chamfer_l1_mm_ci95"} for row in table.values())
         assert all(row["chamfer_l1_mm"] > 0 for row in table.values()), table
+        # one held-out person: the bootstrap over people has nothing to resample
+        assert all(row["chamfer_l1_mm_ci95"] == [row["chamfer_l1_mm"]] * 2 for row in table.values()), table
     report = (root / "reports/evaluation.md").read_text()
     assert "paper Table 2" in report and "NPHM better than NPM" in report and "person_3" in report
     assert (root / "reports/evaluation.png").exists()

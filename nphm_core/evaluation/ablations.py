@@ -67,6 +67,10 @@ def _cell(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f}"
 
 
+def _interval(bounds: list[float] | None) -> str:
+    return "-" if bounds is None else f"[{bounds[0]:.3f}, {bounds[1]:.3f}]"
+
+
 def ablation_report(runs: list[AblationRun]) -> str:
     lines = [
         "# Identity ablations (paper Table 4)",
@@ -74,18 +78,19 @@ def ablation_report(runs: list[AblationRun]) -> str:
         "NPHM identity fitted to a single depth map of each held-out neutral scan, per DVC experiment "
         "(`make ablations`; K = 1 is the global member alone, i.e. NPM). Written by `python -m tools.ablation_report`.",
         "",
-        "| run | K | symmetry | face L1-Chamfer (mm) | face N.C. | face F@1.5mm | head L1-Chamfer (mm) | paper L1-Chamfer (x1e-2) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| run | K | symmetry | face L1-Chamfer (mm) | its 95 % interval | face N.C. | face F@1.5mm | head L1-Chamfer (mm) | paper L1-Chamfer (x1e-2) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for run in runs:
         paper = PAPER_TABLE4.get((run.anchors, run.symmetric))
         lines.append(
             f"| {run.name} | {run.anchors} | {'yes' if run.symmetric else 'no'} | {_cell(run.face.get('chamfer_l1_mm'))} | "
+            f"{_interval(run.face.get('chamfer_l1_mm_ci95'))} | "
             f"{_cell(run.face.get('normal_consistency'))} | {_cell(run.face.get('fscore_1.5mm'))} | {_cell(run.head.get('chamfer_l1_mm'))} | "
             f"{'-' if paper is None else f'{paper:.3f}'} |"
         )
     if not runs:
-        lines.append("| (no experiment with an evaluation yet: run `make ablations`) | | | | | | | |")
+        lines.append("| (no experiment with an evaluation yet: run `make ablations`) | | | | | | | | |")
     return "\n".join(lines) + "\n"
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from nphm_core.evaluation.uncertainty import mean_interval
 from nphm_core.pipeline.layout import ScanId
 from nphm_core.pipeline.runner import StageReport
 
@@ -25,10 +26,17 @@ def evaluation_rows(report: StageReport) -> dict[str, dict[str, list[dict]]]:
     return rows
 
 
-def evaluate_metrics(report: StageReport, methods: list[str]) -> dict:
+def scan_values(rows: dict[str, dict[str, list[dict]]], task: str, method: str, region: str, key: str) -> dict[str, float]:
+    """{scan name: ``key`` of ``region``} over the scans ``method`` fitted in ``task``."""
+    return {row["scan"]: row[region][key] for row in rows[task].get(method, []) if "error" not in row}
+
+
+def evaluate_metrics(report: StageReport, methods: list[str], seed: int) -> dict:
     """``metrics/evaluate.json``: per task and method, the mean over held-out scans of the
-    face-region figures, and under ``head`` the same for the whole head; a method with no
-    successful fit in a task has None values."""
+    face-region figures, with ``chamfer_l1_mm_ci95``, the 95 % interval of that mean by a
+    bootstrap over people (:mod:`~nphm_core.evaluation.uncertainty`, drawn from ``seed``),
+    and under ``head`` the same for the whole head; a method with no successful fit in a
+    task has None values."""
     rows = evaluation_rows(report)
 
     def mean(task: str, method: str, region: str) -> dict:
@@ -37,6 +45,8 @@ def evaluate_metrics(report: StageReport, methods: list[str]) -> dict:
         for key in EVALUATION_KEYS:
             numbers = [row["seconds_per_fit"] if key == "seconds_per_fit" else row[region][key] for row in fitted]
             values[key] = float(np.mean(numbers)) if numbers else None
+        interval = mean_interval(scan_values(rows, task, method, region, "chamfer_l1_mm"), seed)
+        values["chamfer_l1_mm_ci95"] = None if interval is None else [interval.low, interval.high]
         return values
 
     out = {task: {method: mean(task, method, "face") for method in methods} for task in ("identity", "expression")}
@@ -44,3 +54,4 @@ def evaluate_metrics(report: StageReport, methods: list[str]) -> dict:
         task: {method: mean(task, method, "head") for method in methods} for task in ("identity", "expression")
     }
     return out
+

@@ -8,7 +8,8 @@ import logging
 
 import numpy as np
 
-from nphm_core.evaluation.metrics import evaluation_rows
+from nphm_core.evaluation.metrics import evaluation_rows, scan_values
+from nphm_core.evaluation.uncertainty import DRAWS, LEVEL, Interval, difference_interval, person_of
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.config import identity_model_name
 from nphm_core.pipeline.atomic import write_bytes
@@ -57,24 +58,40 @@ def _paper_cell(values: tuple[float, float, float]) -> str:
     return f"{chamfer:.3f} ({chamfer * 1e-2 * MM_PER_CANONICAL_UNIT:.2f} mm) / {normals:.3f} / {fscore:.3f}"
 
 
+def _interval_cell(bounds: list[float] | None) -> str:
+    return "-" if bounds is None else f"[{bounds[0]:.3f}, {bounds[1]:.3f}]"
+
+
 def _table(metrics: dict, paper: dict, methods: list[str]) -> list[str]:
     lines = [
-        "| method | L1-Chamfer (mm) | N.C. | F@1mm | F@1.5mm | F@5mm | paper: L1-Chamfer x1e-2 (mm) / N.C. / F@1.5 |",
-        "|---|---|---|---|---|---|---|",
+        "| method | L1-Chamfer (mm) | its 95 % interval | N.C. | F@1mm | F@1.5mm | F@5mm | paper: L1-Chamfer x1e-2 (mm) / N.C. / F@1.5 |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for method in [m for m in ORDER if m in methods]:
         row = metrics.get(method, {})
         quoted = _paper_cell(paper[method]) if method in paper else "-"
         lines.append(
-            f"| {NAMES[method]} | {_cell(row.get('chamfer_l1_mm'), 3)} | {_cell(row.get('normal_consistency'), 3)} | "
+            f"| {NAMES[method]} | {_cell(row.get('chamfer_l1_mm'), 3)} | {_interval_cell(row.get('chamfer_l1_mm_ci95'))} | "
+            f"{_cell(row.get('normal_consistency'), 3)} | "
             f"{_cell(row.get('fscore_1mm'), 3)} | {_cell(row.get('fscore_1.5mm'), 3)} | {_cell(row.get('fscore_5mm'), 3)} | {quoted} |"
         )
     return lines
 
 
-def ordering_verdict(metrics: dict) -> list[str]:
+def _significance(holds: bool, difference: Interval | None) -> str:
+    if difference is None:
+        return "no scan both fitted"
+    bounds = f"difference {difference.low:+.3f} to {difference.high:+.3f} mm"
+    if not difference.excludes_zero():
+        return f"{bounds}: not significant at {LEVEL:.0%}"
+    return f"{bounds}: significant at {LEVEL:.0%}" if holds else f"{bounds}: significantly the other way"
+
+
+def ordering_verdict(metrics: dict, rows: dict[str, dict[str, list[dict]]], seed: int) -> list[str]:
     """Which of the paper's pairwise orderings (NPHM < NPM < ImFace < Local PCA < Global PCA on
-    L1-Chamfer) hold on the face-region figures of each task."""
+    L1-Chamfer) hold on the face-region figures of each task, and whether each is significant:
+    the 95 % interval of the difference of the two means (paired bootstrap over people,
+    :func:`~nphm_core.evaluation.uncertainty.difference_interval`) excludes zero."""
     lines = []
     for task in ("identity", "expression"):
         chamfer = {m: metrics[task].get(m, {}).get("chamfer_l1_mm") for m in ORDERING}
@@ -88,9 +105,25 @@ def ordering_verdict(metrics: dict) -> list[str]:
                     "the metric's surface samples differ per method)"
                 )
             else:
-                verdict = ("holds" if a < b else "does NOT hold") + f" ({a:.3f} vs {b:.3f} mm)"
+                difference = difference_interval(
+                    scan_values(rows, task, better, "face", "chamfer_l1_mm"),
+                    scan_values(rows, task, worse, "face", "chamfer_l1_mm"),
+                    seed,
+                )
+                verdict = ("holds" if a < b else "does NOT hold") + f" ({a:.3f} vs {b:.3f} mm; {_significance(a < b, difference)})"
             lines.append(f"- {task}: {NAMES[better]} better than {NAMES[worse]}: {verdict}")
     return lines
+
+
+def interval_note(rows: dict[str, dict[str, list[dict]]]) -> str:
+    """What the intervals are, with the number of people they resample."""
+    people = sorted({person_of(row["scan"]) for task in rows.values() for results in task.values() for row in results})
+    return (
+        f"Intervals: {LEVEL:.0%} bootstrap intervals of the mean over held-out scans, resampling the "
+        f"{len(people)} held-out people (each with all their scans) with replacement, {DRAWS} draws; "
+        "an ordering is significant when the interval of the paired difference excludes zero."
+        + (" With this few people the intervals are coarse." if len(people) < 5 else "")
+    )
 
 
 def direction_lines(metrics: dict) -> list[str]:
@@ -162,10 +195,11 @@ def write_report(
     held_out: list[str],
     linear_regularisation: dict[str, float],
     origin: dict,
+    seed: int,
 ) -> None:
     """``reports/evaluation.md`` and its figure; ``linear_regularisation``: the PCA fits'
     ridge weight per model, as chosen by ``tune_pca``; ``origin``: the run's
-    :func:`~nphm_core.pipeline.provenance.provenance`. Wall times stay in the metrics, so that a
+    :func:`~nphm_core.pipeline.provenance.provenance`; ``seed``: the bootstrap's. Wall times stay in the metrics, so that a
     rerun on the same machine writes the same report."""
     rows = evaluation_rows(report)
     failures = [
@@ -193,6 +227,8 @@ def write_report(
         )
         + " (mm^2 per squared coefficient).",
         "",
+        interval_note(rows),
+        "",
         "## Identity (neutral scans; paper Table 2)",
         "",
         *_table(metrics["identity"], PAPER_IDENTITY, methods),
@@ -213,7 +249,7 @@ def write_report(
         "",
         "## The paper's ordering, measured here (face region, L1-Chamfer)",
         "",
-        *ordering_verdict(metrics),
+        *ordering_verdict(metrics, rows, seed),
         "",
         *direction_lines(metrics),
         "The paper's numbers come from 87 training identities at full network size; compare "

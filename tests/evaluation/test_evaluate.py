@@ -12,7 +12,7 @@ import trimesh
 from nphm_core.evaluation.ablations import ablation_report, ablation_runs
 from nphm_core.evaluation.config import EvaluateParams
 from nphm_core.evaluation.evaluate import Reconstruction, ScanTruth, compare, depth_input
-from nphm_core.evaluation.metrics import EVALUATION_KEYS, evaluate_metrics
+from nphm_core.evaluation.metrics import EVALUATION_KEYS, evaluate_metrics, evaluation_rows
 from nphm_core.evaluation.report import PAPER_EXPRESSION, PAPER_IDENTITY, _table, direction_lines, ordering_verdict
 from nphm_core.evaluation.scan_pages import scan_layer, write_scan_page
 from nphm_core.geometry.similarity import Similarity
@@ -126,15 +126,39 @@ def test_metrics_have_the_issue_shape_and_failed_fits_leave_the_rest_filled():
         "canonical_expression": "neutral_open",
     }
     report = StageReport("evaluate", [ItemRecord("000", OK, values=values)])
-    metrics = evaluate_metrics(report, ["nphm", "npm", "global_pca"])
+    metrics = evaluate_metrics(report, ["nphm", "npm", "global_pca"], seed=0)
     assert set(metrics) == {"identity", "expression", "head"}
-    assert all(set(row) == set(EVALUATION_KEYS) for row in metrics["identity"].values())
+    assert all(set(row) == {*EVALUATION_KEYS, "chamfer_l1_mm_ci95"} for row in metrics["identity"].values())
+    assert metrics["identity"]["nphm"]["chamfer_l1_mm_ci95"] == [1.0, 1.0]  # one person: no spread
+    assert metrics["identity"]["npm"]["chamfer_l1_mm_ci95"] is None
     assert metrics["identity"]["nphm"]["chamfer_l1_mm"] == 1.0 and metrics["expression"]["nphm"]["chamfer_l1_mm"] == 2.0
     assert metrics["head"]["identity"]["global_pca"]["chamfer_l1_mm"] == 6.0
     assert metrics["identity"]["npm"]["chamfer_l1_mm"] is None
     json.dumps(metrics)
-    verdict = "\n".join(ordering_verdict(metrics))
+    verdict = "\n".join(ordering_verdict(metrics, evaluation_rows(report), seed=0))
     assert "NPHM better than NPM: not measured" in verdict
+
+
+def test_an_ordering_is_significant_only_when_the_people_agree():
+    """Two people: NPHM beats NPM on both by 1 mm (significant: every draw agrees); NPM and
+    the ImFace-style fit swap per person (not significant)."""
+    scans = {}
+    for person, imface in (("000", 1.5), ("001", 3.5)):
+        for expression in ("neutral_open", "smile"):
+            scans[f"{person}/{expression}"] = {"nphm": _result(1.0), "npm": _result(2.0), "imface": _result(imface)}
+    records = [
+        ItemRecord(person, OK, values={"scans": {k: v for k, v in scans.items() if k.startswith(person)}, "canonical_expression": "neutral_open"})
+        for person in ("000", "001")
+    ]
+    report = StageReport("evaluate", records)
+    methods = ["nphm", "npm", "imface"]
+    metrics = evaluate_metrics(report, methods, seed=0)
+    verdict = "\n".join(ordering_verdict(metrics, evaluation_rows(report), seed=0))
+    assert "expression: NPHM better than NPM: holds (1.000 vs 2.000 mm; difference -1.000 to -1.000 mm: significant at 95%)" in verdict
+    assert "expression: NPM better than ImFace-style (backward): holds (2.000 vs 2.500 mm; difference -1.500 to +0.500 mm: not significant at 95%)" in verdict
+    assert metrics["expression"]["imface"]["chamfer_l1_mm_ci95"] == [1.5, 3.5]
+    table = "\n".join(_table(metrics["expression"], PAPER_EXPRESSION, methods))
+    assert "| ImFace-style (backward) | 2.500 | [1.500, 3.500] |" in table
 
 
 def test_report_quotes_the_papers_imface_rows_in_mm_and_compares_the_directions():
@@ -142,7 +166,7 @@ def test_report_quotes_the_papers_imface_rows_in_mm_and_compares_the_directions(
     row = {"chamfer_l1_mm": 1.5, "normal_consistency": 0.9, "fscore_1mm": 0.5, "fscore_1.5mm": 0.6, "fscore_5mm": 0.9}
     identity = "\n".join(_table({"imface": row}, PAPER_IDENTITY, ["imface"]))
     expression = "\n".join(_table({"imface": row}, PAPER_EXPRESSION, ["imface"]))
-    assert "| ImFace-style (backward) | 1.500 |" in identity
+    assert "| ImFace-style (backward) | 1.500 | - |" in identity
     assert "0.312 (0.78 mm) / 0.971 / 0.883" in identity and "0.321 (0.80 mm) / 0.971 / 0.879" in expression
     metrics = {
         "expression": {"npm": {"chamfer_l1_mm": 1.6}, "imface": {"chamfer_l1_mm": 1.9}},
@@ -156,7 +180,7 @@ def test_report_quotes_the_papers_imface_rows_in_mm_and_compares_the_directions(
 
 def test_ablation_table_reads_dvc_experiments():
     def run(name, anchors, symmetric, chamfer):
-        evaluation = {"identity": {"nphm": {"chamfer_l1_mm": chamfer, "normal_consistency": 0.9, "fscore_1.5mm": 0.8}}}
+        evaluation = {"identity": {"nphm": {"chamfer_l1_mm": chamfer, "chamfer_l1_mm_ci95": [chamfer - 0.1, chamfer + 0.1], "normal_consistency": 0.9, "fscore_1.5mm": 0.8}}}
         evaluation["head"] = {"identity": {"nphm": {"chamfer_l1_mm": 2 * chamfer}}}
         params = {"params.yaml": {"data": {"nphm": {"identity": {"anchors": anchors, "symmetric": symmetric}}}}}
         return {
@@ -179,7 +203,7 @@ def test_ablation_table_reads_dvc_experiments():
         ("workspace", 39, True),
     ]
     table = ablation_report(runs)
-    assert "| k12 | 12 | yes | 1.000 | 0.900 | 0.800 | 2.000 | 0.289 |" in table
+    assert "| k12 | 12 | yes | 1.000 | [0.900, 1.100] | 0.900 | 0.800 | 2.000 | 0.289 |" in table
     assert "| workspace | 39 | yes | 0.800" in table and "0.206 |" in table
 
 
