@@ -2,6 +2,10 @@
 # scan's result when its params, code and upstream result are unchanged, so a killed or
 # partly failed run redoes only what is missing (see nphm_core/pipeline/runner.py). Every
 # command runs the project's interpreter through tools/python, whichever `dvc` started it.
+# Each stage's figures (metrics/<stage>.json) are plain outputs, so that `dvc metrics show`
+# and `dvc exp show` list only the headline figures, one row per method
+# (metrics/headline/<method>.json, written by evaluate); `dvc metrics show
+# metrics/<stage>.json` (or `diff`) gives a stage's own.
 stages:
   # The folder source's scans, listed by a stage that checks each entry before opening it:
   # DVC would hash data.root itself by reading every file, and a FIFO or a link to
@@ -83,7 +87,6 @@ stages:
           persist: true
       - data/ground_truth:
           persist: true
-    metrics:
       - metrics/acquire.json:
           cache: false
 
@@ -128,7 +131,6 @@ stages:
           persist: true
       - previews/render:
           persist: true
-    metrics:
       - metrics/render.json:
           cache: false
 
@@ -177,7 +179,6 @@ stages:
           persist: true
       - previews/landmarks:
           persist: true
-    metrics:
       - metrics/landmarks.json:
           cache: false
 
@@ -228,7 +229,6 @@ stages:
           persist: true
       - previews/backproject:
           persist: true
-    metrics:
       - metrics/backproject.json:
           cache: false
 
@@ -278,7 +278,6 @@ stages:
           persist: true
       - previews/rigid_align:
           persist: true
-    metrics:
       - metrics/rigid_align.json:
           cache: false
 
@@ -340,7 +339,6 @@ stages:
           persist: true
       - previews/flame_fit:
           persist: true
-    metrics:
       - metrics/flame_fit.json:
           cache: false
 
@@ -400,7 +398,6 @@ stages:
           persist: true
       - previews/arap_refine:
           persist: true
-    metrics:
       - metrics/arap_refine.json:
           cache: false
 
@@ -441,7 +438,6 @@ stages:
     outs:
       - data/sample_sdf:
           persist: true
-    metrics:
       - metrics/sample_sdf.json:
           cache: false
 
@@ -490,7 +486,6 @@ stages:
       - nphm.identity.global_distance_sq
     outs:
       - data/train_pca
-    metrics:
       - metrics/train_pca.json:
           cache: false
 
@@ -588,7 +583,6 @@ stages:
     outs:
       - data/tune_pca:
           persist: true
-    metrics:
       - metrics/tune_pca.json:
           cache: false
 
@@ -670,7 +664,6 @@ stages:
           persist: true
       - dvclive/train_identity:
           persist: true
-    metrics:
       - metrics/train_identity.json:
           cache: false
 
@@ -708,7 +701,6 @@ stages:
           persist: true
       - dvclive/train_identity_npm:
           persist: true
-    metrics:
       - metrics/train_identity_npm.json:
           cache: false
 
@@ -772,7 +764,6 @@ stages:
           persist: true
       - dvclive/train_expression:
           persist: true
-    metrics:
       - metrics/train_expression.json:
           cache: false
 
@@ -836,7 +827,6 @@ stages:
           persist: true
       - dvclive/train_expression_npm:
           persist: true
-    metrics:
       - metrics/train_expression_npm.json:
           cache: false
 
@@ -902,7 +892,6 @@ stages:
           persist: true
       - dvclive/train_expression_imface:
           persist: true
-    metrics:
       - metrics/train_expression_imface.json:
           cache: false
 
@@ -999,8 +988,20 @@ stages:
           cache: false
       - reports/evaluation.png:
           cache: false
-    metrics:
       - metrics/evaluate.json:
+          cache: false
+    metrics:
+      - metrics/headline/nphm.json:
+          cache: false
+      - metrics/headline/npm.json:
+          cache: false
+      - metrics/headline/imface.json:
+          cache: false
+      - metrics/headline/global_pca.json:
+          cache: false
+      - metrics/headline/local_pca.json:
+          cache: false
+      - metrics/headline/flame.json:
           cache: false
 
 # One training curve per loss term, titled with the model and the term (unweighted values;

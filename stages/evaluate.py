@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import sys
 
-from nphm_core.evaluation.config import EvaluateParams
+from nphm_core.evaluation.config import METHODS, EvaluateParams
 from nphm_core.evaluation.evaluate import EvaluateStep, model_artifacts_fingerprint
-from nphm_core.evaluation.metrics import evaluate_metrics
+from nphm_core.evaluation.metrics import evaluate_metrics, headline_figures
 from nphm_core.evaluation.report import write_report
 from nphm_core.evaluation.tune_pca import read_regularisation
 from nphm_core.models.config import SampleSdfParams
 from nphm_core.models.sample_sdf import canonical_expressions
+from nphm_core.pipeline.atomic import write_json
 from nphm_core.pipeline.provenance import provenance
 from nphm_core.pipeline.runner import fingerprint, run_stage, scans_by_subject
 from nphm_core.registration.config import FlameFitParams
@@ -71,6 +72,8 @@ def main(argv: list[str] | None = None) -> None:
     write_report(
         layout, metrics, report, params.methods, [s.subject for s in held_out], regularisation, origin, context.base.seed
     )
+    for method in METHODS:  # every one, as dvc.yaml declares them: None for one not fitted
+        write_json(layout.headline_metrics(method), headline_figures(metrics, method))
     finish(context, report, metrics)
 
 

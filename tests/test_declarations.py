@@ -126,3 +126,20 @@ def test_dvc_params_are_the_keys_that_change_the_result(stage):
             assert any(under(key, [name]) for key in listed), f"{stage} reads {name}: not in dvc.yaml"
 
 
+
+
+def test_dvc_metrics_are_the_headline_files_evaluate_writes():
+    """Only the headline rows are DVC metrics (``dvc metrics show`` fits a terminal); each
+    stage's own figures are plain outputs, all of them declared."""
+    from nphm_core.evaluation.config import METHODS
+    from nphm_core.pipeline.layout import Layout
+
+    layout = Layout(PROJECT_ROOT)
+    declared = {name: [next(iter(m)) if isinstance(m, dict) else m for m in entry.get("metrics", [])] for name, entry in stage_entries(DVC_YAML).items()}
+    assert {name: files for name, files in declared.items() if files} == {
+        "evaluate": [layout.headline_metrics(m).relative_to(PROJECT_ROOT).as_posix() for m in METHODS]
+    }
+    for name, entry in stage_entries(DVC_YAML).items():
+        outs = [next(iter(o)) if isinstance(o, dict) else o for o in entry.get("outs", [])]
+        if name != "scan_manifest":
+            assert layout.metrics(name).relative_to(PROJECT_ROOT).as_posix() in outs, name

@@ -76,7 +76,11 @@ def check_dvc(argv: list[str]) -> None:
     parsed = parse_args(argv)
     stages = yaml.safe_load((PROJECT_ROOT / "dvc.yaml").read_text())["stages"]
     for target in getattr(parsed, "targets", None) or []:
-        assert target in stages, f"dvc {argv[0]}: no stage {target!r} in dvc.yaml"
+        if argv[0] in ("metrics", "plots"):  # their targets are files a stage writes
+            declared = {next(iter(o)) if isinstance(o, dict) else o for e in stages.values() for o in e.get("outs", [])}
+            assert target in declared, f"dvc {argv[0]}: no stage writes {target!r}"
+        else:
+            assert target in stages, f"dvc {argv[0]}: no stage {target!r} in dvc.yaml"
     params = yaml.safe_load((PROJECT_ROOT / "params.yaml").read_text())
     for assignment in getattr(parsed, "set_param", None) or []:
         key = assignment.split("=", 1)[0]

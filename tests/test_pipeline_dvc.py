@@ -411,6 +411,12 @@ def test_dvc_repro_through_evaluate_on_a_folder_of_scans_without_ground_truth(tm
         assert all(row["chamfer_l1_mm"] > 0 for row in table.values()), table
         # one held-out person: the bootstrap over people has nothing to resample
         assert all(row["chamfer_l1_mm_ci95"] == [row["chamfer_l1_mm"]] * 2 for row in table.values()), table
+    # `dvc metrics show` lists the headline figures alone, one row per method
+    shown = _run(root, "metrics", "show")
+    assert shown.returncode == 0 and max(len(line) for line in shown.stdout.splitlines()) < 120, shown.stdout
+    headline = json.loads((root / "metrics/headline/nphm.json").read_text())
+    assert headline["identity_face_mm"] == evaluation["identity"]["nphm"]["chamfer_l1_mm"]
+    assert headline["expression_head_mm"] == evaluation["head"]["expression"]["nphm"]["chamfer_l1_mm"]
     report = (root / "reports/evaluation.md").read_text()
     assert "paper Table 2" in report and "NPHM better than NPM" in report and "person_3" in report
     assert (root / "reports/evaluation.png").exists()

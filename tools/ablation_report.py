@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from nphm_core.evaluation.ablations import named_runs, write_ablation_report
+from nphm_core.evaluation.experiments import evaluation_at
 from nphm_core.pipeline.layout import Layout
 
 
@@ -27,9 +28,10 @@ def main(argv: list[str] | None = None) -> None:
     if shown.returncode != 0:
         print(f"ablation_report: dvc exp show failed: {' '.join(shown.stderr.split())[-300:]}", file=sys.stderr)
         raise SystemExit(1)
-    runs = write_ablation_report(Layout(args.root.resolve()), named_runs(json.loads(shown.stdout)))
+    root = args.root.resolve()
+    runs = write_ablation_report(Layout(root), named_runs(json.loads(shown.stdout)), lambda rev: evaluation_at(root, rev))
     logging.getLogger("ablation_report").info(
-        "%d runs -> %s", len(runs), Layout(args.root.resolve()).report_dir() / "ablations.md"
+        "%d runs -> %s", len(runs), Layout(root).report_dir() / "ablations.md"
     )
 
 

@@ -1,13 +1,15 @@
 """The paper's Table 4 (identity ablations over K and symmetry) from DVC experiments.
 
 ``make ablations`` runs each variant as a DVC experiment; this module reads what
-``dvc exp show --json`` reports (params and ``metrics/evaluate.json`` of every
-experiment and of the workspace) and writes ``reports/ablations.md``.
+``dvc exp show --json`` reports (the params and the revision of every experiment and of
+the workspace), each one's ``metrics/evaluate.json`` (a plain output, not a DVC metric:
+read from the revision) and writes ``reports/ablations.md``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 from nphm_core.pipeline.atomic import write_bytes
@@ -27,10 +29,10 @@ class AblationRun:
 
 
 def _runs(node: Any):
-    """Every dict in ``dvc exp show --json`` output that carries params and metrics."""
+    """Every dict in ``dvc exp show --json`` output that carries params."""
     if isinstance(node, dict):
         data = node.get("data")
-        if isinstance(data, dict) and "params" in data and "metrics" in data:
+        if isinstance(data, dict) and "params" in data:
             yield node
         for value in node.values():
             yield from _runs(value)
@@ -39,27 +41,22 @@ def _runs(node: Any):
             yield from _runs(value)
 
 
-def ablation_runs(exp_show: list) -> list[AblationRun]:
-    """The workspace and every experiment with an NPHM identity evaluation, deduplicated by name."""
+def ablation_runs(exp_show: list, evaluation_at: Callable[[str], dict | None]) -> list[AblationRun]:
+    """The workspace and every experiment with an NPHM identity evaluation, deduplicated by
+    name; ``evaluation_at(rev)``: ``metrics/evaluate.json`` at a revision of ``exp_show``
+    (``"workspace"`` for the work tree), None where it has none."""
     runs: dict[str, AblationRun] = {}
     for node in _runs(exp_show):
         data = node["data"]
+        rev = data.get("rev") or node.get("rev")
         try:
             identity = data["params"]["params.yaml"]["data"]["nphm"]["identity"]
-            evaluation = data["metrics"]["metrics/evaluate.json"]["data"]
+            evaluation = evaluation_at(rev) if rev else None
+            face, head = evaluation["identity"]["nphm"], evaluation["head"]["identity"]["nphm"]
         except (KeyError, TypeError):
             continue
-        name = node.get("name") or data.get("rev") or node.get("rev") or "?"
-        runs.setdefault(
-            name,
-            AblationRun(
-                name,
-                int(identity["anchors"]),
-                bool(identity["symmetric"]),
-                evaluation["identity"]["nphm"],
-                evaluation["head"]["identity"]["nphm"],
-            ),
-        )
+        name = node.get("name") or rev or "?"
+        runs.setdefault(name, AblationRun(name, int(identity["anchors"]), bool(identity["symmetric"]), face, head))
     return sorted(runs.values(), key=lambda run: (run.anchors, run.symmetric, run.name))
 
 
@@ -94,8 +91,8 @@ def ablation_report(runs: list[AblationRun]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_ablation_report(layout: Layout, exp_show: list) -> list[AblationRun]:
-    runs = ablation_runs(exp_show)
+def write_ablation_report(layout: Layout, exp_show: list, evaluation_at: Callable[[str], dict | None]) -> list[AblationRun]:
+    runs = ablation_runs(exp_show, evaluation_at)
     write_bytes(layout.report_dir() / "ablations.md", ablation_report(runs).encode())
     return runs
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 import pydantic
 from pydantic import Field
@@ -68,11 +68,16 @@ class EvaluateFitParams(Section):
         return fractions
 
 
+Method = Literal["nphm", "npm", "imface", "global_pca", "local_pca", "flame"]
+METHODS: tuple[str, ...] = get_args(Method)
+"""Every method ``evaluate`` can fit, each with its headline metrics file."""
+
+
 class EvaluateParams(Section):
     """Fitting every model to a single frontal depth map of each held-out scan (paper sec. 5)."""
 
-    methods: list[Literal["nphm", "npm", "imface", "global_pca", "local_pca", "flame"]] = Field(
-        default_factory=lambda: ["nphm", "npm", "imface", "global_pca", "local_pca", "flame"],
+    methods: list[Method] = Field(
+        default_factory=lambda: list(METHODS),
         min_length=1,
         description="Methods to fit and compare.",
     )

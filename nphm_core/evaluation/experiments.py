@@ -5,11 +5,13 @@ the code that made them."""
 
 from __future__ import annotations
 
+import json
 import logging
 import subprocess
 from pathlib import Path
 
 from nphm_core.pipeline.atomic import write_bytes
+from nphm_core.pipeline.layout import Layout
 
 logger = logging.getLogger(__name__)
 
@@ -22,6 +24,19 @@ def _git(root: Path, *args: str) -> bytes:
     if result.returncode != 0:
         raise RuntimeError(f"git {' '.join(args)}: {' '.join(result.stderr.decode(errors='replace').split())}")
     return result.stdout
+
+
+def evaluation_at(root: Path, rev: str) -> dict | None:
+    """``metrics/evaluate.json`` at a revision (an experiment's commit), or in the work tree
+    for ``"workspace"``; None where that revision has none (an experiment that stopped
+    before ``evaluate``)."""
+    path = Layout(root).metrics("evaluate")
+    if rev == "workspace":
+        return json.loads(path.read_text()) if path.exists() else None
+    spec = f"{rev}:{path.relative_to(root).as_posix()}"
+    if subprocess.run(["git", "cat-file", "-e", spec], cwd=root, capture_output=True, check=False).returncode != 0:
+        return None
+    return json.loads(_git(root, "show", spec))
 
 
 def experiment_ref(root: Path, name: str) -> str:

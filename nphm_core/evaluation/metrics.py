@@ -55,3 +55,12 @@ def evaluate_metrics(report: StageReport, methods: list[str], seed: int) -> dict
     }
     return out
 
+
+def headline_figures(metrics: dict, method: str) -> dict[str, float | None]:
+    """The face and whole-head L1-Chamfer (mm) of ``method`` in both tasks, from
+    :func:`evaluate_metrics`; None where it was not fitted."""
+    return {
+        f"{task}_{region}_mm": (figures[task].get(method) or {}).get("chamfer_l1_mm")
+        for region, figures in (("face", metrics), ("head", metrics["head"]))
+        for task in ("identity", "expression")
+    }

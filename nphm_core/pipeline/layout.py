@@ -105,6 +105,10 @@ class Layout:
     def metrics(self, stage: str) -> Path:
         return self.root / "metrics" / f"{stage}.json"
 
+    def headline_metrics(self, method: str) -> Path:
+        """One evaluated method's headline figures, a row of ``dvc metrics show``."""
+        return self.root / "metrics" / "headline" / f"{method}.json"
+
     def preview_dir(self, stage: str) -> Path:
         return self.root / "previews" / stage
 

@@ -179,24 +179,25 @@ def test_report_quotes_the_papers_imface_rows_in_mm_and_compares_the_directions(
 
 
 def test_ablation_table_reads_dvc_experiments():
+    evaluations = {}
+
     def run(name, anchors, symmetric, chamfer):
         evaluation = {"identity": {"nphm": {"chamfer_l1_mm": chamfer, "chamfer_l1_mm_ci95": [chamfer - 0.1, chamfer + 0.1], "normal_consistency": 0.9, "fscore_1.5mm": 0.8}}}
         evaluation["head"] = {"identity": {"nphm": {"chamfer_l1_mm": 2 * chamfer}}}
+        evaluations[name if name == "workspace" else name[:7]] = evaluation
         params = {"params.yaml": {"data": {"nphm": {"identity": {"anchors": anchors, "symmetric": symmetric}}}}}
-        return {
-            "rev": name[:7],
-            "name": name,
-            "data": {"params": params, "metrics": {"metrics/evaluate.json": {"data": evaluation}}},
-        }
+        return {"rev": name if name == "workspace" else name[:7], "name": name, "data": {"params": params, "metrics": {}}}
 
-    # The layout of `dvc exp show --json` (dvc 3): baselines, each with experiment revisions.
+    # The layout of `dvc exp show --json` (dvc 3): baselines, each with experiment revisions;
+    # evaluate.json is read at each revision (a plain output, so not among its metrics).
     shown = [
         {
             **run("workspace", 39, True, 0.8),
-            "experiments": [{"revs": [run("k12", 12, True, 1.0)]}, {"revs": [run("npm-k1", 1, False, 1.4)]}],
+            "experiments": [{"revs": [run("k12", 12, True, 1.0)]}, {"revs": [run("npm-k1", 1, False, 1.4)]}, {"revs": [run("k26", 26, True, 0.9)]}],
         }
     ]
-    runs = ablation_runs(shown)
+    del evaluations["k26"]  # an experiment that stopped before evaluate
+    runs = ablation_runs(shown, evaluations.get)
     assert [(r.name, r.anchors, r.symmetric) for r in runs] == [
         ("npm-k1", 1, False),
         ("k12", 12, True),
@@ -204,7 +205,7 @@ def test_ablation_table_reads_dvc_experiments():
     ]
     table = ablation_report(runs)
     assert "| k12 | 12 | yes | 1.000 | [0.900, 1.100] | 0.900 | 0.800 | 2.000 | 0.289 |" in table
-    assert "| workspace | 39 | yes | 0.800" in table and "0.206 |" in table
+    assert "| workspace | 39 | yes | 0.800 | [0.700, 0.900]" in table and "0.206 |" in table
 
 
 def test_a_held_out_scans_page_titles_each_fit_with_its_face_chamfer(tmp_path):

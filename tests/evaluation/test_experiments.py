@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from nphm_core.evaluation.experiments import experiment_ref, export_experiment
+from nphm_core.evaluation.experiments import evaluation_at, experiment_ref, export_experiment
 
 
 def git(root: Path, *args: str) -> str:
@@ -54,6 +54,14 @@ def test_an_experiments_metrics_and_report_are_copied_with_their_paths(tmp_path)
     assert (out / "reports" / "evaluation.png").read_bytes() == b"\x89PNG\r\n\x1a\n\x00\xff"
     assert experiment in (out / "EXPERIMENT.md").read_text() and baseline in (out / "EXPERIMENT.md").read_text()
     assert (repo / "params.yaml").read_text() == "data: {source: synthetic}\n"  # the workspace is untouched
+
+    # what the ablation report reads of each experiment: its evaluation, at its commit
+    assert evaluation_at(repo, experiment) == {"identity": {}}
+    assert evaluation_at(repo, baseline) is None  # no evaluation at that revision
+    assert evaluation_at(repo, "workspace") is None
+    (repo / "metrics").mkdir(exist_ok=True)
+    (repo / "metrics" / "evaluate.json").write_text('{"identity": {"nphm": {}}}')
+    assert evaluation_at(repo, "workspace") == {"identity": {"nphm": {}}}
 
 
 def test_an_unknown_experiment_name_is_a_lookup_error(tmp_path):
