@@ -122,7 +122,12 @@ def interval_note(rows: dict[str, dict[str, list[dict]]]) -> str:
         f"Intervals: {LEVEL:.0%} bootstrap intervals of the mean over held-out scans, resampling the "
         f"{len(people)} held-out people (each with all their scans) with replacement, {DRAWS} draws; "
         "an ordering is significant when the interval of the paired difference excludes zero."
-        + (" With this few people the intervals are coarse." if len(people) < 5 else "")
+        + (
+            " With this few people an interval is little more than the range of the people's own "
+            "means, and 'significant' says that every held-out person agrees, not that more people would."
+            if len(people) < 5
+            else ""
+        )
     )
 
 
