@@ -57,9 +57,9 @@ def experiment_command(dvc: str, name: str, overrides: dict[str, object], root: 
     """The ``dvc exp run`` command line of one experiment."""
     settings = dict(overrides)
     for key, (switch, reading) in OUTSIDE_PATHS.items():
-        value = Path(str(settings.get(key, _lookup(params, key))))
-        if settings.get(switch, _lookup(params, switch)) == reading and not value.is_absolute():
-            settings[key] = str((root / value).resolve())
+        value = _setting(settings, params, key)
+        if _setting(settings, params, switch) == reading and value is not None and not Path(str(value)).is_absolute():
+            settings[key] = str((root / str(value)).resolve())
     flags = [f"{key}={_flow(value)}" for key, value in settings.items()]
     return [dvc, "exp", "run", "--temp", "-n", name, *(arg for flag in flags for arg in ("-S", flag))]
 
@@ -67,6 +67,13 @@ def experiment_command(dvc: str, name: str, overrides: dict[str, object], root: 
 def _flow(value: object) -> str:
     """A value as ``-S`` takes it: YAML flow style (``[a, b]``, ``true``, ``0.5``)."""
     return yaml.safe_dump(value, default_flow_style=True, width=10_000).strip().removesuffix("...").strip()
+
+
+def _setting(overrides: dict[str, object], params: dict, key: str) -> object:
+    """``key``'s value in the experiment: its override, else params.yaml's, else None."""
+    if key in overrides:
+        return overrides[key]
+    return _lookup(params, key) if _has_key(params, key) else None
 
 
 def _lookup(params: dict, key: str) -> object:

@@ -1,6 +1,13 @@
 """The protocol files and the tool that runs them as DVC experiments."""
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
 from conftest import PROJECT_ROOT
 
@@ -53,3 +60,42 @@ def test_a_bad_protocol_is_refused_in_one_line_naming_the_file(tmp_path, text, m
     with pytest.raises(ParamsError, match=message) as raised:
         read_protocol(path, PARAMS)
     assert str(path) in str(raised.value) and "\n" not in str(raised.value)
+
+
+def test_a_killed_experiment_run_again_continues_after_its_last_finished_stage(tmp_path):
+    """What ``make repro-ict`` relies on: ``dvc exp run --temp`` keeps each finished stage in
+    DVC's run cache, so the same protocol run again restores those stages instead of
+    computing them. A toy DAG: ``first`` counts its runs, ``second`` waits for a flag."""
+    repo, runs, flag = tmp_path / "repo", tmp_path / "first_runs", tmp_path / "go"
+    repo.mkdir()
+    (repo / "params.yaml").write_text("data:\n  subjects: 1\n")
+    (repo / "first.py").write_text(f"open({str(runs)!r}, 'a').write('x')\nopen('one.txt', 'w').write('1')\n")
+    (repo / "second.py").write_text(
+        f"import os, time\nwhile not os.path.exists({str(flag)!r}):\n    time.sleep(0.05)\nopen('two.txt', 'w').write('2')\n"
+    )
+    (repo / "dvc.yaml").write_text(
+        "stages:\n"
+        "  first:\n    cmd: python first.py\n    deps: [first.py]\n    params: [data.subjects]\n    outs: [one.txt]\n"
+        "  second:\n    cmd: python second.py\n    deps: [second.py, one.txt]\n    outs: [two.txt]\n"
+    )
+    (repo / "protocol.yaml").write_text("toy:\n  data.subjects: 2\n")
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
+    for command in (["git", "init", "-q"], [str(Path(sys.executable).with_name("dvc")), "init", "-q"], ["git", "add", "-A"], ["git", "commit", "-qm", "toy"]):
+        subprocess.run(command, cwd=repo, env=env, check=True, capture_output=True, timeout=120)
+    tool = [sys.executable, "-m", "tools.experiments", str(repo / "protocol.yaml"), "--root", str(repo)]
+    env["PYTHONPATH"] = str(PROJECT_ROOT)
+
+    killed = subprocess.Popen(tool, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not (runs.exists() and list((repo / ".dvc" / "cache" / "runs").rglob("*"))) and time.monotonic() < deadline:
+        time.sleep(0.1)  # until `first` is done and in the run cache; `second` is waiting
+    time.sleep(1.0)
+    os.killpg(killed.pid, signal.SIGKILL)
+    killed.wait(timeout=60)
+    assert runs.read_text() == "x" and list((repo / ".dvc" / "cache" / "runs").rglob("*")), "first ran and was cached before the kill"
+
+    flag.write_text("")
+    again = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-2000:]
+    assert runs.read_text() == "x", "the second run restored first from the run cache"
+    assert "toy" in subprocess.run(["git", "for-each-ref", "refs/exps/"], cwd=repo, capture_output=True, text=True).stdout
