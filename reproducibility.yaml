@@ -99,6 +99,22 @@ rules:
     abs: 0.04
     measured: 0.019
     why: "face Chamfer of the other methods' fits (mm)"
+  - match: "evaluate.head.*.chamfer_l1_mm_ci95.*"
+    abs: 0.7
+    measured: 0.09
+    why: "bounds of the whole-head Chamfer's 95 % interval (mm): measured by rerunning tune_pca and evaluate alone under the second kernels from the same upstream data (added after the two-kernel run); there the bounds moved about twice as far as the means (0.045 mm), so the tolerance is twice the mean's"
+  - match: "evaluate.*.npm.chamfer_l1_mm_ci95.*"
+    abs: 0.5
+    measured: 0.0031
+    why: "bounds of NPM's face Chamfer interval (mm): measured by rerunning tune_pca and evaluate alone under the second kernels from the same upstream data (added after the two-kernel run); there the bounds moved about twice as far as the means (0.0015 mm), so the tolerance is twice the mean's"
+  - match: "evaluate.*.imface.chamfer_l1_mm_ci95.*"
+    abs: 0.5
+    measured: 0.0032
+    why: "bounds of the ImFace-style face Chamfer interval (mm): measured by rerunning tune_pca and evaluate alone under the second kernels from the same upstream data (added after the two-kernel run); there the bounds moved about twice as far as the means (0.0012 mm), so the tolerance is twice the mean's"
+  - match: "evaluate.*.chamfer_l1_mm_ci95.*"
+    abs: 0.08
+    measured: 0.0077
+    why: "bounds of the other methods' face Chamfer intervals (mm): measured by rerunning tune_pca and evaluate alone under the second kernels from the same upstream data (added after the two-kernel run); there the bounds moved about twice as far as the means (0.0038 mm), so the tolerance is twice the mean's"
   - match: "evaluate.*.npm.fscore_*"
     abs: 0.07
     measured: 0.034
