@@ -29,6 +29,22 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     items[:] = ordered + quick[len(slow) :]
 
 
+@pytest.fixture(scope="session")
+def synthetic_head():
+    """The synthetic head model of seed 0 (``build_synthetic_head_model``), built once per
+    test process: a build takes ~10 s, and a dozen modules read it (none may change it)."""
+    import dataclasses
+
+    from nphm_core.sources.synthetic_head import build_synthetic_head_model
+
+    model = build_synthetic_head_model(seed=0)
+    for field in dataclasses.fields(model):
+        value = getattr(model, field.name)
+        if isinstance(value, np.ndarray):
+            value.flags.writeable = False  # a test that writes into the shared model fails
+    return model
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)

@@ -43,15 +43,13 @@ from nphm_core.sources.acquire import folder_scan_ids
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan
-from nphm_core.sources.synthetic_head import build_synthetic_head_model
 from stages import acquire, backproject, landmarks, render, rigid_align
 from tools import inspect_scan
 
 pytestmark = pytest.mark.slow
 
 
-def _good_head(rng) -> Scan:
-    model = build_synthetic_head_model(seed=0)
+def _good_head(model, rng) -> Scan:
     expression, pose = expression_parameters(model, "neutral_open")
     scanner = ScannerParams(vertices=20000, yaw_deg=10, pitch_deg=5, translation_mm=20)
     scan, _ = simulate_scan(model, model.vertex_colors, np.zeros(model.num_shape), expression, pose, SubjectStyle.random(rng), scanner, rng)
@@ -81,19 +79,19 @@ def _outputs(layout: Layout, scan: ScanId) -> dict[str, bytes]:
 
 
 @pytest.fixture(scope="module")
-def clean_run(tmp_path_factory):
+def clean_run(tmp_path_factory, synthetic_head):
     """The good scan alone, without any of the faults beside it."""
     root = tmp_path_factory.mktemp("clean")
-    save_scan(root / "scans" / "good" / "neutral_open" / "scan.ply", _good_head(np.random.default_rng(5)))
+    save_scan(root / "scans" / "good" / "neutral_open" / "scan.ply", _good_head(synthetic_head, np.random.default_rng(5)))
     return _run_front_half(root)
 
 
 @pytest.fixture(scope="module")
-def folder_run(tmp_path_factory):
+def folder_run(tmp_path_factory, synthetic_head):
     rng = np.random.default_rng(5)
     root = tmp_path_factory.mktemp("project")
     scans = root / "scans"
-    head = _good_head(rng)
+    head = _good_head(synthetic_head, rng)
 
     def folder(subject: str, expression: str):
         path = scans / subject / expression

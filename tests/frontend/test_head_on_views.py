@@ -16,13 +16,12 @@ from nphm_core.scans.render import RenderParams, frontal_camera, render_scan
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan
-from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 
 @pytest.fixture(scope="module")
-def head():
+def head(synthetic_head):
     """A synthetic head scan facing +z (mm, colours) and its true landmarks."""
-    model = build_synthetic_head_model(seed=0)
+    model = synthetic_head
     rng = np.random.default_rng(3)
     expression, pose = expression_parameters(model, "neutral_open")
     params = ScannerParams(vertices=30000, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, hair=False, holes=0)

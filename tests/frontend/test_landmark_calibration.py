@@ -19,7 +19,6 @@ from nphm_core.scans.scan_io import Scan
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan
-from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 
 def _plane_scan(similarity: Similarity):
@@ -63,8 +62,8 @@ def test_the_calibration_reads_back_and_none_corrects_nothing(rng):
 
 
 @pytest.fixture(scope="module")
-def template():
-    return build_synthetic_head_model(seed=0)
+def template(synthetic_head):
+    return synthetic_head
 
 
 def test_zero_heads_measure_nothing(template):

@@ -62,11 +62,9 @@ def test_unknown_detector_is_a_clear_error():
         detect_landmarks(np.zeros((8, 8, 3), np.uint8), "facepp", 0.5, mirror=False)
 
 
-def test_mediapipe_finds_the_synthetic_head_in_an_uncoloured_shaded_render():
+def test_mediapipe_finds_the_synthetic_head_in_an_uncoloured_shaded_render(synthetic_head):
     """The procedural head reads as a head by its shape alone, not only by its paint."""
-    from nphm_core.sources.synthetic_head import build_synthetic_head_model
-
-    model = build_synthetic_head_model(seed=0)
+    model = synthetic_head
     rng = np.random.default_rng(2)
     expression, pose = expression_parameters(model, "neutral_open")
     scan, _ = simulate_scan(

@@ -7,16 +7,15 @@ import pytest
 from nphm_core.frontend.landmarks import detectors
 from nphm_core.frontend.landmarks.detectors import IBUG68_MIRROR, Detection, detect_landmarks
 from nphm_core.pipeline.errors import ScanError
-from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 WIDTH = 200
 
 
-def test_the_mirror_table_swaps_left_and_right_of_a_symmetric_face():
+def test_the_mirror_table_swaps_left_and_right_of_a_symmetric_face(synthetic_head):
     mirror = np.array(IBUG68_MIRROR)
     assert sorted(mirror.tolist()) == list(range(68))
     np.testing.assert_array_equal(mirror[mirror], np.arange(68))
-    model = build_synthetic_head_model(seed=0)
+    model = synthetic_head
     landmarks = model.landmarks(model.v_template)
     flipped = landmarks[mirror] * [-1.0, 1.0, 1.0]
     face = np.linalg.norm(landmarks[36] - landmarks[45])

@@ -8,12 +8,11 @@ from nphm_core.frontend.config import RigidAlignParams
 from nphm_core.frontend.metrics import pose_rotations
 from nphm_core.geometry.angles import rotation_angle_deg
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
-from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 
 @pytest.fixture(scope="module")
-def model():
-    return build_synthetic_head_model(seed=0)
+def model(synthetic_head):
+    return synthetic_head
 
 
 def _truth(model, turn_deg: float, pose: Rotation) -> dict:

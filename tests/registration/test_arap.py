@@ -10,7 +10,6 @@ from nphm_core.registration.arap_refine import refine, registration_topology
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.flame_fit import ScanTarget
 from nphm_core.scans.morphable import Region
-from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 
 def test_arap_energy_is_zero_for_a_rigid_motion(rng):
@@ -38,8 +37,8 @@ def test_best_rotations_are_proper_and_beat_identity(rng):
     assert arap_energy(rest, deformed, rotations, edges) <= arap_energy(rest, deformed, identity, edges)
 
 
-def test_refinement_lowers_the_data_term_and_keeps_the_border():
-    model = build_synthetic_head_model(seed=0)
+def test_refinement_lowers_the_data_term_and_keeps_the_border(synthetic_head):
+    model = synthetic_head
     topology = registration_topology(model, 1)
     assert topology.face_mask.sum() > (model.vertex_regions == Region.FACE).sum()
     rng = np.random.default_rng(0)

@@ -10,12 +10,11 @@ from nphm_core.geometry.units import NPHM_UNITS_PER_METRE
 from nphm_core.registration.config import FlameFitParams
 from nphm_core.registration.flame_fit import ScanTarget, fit_subject, frame_correction
 from nphm_core.scans.morphable import JOINT_NAMES, Region
-from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 
 @pytest.fixture(scope="module")
-def model():
-    return build_synthetic_head_model(seed=0)
+def model(synthetic_head):
+    return synthetic_head
 
 
 def _scans(model, shape, expressions, jaws):

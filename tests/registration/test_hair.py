@@ -11,12 +11,11 @@ from nphm_core.scans.render import RenderParams, frontal_camera, render_scan
 from nphm_core.sources.config import ScannerParams
 from nphm_core.sources.expressions import expression_parameters
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan
-from nphm_core.sources.synthetic_head import build_synthetic_head_model
 
 
 @pytest.fixture(scope="module")
-def scanned_head():
-    model = build_synthetic_head_model(seed=0)
+def scanned_head(synthetic_head):
+    model = synthetic_head
     rng = np.random.default_rng(3)
     style = SubjectStyle(np.ones(3), np.array([40.0, 28.0, 20.0]), 0.055, 7)  # dark hair
     expression, pose = expression_parameters(model, "neutral_open")

@@ -30,8 +30,8 @@ _REQUIRED_EXPRESSIONS = (
 
 
 @pytest.fixture(scope="module")
-def model():
-    return build_synthetic_head_model(seed=0)
+def model(synthetic_head):
+    return synthetic_head
 
 
 def _jaw_pose(angle: float) -> np.ndarray:
