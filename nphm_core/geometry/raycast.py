@@ -4,7 +4,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import open3d as o3d
 
 
 @dataclasses.dataclass
@@ -40,18 +39,23 @@ class MeshRaycaster:
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, face_ids: np.ndarray | None = None) -> None:
         """``face_ids``: (F,) the id each of ``faces`` has in a larger mesh (a culled part of
         it), reported in place of its row; default its row."""
+        # Imported here: open3d takes ~2 s to import (its plotting stack with it), which
+        # every stage process paid at start although most of them never cast a ray.
+        import open3d as o3d
+
         self._face_ids = None if face_ids is None else np.asarray(face_ids, dtype=np.int64)
         self.face_count = len(faces)
+        self._tensor = o3d.core.Tensor
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
+            self._tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+            self._tensor(np.ascontiguousarray(faces, dtype=np.uint32)),
         )
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
         """Cast (N, 3) rays; origins and directions in the mesh's frame."""
         rays = np.concatenate([np.broadcast_to(origins, directions.shape), directions], axis=1)
-        result = self._scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)))
+        result = self._scene.cast_rays(self._tensor(np.ascontiguousarray(rays, dtype=np.float32)))
         t = result["t_hit"].numpy()
         hit = np.isfinite(t)
         face = np.full(len(t), -1, dtype=np.int64)
@@ -69,7 +73,7 @@ class MeshRaycaster:
 def closest_points(raycaster: MeshRaycaster, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest surface point of each of (N, 3) ``points``: (N, 3) positions, (N,) distances,
     (N,) triangle ids."""
-    result = raycaster._scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32)))
+    result = raycaster._scene.compute_closest_points(raycaster._tensor(np.ascontiguousarray(points, dtype=np.float32)))
     closest = result["points"].numpy().astype(np.float64)
     return closest, np.linalg.norm(closest - points, axis=1), raycaster.face_id(result["primitive_ids"].numpy())
 
