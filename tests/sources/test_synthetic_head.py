@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import scipy.sparse
 from scipy.spatial import cKDTree
+from threadpoolctl import threadpool_limits
 
 from nphm_core.frontend.landmarks.ibug import MEDIAPIPE_TO_IBUG68 as _MEDIAPIPE_TO_IBUG68
 from nphm_core.scans.morphable import LANDMARKS_USED, Region, load_model
@@ -40,8 +41,11 @@ def _jaw_pose(angle: float) -> np.ndarray:
     return pose
 
 
-def test_the_build_is_deterministic(model):
-    again = build_synthetic_head_model(seed=0)
+def test_the_build_is_deterministic():
+    """Two builds under the same thread count (the stages pin it: base.threads) are equal
+    to the bit; BLAS sums in another order with another count."""
+    with threadpool_limits(1):
+        model, again = build_synthetic_head_model(seed=0), build_synthetic_head_model(seed=0)
     for name in ("v_template", "faces", "shapedirs", "posedirs", "weights", "landmark_faces",
                  "landmark_bary", "vertex_colors", "vertex_regions", "kintree_parents"):
         assert np.array_equal(getattr(model, name), getattr(again, name)), name
