@@ -6,10 +6,10 @@ from nphm_core.pipeline.stage_metrics import basic_metrics
 from nphm_core.sources.acquire import (
     FolderAcquisition,
     SimulatedAcquisition,
-    build_template_model,
     folder_scan_ids,
     reset_ground_truth,
     simulated_scan_ids,
+    write_template_model,
 )
 from nphm_core.sources.config import DataParams, resolve_path
 from nphm_core.sources.folder_manifest import list_folder_cached
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> None:
     else:
         items = simulated_scan_ids(data)
         work = SimulatedAcquisition(layout, data, seed)
-    build_template_model(data, layout.root, seed).save(layout.template_model())
+    write_template_model(layout, data, seed, context.computation)
     reset_ground_truth(layout, data)
     report = run_stage(
         "acquire", layout, work, fingerprint(data, seed, context.computation), context.base.executor, items=items, skipped=skipped

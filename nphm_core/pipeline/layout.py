@@ -141,6 +141,11 @@ class Layout:
         """FLAME-format model whose mean face defines the canonical frame."""
         return self.stage_dir("acquire") / "template_model.pkl"
 
+    def template_record(self) -> Path:
+        """What the template model was built from (a key and the file's hash), so that an
+        unchanged one is kept rather than built again."""
+        return self.stage_dir("acquire") / "template_model.json"
+
     def ground_truth_dir(self) -> Path:
         return self.root / "data" / "ground_truth"
 

@@ -12,6 +12,8 @@ canonical frame. Simulated sources also write ground truth, apart from the scans
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import logging
 import shutil
 from pathlib import Path
@@ -21,7 +23,7 @@ import numpy as np
 from nphm_core.pipeline.atomic import write_json, write_npz
 from nphm_core.pipeline.errors import ParamsError, ScanError
 from nphm_core.pipeline.layout import Layout, ScanId, safe_name
-from nphm_core.pipeline.runner import FAILED, ItemRecord
+from nphm_core.pipeline.runner import FAILED, ItemRecord, fingerprint
 from nphm_core.scans.morphable import MorphableModel, load_model_cached
 from nphm_core.scans.scan_cleanup import clean_scan
 from nphm_core.scans.scan_io import load_scan, save_scan
@@ -50,6 +52,43 @@ def build_template_model(data: DataParams, root: Path, seed: int) -> MorphableMo
         albedo = paint_albedo(model.v_template, model.landmarks(model.v_template), model.vertex_regions, seed)
         model = dataclasses.replace(model, vertex_colors=albedo)
     return model
+
+
+def write_template_model(layout: Layout, data: DataParams, seed: int, computation: str) -> None:
+    """The source's template model (:func:`build_template_model`) at
+    ``layout.template_model()``, built only when the one there was not built from the same
+    model source, seed and code (``computation``): building the synthetic head takes ~10 s,
+    and every run of ``acquire`` needs the model. Its record,
+    ``layout.template_record()``, holds that key and the file's hash, so a model file
+    replaced or damaged since is built again."""
+    path, record = layout.template_model(), layout.template_record()
+    key = fingerprint(_model_source(layout.root, data), seed, computation)
+    try:
+        kept = json.loads(record.read_text())
+        if kept == {"fingerprint": key, "sha256": _sha256(path)}:
+            return
+    except (OSError, ValueError):
+        pass  # no model yet, or no readable record: build it
+    build_template_model(data, layout.root, seed).save(path)
+    write_json(record, {"fingerprint": key, "sha256": _sha256(path)})
+
+
+def _model_source(root: Path, data: DataParams) -> list[str]:
+    """What the template model is built from: the ICT kit's content, or the synthetic head
+    (the model of the synthetic and folder sources alike)."""
+    if data.source != "ict":
+        return ["synthetic"]
+    kit = resolve_path(root, data.ict_path)
+    files = sorted(p for p in kit.rglob("*") if p.is_file()) if kit.is_dir() else [kit]
+    return ["ict", *(f"{p.relative_to(kit) if kit.is_dir() else p.name}:{_sha256(p)}" for p in files)]
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def reset_ground_truth(layout: Layout, data: DataParams) -> None:
