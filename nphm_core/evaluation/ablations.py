@@ -12,6 +12,7 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
+from nphm_core.evaluation.uncertainty import interval_cell
 from nphm_core.pipeline.atomic import write_bytes
 from nphm_core.pipeline.layout import Layout
 
@@ -64,10 +65,6 @@ def _cell(value: float | None) -> str:
     return "-" if value is None else f"{value:.3f}"
 
 
-def _interval(bounds: list[float] | None) -> str:
-    return "-" if bounds is None else f"[{bounds[0]:.3f}, {bounds[1]:.3f}]"
-
-
 def ablation_report(runs: list[AblationRun]) -> str:
     lines = [
         "# Identity ablations (paper Table 4)",
@@ -82,7 +79,7 @@ def ablation_report(runs: list[AblationRun]) -> str:
         paper = PAPER_TABLE4.get((run.anchors, run.symmetric))
         lines.append(
             f"| {run.name} | {run.anchors} | {'yes' if run.symmetric else 'no'} | {_cell(run.face.get('chamfer_l1_mm'))} | "
-            f"{_interval(run.face.get('chamfer_l1_mm_ci95'))} | "
+            f"{interval_cell(run.face.get('chamfer_l1_mm_ci95'))} | "
             f"{_cell(run.face.get('normal_consistency'))} | {_cell(run.face.get('fscore_1.5mm'))} | {_cell(run.head.get('chamfer_l1_mm'))} | "
             f"{'-' if paper is None else f'{paper:.3f}'} |"
         )

@@ -9,7 +9,7 @@ import logging
 import numpy as np
 
 from nphm_core.evaluation.metrics import evaluation_rows, scan_values
-from nphm_core.evaluation.uncertainty import DRAWS, LEVEL, Interval, difference_interval, person_of
+from nphm_core.evaluation.uncertainty import DRAWS, LEVEL, Interval, difference_interval, interval_cell, person_of
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.config import identity_model_name
 from nphm_core.pipeline.atomic import write_bytes
@@ -58,10 +58,6 @@ def _paper_cell(values: tuple[float, float, float]) -> str:
     return f"{chamfer:.3f} ({chamfer * 1e-2 * MM_PER_CANONICAL_UNIT:.2f} mm) / {normals:.3f} / {fscore:.3f}"
 
 
-def _interval_cell(bounds: list[float] | None) -> str:
-    return "-" if bounds is None else f"[{bounds[0]:.3f}, {bounds[1]:.3f}]"
-
-
 def _table(metrics: dict, paper: dict, methods: list[str]) -> list[str]:
     lines = [
         "| method | L1-Chamfer (mm) | its 95 % interval | N.C. | F@1mm | F@1.5mm | F@5mm | paper: L1-Chamfer x1e-2 (mm) / N.C. / F@1.5 |",
@@ -71,7 +67,7 @@ def _table(metrics: dict, paper: dict, methods: list[str]) -> list[str]:
         row = metrics.get(method, {})
         quoted = _paper_cell(paper[method]) if method in paper else "-"
         lines.append(
-            f"| {NAMES[method]} | {_cell(row.get('chamfer_l1_mm'), 3)} | {_interval_cell(row.get('chamfer_l1_mm_ci95'))} | "
+            f"| {NAMES[method]} | {_cell(row.get('chamfer_l1_mm'), 3)} | {interval_cell(row.get('chamfer_l1_mm_ci95'))} | "
             f"{_cell(row.get('normal_consistency'), 3)} | "
             f"{_cell(row.get('fscore_1mm'), 3)} | {_cell(row.get('fscore_1.5mm'), 3)} | {_cell(row.get('fscore_5mm'), 3)} | {quoted} |"
         )

@@ -35,6 +35,11 @@ class Interval:
         return self.low > 0.0 or self.high < 0.0
 
 
+def interval_cell(bounds: list[float] | None) -> str:
+    """A table cell for an interval's ``[low, high]`` (as the metrics JSON holds it), mm."""
+    return "-" if bounds is None else f"[{bounds[0]:.3f}, {bounds[1]:.3f}]"
+
+
 def _person_sums(values: dict[str, float], people: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """Per person in ``people``: the sum of its scans' values and its scan count."""
     sums = np.zeros(len(people))
