@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from nphm_core.pipeline.errors import ParamsError, ScanError
+from nphm_core.pipeline.errors import ParamsError, ScanError, one_line
 from nphm_core.scans.render import Camera
 from nphm_core.scans.scan_cleanup import clean_scan
 from nphm_core.scans.scan_io import SCAN_SUFFIXES, Scan, load_observation
@@ -172,7 +172,7 @@ def read_observation(path: Path) -> Scan | np.ndarray:
     try:
         points = np.asarray(np.load(path), dtype=np.float64)
     except (OSError, ValueError) as error:
-        raise ScanError(f"{path}: cannot read points ({error})") from None
+        raise ScanError(f"{path}: cannot read points ({one_line(error)})") from None
     if points.ndim != 2 or points.shape[1] != 3 or not len(points) or not np.isfinite(points).all():
         raise ScanError(f"{path}: expected finite (N, 3) points, got {points.shape}")
     return points
