@@ -458,6 +458,7 @@ stages:
       - nphm_core/models/pca_models.py
       - nphm_core/models/registration_regions.py
       - nphm_core/models/sample_sdf.py
+      - nphm_core/models/softplus_mlp.py
       - nphm_core/models/train_identity.py
       - nphm_core/models/train_pca.py
       - nphm_core/models/training.py
@@ -530,6 +531,7 @@ stages:
       - nphm_core/models/pca_models.py
       - nphm_core/models/registration_regions.py
       - nphm_core/models/sample_sdf.py
+      - nphm_core/models/softplus_mlp.py
       - nphm_core/models/train_expression.py
       - nphm_core/models/train_identity.py
       - nphm_core/models/train_pca.py
@@ -612,6 +614,7 @@ stages:
       - nphm_core/models/pca_models.py
       - nphm_core/models/registration_regions.py
       - nphm_core/models/sample_sdf.py
+      - nphm_core/models/softplus_mlp.py
       - nphm_core/models/train_identity.py
       - nphm_core/models/training.py
       - nphm_core/pipeline/atomic.py
@@ -725,6 +728,7 @@ stages:
       - nphm_core/models/identity_network.py
       - nphm_core/models/marching.py
       - nphm_core/models/sample_sdf.py
+      - nphm_core/models/softplus_mlp.py
       - nphm_core/models/train_expression.py
       - nphm_core/models/training.py
       - nphm_core/pipeline/atomic.py
@@ -788,6 +792,7 @@ stages:
       - nphm_core/models/identity_network.py
       - nphm_core/models/marching.py
       - nphm_core/models/sample_sdf.py
+      - nphm_core/models/softplus_mlp.py
       - nphm_core/models/train_expression.py
       - nphm_core/models/training.py
       - nphm_core/pipeline/atomic.py
@@ -852,6 +857,7 @@ stages:
       - nphm_core/models/identity_network.py
       - nphm_core/models/marching.py
       - nphm_core/models/sample_sdf.py
+      - nphm_core/models/softplus_mlp.py
       - nphm_core/models/train_expression.py
       - nphm_core/models/training.py
       - nphm_core/pipeline/atomic.py
@@ -936,6 +942,7 @@ stages:
       - nphm_core/models/pca_models.py
       - nphm_core/models/registration_regions.py
       - nphm_core/models/sample_sdf.py
+      - nphm_core/models/softplus_mlp.py
       - nphm_core/models/train_expression.py
       - nphm_core/models/train_identity.py
       - nphm_core/models/train_pca.py

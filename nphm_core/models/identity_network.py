@@ -35,6 +35,12 @@ Two evaluation paths use the same parameters:
   1e-5 units (0.0025 mm) and gradient difference 5e-4 with 7.3 of 40 members per point;
   1e-4 gives 9e-5 units and 6e-3 with 5.9 members, too close to a 1e-4-unit tolerance.
 
+Training needs the SDF's spatial gradient too (eikonal and normal terms).
+``sdf_and_gradient`` gives the sparse path's value and gradient explicitly, each member's
+by :mod:`~nphm_core.models.softplus_mlp` and the blend's in closed form, so the loss
+is differentiated by one first-order backward instead of autograd's double backward of
+``forward`` (the same arithmetic; ``bench/identity_network.py`` times both).
+
 Both paths project the codes through the code columns of the first and the skip layer once
 per (subject, anchor) instead of concatenating the codes to every point: the same
 arithmetic, done once per anchor rather than once per point. The sparse path adds those
@@ -45,6 +51,7 @@ product cost about a quarter of an evaluation.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 
@@ -54,6 +61,7 @@ import torch.nn.functional as F
 
 from nphm_core.models.anchors import AnchorLayout
 from nphm_core.models.config import IdentityModelParams
+from nphm_core.models.softplus_mlp import softplus_mlp_with_input_gradient
 
 logger = logging.getLogger(__name__)
 
@@ -267,14 +275,28 @@ class IdentityNetwork(torch.nn.Module):
         Returns:
             (B, N) signed distances, NPHM units (negative inside).
         """
-        self._check_points(points, codes)
-        anchors = self.anchor_positions(codes)
-        log_weights = self._log_weights(points, anchors)
-        slot_anchors = torch.cat([anchors, anchors.new_zeros(anchors.shape[0], 1, 3)], dim=1)
-        first_latent, skip_latent = self._latent_projections(codes)
+        slot_anchors, log_weights, first_latent, skip_latent = self._blend_inputs(points, codes)
         if dense:
             return self._dense_sdf(points, slot_anchors, log_weights.softmax(dim=-1), first_latent, skip_latent)
         return self._sparse_sdf(points, slot_anchors, log_weights, first_latent, skip_latent)
+
+    def sdf_and_gradient(self, points: torch.Tensor, codes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sparse-path signed distance and its spatial gradient, without a double backward.
+
+        The same values as ``forward`` and autograd's gradient of it (to float rounding),
+        but the gradient is computed explicitly (``softplus_mlp_with_input_gradient`` per
+        member, the blend's derivative in closed form), so a loss on it is differentiated
+        by one first-order backward.
+
+        Args:
+            points: (B, N, 3) float, canonical frame, NPHM units.
+            codes: (B, D) identity codes, same dtype.
+
+        Returns:
+            sdf (B, N), NPHM units, and d sdf / d x (B, N, 3), both differentiable once
+            with respect to the weights, the codes and the points.
+        """
+        return self._sparse_sdf_and_gradient(points, *self._blend_inputs(points, codes))
 
     def active_members(self, points: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
         """(B, N) int64: members the sparse path evaluates at each point (1..K + 1)."""
@@ -312,6 +334,15 @@ class IdentityNetwork(torch.nn.Module):
         # The sparse path drops members with NaN weights, which would turn NaN into 0.
         if not (torch.isfinite(points).all() and torch.isfinite(codes).all()):
             raise ValueError("points or codes hold non-finite values")
+
+    def _blend_inputs(self, points: torch.Tensor, codes: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """What both paths start from: (B, K + 1, 3) slot anchors (the global member's at
+        the origin), (B, N, K + 1) log blend weights and the code projections."""
+        self._check_points(points, codes)
+        anchors = self.anchor_positions(codes)
+        log_weights = self._log_weights(points, anchors)
+        slot_anchors = torch.cat([anchors, anchors.new_zeros(anchors.shape[0], 1, 3)], dim=1)
+        return slot_anchors, log_weights, *self._latent_projections(codes)
 
     def _log_weights(self, points: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
         """(B, N, K + 1) log blend weights, global member last."""
@@ -382,8 +413,8 @@ class IdentityNetwork(torch.nn.Module):
         member_sdf = member_sdf.view(slots, batch, count).permute(1, 2, 0)
         return (weights * member_sdf).sum(dim=-1)
 
-    def _sparse_sdf(self, points, slot_anchors, log_weights, first_latent, skip_latent) -> torch.Tensor:
-        """Each member MLP on its (point, slot) pairs only; results scatter-added per point.
+    def _sparse_pairs(self, points, slot_anchors, log_weights, first_latent, skip_latent) -> _SparsePairs:
+        """The sparse path's (point, slot) pairs, grouped by member MLP, and their inputs.
 
         Args as ``_dense_sdf``, with (B, N, K + 1) log blend weights instead of weights.
         """
@@ -396,8 +427,8 @@ class IdentityNetwork(torch.nn.Module):
         rows_per_member = torch.bincount(self.slot_member[pair_slot], minlength=self.member_count).tolist()
         flat_point = pair_subject * count + pair_point
         pair_anchors = slot_anchors.reshape(-1, 3).index_select(0, pair_subject * slots + pair_slot)
-        local = points.reshape(-1, 3).index_select(0, flat_point) - pair_anchors
-        local = local * self.slot_sign.index_select(0, pair_slot)
+        pair_sign = self.slot_sign.index_select(0, pair_slot)
+        local = (points.reshape(-1, 3).index_select(0, flat_point) - pair_anchors) * pair_sign
         pair_weights = kept_weights.reshape(-1).index_select(0, flat_point * slots + pair_slot)
         # [p, one-hot of (slot rank, subject)]: times [position columns; code projections]
         # it gives p W + projection of the pair's slot and subject.
@@ -405,24 +436,82 @@ class IdentityNetwork(torch.nn.Module):
         one_hot = F.one_hot(self.slot_rank[pair_slot] * batch + pair_subject, columns).to(local.dtype)
         design = torch.cat([local, one_hot], dim=1)
         first_stack, skip_stack = self._member_stacks(first_latent, skip_latent)
+        return _SparsePairs(
+            rows_per_member, flat_point, pair_slot, pair_sign, local, pair_weights,
+            design.split(rows_per_member), first_stack.unbind(0), skip_stack.unbind(0),
+        )
 
+    def _sparse_sdf(self, points, slot_anchors, log_weights, first_latent, skip_latent) -> torch.Tensor:
+        """Each member MLP on its (point, slot) pairs only; results scatter-added per point.
+
+        Args as ``_dense_sdf``, with (B, N, K + 1) log blend weights instead of weights.
+        """
+        batch, count = points.shape[:2]
+        pairs = self._sparse_pairs(points, slot_anchors, log_weights, first_latent, skip_latent)
         # split/unbind instead of slicing and indexing per member: their backward is one
         # concatenation, not one zero-filled full-size gradient per member.
-        design_parts = design.split(rows_per_member)
-        first_stacks, skip_stacks = first_stack.unbind(0), skip_stack.unbind(0)
         weights = [weight.unbind(0) for weight in self.weights]
         biases = [bias.unbind(0) for bias in self.biases]
         member_sdf = []
-        for member, rows in enumerate(rows_per_member):
+        for member, rows in enumerate(pairs.rows_per_member):
             if rows == 0:
                 continue
+            design = pairs.design[member]
             features = self._member_features(
                 [weight[member] for weight in weights], [bias[member] for bias in biases],
-                design_parts[member] @ first_stacks[member], design_parts[member] @ skip_stacks[member],
+                design @ pairs.first_stacks[member], design @ pairs.skip_stacks[member],
             )
             member_sdf.append(torch.addmm(biases[-1][member], features, weights[-1][member]))
-        weighted = torch.cat(member_sdf).squeeze(1) * pair_weights
-        return points.new_zeros(batch * count).index_add(0, flat_point, weighted).view(batch, count)
+        weighted = torch.cat(member_sdf).squeeze(1) * pairs.weights
+        return points.new_zeros(batch * count).index_add(0, pairs.flat_point, weighted).view(batch, count)
+
+    def _sparse_sdf_and_gradient(
+        self, points, slot_anchors, log_weights, first_latent, skip_latent
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The sparse path's sdf and its spatial gradient, both differentiable once.
+
+        Per pair the member's value f and input gradient come from
+        ``softplus_mlp_with_input_gradient``; the blend's gradient is explicit: with the
+        kept weights w_k = exp(l_k) / sum_kept exp(l_j) and g_k = grad l_k,
+
+            grad sdf = sum_k w_k (grad f_k + f_k g_k) - sdf sum_k w_k g_k.
+
+        Args as ``_sparse_sdf``. Returns (B, N) sdf and (B, N, 3) gradient.
+        """
+        config = self.config
+        batch, count = points.shape[:2]
+        pairs = self._sparse_pairs(points, slot_anchors, log_weights, first_latent, skip_latent)
+        skip = config.skip_layer
+        weights = [weight.unbind(0) for weight in self.weights]
+        biases = [bias.unbind(0) for bias in self.biases]
+        member_sdf, member_gradient = [], []
+        for member, rows in enumerate(pairs.rows_per_member):
+            if rows == 0:
+                continue
+            design = pairs.design[member]
+            first_stack, skip_stack = pairs.first_stacks[member], pairs.skip_stacks[member]
+            hidden_weights = [weight[member] for weight in weights[1:-1]]
+            hidden_weights[skip - 1] = _SKIP_SCALE * hidden_weights[skip - 1][: config.hidden]
+            hidden_biases = [None if layer == skip else biases[layer][member] for layer in range(1, config.layers)]
+            sdf, first_gradient, skip_gradient = softplus_mlp_with_input_gradient(
+                design @ first_stack, design @ skip_stack, hidden_weights, hidden_biases,
+                weights[-1][member], biases[-1][member], skip, config.softplus_beta,
+            )
+            member_sdf.append(sdf)
+            # p enters through the first three design columns of both products.
+            member_gradient.append(first_gradient @ first_stack[:3].T + skip_gradient @ skip_stack[:3].T)
+        pair_sdf = torch.cat(member_sdf).squeeze(1)
+        # p = S (x - a), so grad_x f = S grad_p f and x - a = S p.
+        pair_gradient = torch.cat(member_gradient) * pairs.sign
+        is_local = (pairs.slot < self.anchor_count).to(points.dtype)[:, None]
+        log_weight_gradient = (-2.0 / config.blend_scale) * pairs.local * pairs.sign * is_local
+        weighted = pairs.weights[:, None]
+        sdf = points.new_zeros(batch * count).index_add(0, pairs.flat_point, pair_sdf * pairs.weights)
+        blend_gradient = points.new_zeros(batch * count, 3).index_add(0, pairs.flat_point, weighted * log_weight_gradient)
+        member_terms = weighted * (pair_gradient + pair_sdf[:, None] * log_weight_gradient)
+        gradient = points.new_zeros(batch * count, 3).index_add(0, pairs.flat_point, member_terms)
+        gradient = gradient - sdf[:, None] * blend_gradient
+        return sdf.view(batch, count), gradient.view(batch, count, 3)
 
     def _member_stacks(self, first_latent: torch.Tensor, skip_latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Right-hand sides of the sparse path's design products, one per member MLP.
@@ -471,6 +560,30 @@ class IdentityNetwork(torch.nn.Module):
         return F.softplus(values, beta=self.config.softplus_beta)
 
 
+@dataclasses.dataclass(frozen=True)
+class _SparsePairs:
+    """The sparse path's (point, slot) pairs, P in all, grouped by member MLP."""
+
+    rows_per_member: list[int]
+    """Pairs of each member MLP, in member order (the pairs' order)."""
+    flat_point: torch.Tensor
+    """(P,) int64 index b N + n of each pair's point."""
+    slot: torch.Tensor
+    """(P,) int64 blend slot (K: the global member)."""
+    sign: torch.Tensor
+    """(P, 3) the slot's x-flip S (1 or -1 per axis)."""
+    local: torch.Tensor
+    """(P, 3) member input p = S (x - a)."""
+    weights: torch.Tensor
+    """(P,) renormalised kept blend weights."""
+    design: tuple[torch.Tensor, ...]
+    """Per member, (rows, 3 + S B) [p, one-hot of (slot rank, subject)]."""
+    first_stacks: tuple[torch.Tensor, ...]
+    """Per member, (3 + S B, hidden) right-hand side of layer 0's product."""
+    skip_stacks: tuple[torch.Tensor, ...]
+    """Per member, the skip layer's (3 + S B, hidden) right-hand side."""
+
+
 def _fibonacci_sphere(count: int) -> np.ndarray:
     """(count, 3) float64 near-uniform unit vectors (deterministic)."""
     index = np.arange(count) + 0.5
@@ -484,17 +597,33 @@ def sdf_with_gradient(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Signed distance and its spatial gradient (for the eikonal and normal terms).
 
+    The identity network's sparse path gives both explicitly (``sdf_and_gradient``);
+    the dense path and any other callable go through ``autograd_sdf_with_gradient``.
+
     Args:
         network: the identity network (or a callable with its forward's signature).
-        points: (B, N, 3) canonical frame, NPHM units; a tensor that already requires
-            grad is used as is, otherwise a detached copy is made to require it.
+        points: (B, N, 3) canonical frame, NPHM units.
         codes: (B, D) identity codes.
-        create_graph: keep the gradient's graph so a loss on it can be backpropagated
-            (double backward).
+        create_graph: keep the gradient's graph so a loss on it can be backpropagated.
         dense: use the dense evaluation path.
 
     Returns:
         sdf (B, N) and d sdf / d x (B, N, 3), NPHM units per unit (1 for a true SDF).
+    """
+    if isinstance(network, IdentityNetwork) and not dense:
+        sdf, gradient = network.sdf_and_gradient(points, codes)
+        return sdf, gradient if create_graph else gradient.detach()
+    return autograd_sdf_with_gradient(network, points, codes, create_graph, dense)
+
+
+def autograd_sdf_with_gradient(
+    network, points: torch.Tensor, codes: torch.Tensor, create_graph: bool = True, dense: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``sdf_with_gradient`` by autograd: the gradient of ``network``'s forward, and with
+    ``create_graph`` a double backward for a loss on it (the reference for the explicit path).
+
+    Args as ``sdf_with_gradient``; a ``points`` tensor that already requires grad is used
+    as is, otherwise a detached copy is made to require it.
     """
     if not points.requires_grad:
         points = points.detach().requires_grad_(True)

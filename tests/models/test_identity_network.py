@@ -9,7 +9,7 @@ import torch
 
 from nphm_core.models.anchors import AnchorLayout, choose_anchors
 from nphm_core.models.config import PAPER_IDENTITY, IdentityModelParams
-from nphm_core.models.identity_network import IdentityNetwork, sdf_with_gradient
+from nphm_core.models.identity_network import IdentityNetwork, autograd_sdf_with_gradient, sdf_with_gradient
 
 SMALL = IdentityModelParams(global_dim=16, local_dim=8, hidden=32, layers=4, skip_layer=2, pos_hidden=32)
 TINY = IdentityModelParams(global_dim=4, local_dim=3, hidden=8, layers=3, skip_layer=1, pos_hidden=8)
@@ -222,6 +222,46 @@ def test_eikonal_loss_double_backward_matches_finite_differences(dense):
     codes = random_codes(network, 2, std=0.3).double()
     inputs = tuple(t.requires_grad_(True) for t in (layer_weight, position_weight, points, codes))
     assert torch.autograd.gradcheck(eikonal_loss, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize(("count", "symmetric"), [(0, False), (12, True), (39, False)])
+def test_explicit_gradient_matches_autograd_double_backward(count, symmetric):
+    # The training loss's sdf and gradient terms, their gradients to every parameter,
+    # the codes and the points: the explicit path against autograd on the same sparse forward.
+    network = make_network(SMALL, count, symmetric, moved_anchors=True).double()
+    points = head_points(2, 300, seed=5).double().requires_grad_(True)
+    codes = random_codes(network, 2).double().requires_grad_(True)
+    normals = torch.nn.functional.normalize(torch.randn(2, 300, 3, dtype=torch.float64), dim=-1)
+    leaves = [*network.parameters(), codes, points]
+
+    def loss_and_grads(path):
+        sdf, gradient = path(network, points, codes, create_graph=True)
+        normal_term = (1.0 - torch.nn.functional.cosine_similarity(gradient, normals, dim=-1)).mean()
+        loss = sdf.abs().mean() + (gradient.norm(dim=-1) - 1.0).square().mean() + normal_term
+        grads = torch.autograd.grad(loss, leaves, allow_unused=True)
+        return sdf.detach(), gradient.detach(), grads
+
+    explicit = loss_and_grads(sdf_with_gradient)
+    reference = loss_and_grads(autograd_sdf_with_gradient)
+    torch.testing.assert_close(explicit[0], reference[0], rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(explicit[1], reference[1], rtol=1e-8, atol=1e-10)
+    for explicit_grad, reference_grad in zip(explicit[2], reference[2]):
+        assert (explicit_grad is None) == (reference_grad is None)
+        if reference_grad is not None:
+            torch.testing.assert_close(explicit_grad, reference_grad, rtol=1e-7, atol=1e-9)
+    assert all(grad.abs().max() > 0 for grad in reference[2][-2:])  # codes and points
+
+
+def test_explicit_gradient_passes_gradcheck():
+    network = make_network(TINY, 3, symmetric=True, moved_anchors=True).double()
+    points = head_points(2, 5, seed=3).double().requires_grad_(True)
+    codes = random_codes(network, 2, std=0.3).double().requires_grad_(True)
+
+    def eikonal_loss(points, codes):
+        sdf, gradient = network.sdf_and_gradient(points, codes)
+        return sdf.abs().mean() + (gradient.norm(dim=-1) - 1.0).square().mean()
+
+    assert torch.autograd.gradcheck(eikonal_loss, (points, codes), eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
 @pytest.mark.parametrize(("count", "symmetric"), [(0, False), (39, True), (39, False)])
