@@ -2,16 +2,22 @@
 
 At the paper's size (K = 39 symmetric anchors on the synthetic head template, codes
 64 + 40 x 32, members 4 x 200 with a skip at layer 2), times one training-style step per
-path, forward + eikonal double backward:
+path, forward + the backward of an eikonal loss:
 
-    sdf, grad = sdf_with_gradient(network, points, codes)
+    sdf, grad = <path>(network, points, codes)
     loss = |sdf|.mean() + ((|grad| - 1)^2).mean();  loss.backward()
+
+for three paths: ``sparse`` (what training runs: the explicit gradient of
+``IdentityNetwork.sdf_and_gradient``, one first-order backward), ``sparse_autograd``
+(the previous sparse path: autograd's gradient of the sparse forward and a double
+backward) and ``dense`` (every member everywhere, autograd; the reference's way).
 
 on B subjects x N points (80 % near the outer head surface, N(0, 0.01) around
 area-uniform surface samples; 20 % uniform in the padded bounding box), median over
-repeats after a warm-up, both paths interleaved in one process with torch using all
-cores. Reports points/s, the speedup, the mean active members per point and the largest
-sparse-dense differences of sdf and gradient, for two code scales (the reference's
+repeats after a warm-up, the paths interleaved in one process with torch using all
+cores. Reports points/s, the speedups, the mean active members per point, the largest
+sparse-dense differences of sdf and gradient and those between the two sparse paths
+(sdf, gradient, and the loss's gradients to the weights and codes), for two code scales (the reference's
 initialisation N(0, 0.1 / sqrt(D)) and N(0, 0.1), closer to trained codes), and a sweep
 of the sparse threshold.
 
@@ -35,7 +41,7 @@ import trimesh
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, NPHM_UNITS_PER_METRE
 from nphm_core.models.anchors import choose_anchors
 from nphm_core.models.config import PAPER_IDENTITY, IdentityModelParams
-from nphm_core.models.identity_network import IdentityNetwork, sdf_with_gradient
+from nphm_core.models.identity_network import IdentityNetwork, autograd_sdf_with_gradient, sdf_with_gradient
 from nphm_core.pipeline.atomic import write_json
 from nphm_core.scans.morphable import Region
 from nphm_core.sources.synthetic_head import build_synthetic_head_model
@@ -70,15 +76,46 @@ def sample_points(surface: trimesh.Trimesh, subjects: int, count: int, seed: int
     return torch.from_numpy(np.stack(batches)).float()
 
 
-def training_step(network: IdentityNetwork, points: torch.Tensor, codes: torch.Tensor, dense: bool) -> float:
-    """Seconds for forward + eikonal double backward of one step (gradients to weights and codes)."""
+PATHS = ("sparse", "sparse_autograd", "dense")
+
+
+def eikonal_step(
+    network: IdentityNetwork, points: torch.Tensor, codes: torch.Tensor, path: str
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Forward and backward of one step's loss on ``path`` (gradients to weights and codes); sdf and gradient."""
     network.zero_grad(set_to_none=True)
     codes.grad = None
-    start = time.perf_counter()
-    sdf, gradient = sdf_with_gradient(network, points, codes, create_graph=True, dense=dense)
+    if path == "sparse":
+        sdf, gradient = sdf_with_gradient(network, points, codes, create_graph=True)
+    else:
+        sdf, gradient = autograd_sdf_with_gradient(network, points, codes, create_graph=True, dense=path == "dense")
     loss = sdf.abs().mean() + (gradient.norm(dim=-1) - 1.0).square().mean()
     loss.backward()
+    return sdf.detach(), gradient.detach()
+
+
+def training_step(network: IdentityNetwork, points: torch.Tensor, codes: torch.Tensor, path: str) -> float:
+    """Seconds for one ``eikonal_step``."""
+    start = time.perf_counter()
+    eikonal_step(network, points, codes, path)
     return time.perf_counter() - start
+
+
+def compare_sparse_paths(network: IdentityNetwork, points: torch.Tensor, codes: torch.Tensor) -> dict:
+    """Largest differences between the explicit and the autograd sparse paths: sdf, gradient and loss gradients."""
+    results = {}
+    for path in ("sparse", "sparse_autograd"):
+        sdf, gradient = eikonal_step(network, points, codes, path)
+        grads = [parameter.grad.clone() for parameter in network.parameters() if parameter.grad is not None]
+        results[path] = (sdf, gradient, grads, codes.grad.clone())
+    (sdf, gradient, grads, code_grad), (old_sdf, old_gradient, old_grads, old_code_grad) = results.values()
+    relative = [float((new - old).abs().max() / old.abs().max()) for new, old in zip(grads, old_grads) if old.any()]
+    return {
+        "max_abs_sdf_difference": float((sdf - old_sdf).abs().max()),
+        "max_gradient_difference": float((gradient - old_gradient).norm(dim=-1).max()),
+        "max_relative_weight_gradient_difference": max(relative),
+        "max_relative_code_gradient_difference": float((code_grad - old_code_grad).abs().max() / old_code_grad.abs().max()),
+    }
 
 
 def compare_paths(
@@ -112,13 +149,13 @@ def _angles_deg(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
 
 
 def time_paths(network: IdentityNetwork, points: torch.Tensor, codes: torch.Tensor, repeats: int) -> dict:
-    """Median step seconds of both paths, interleaved so load changes hit both alike."""
-    for dense in (False, True):
-        training_step(network, points, codes, dense)  # warm-up
-    seconds = {"sparse": [], "dense": []}
+    """Median step seconds of every path, interleaved so load changes hit them alike."""
+    for path in PATHS:
+        training_step(network, points, codes, path)  # warm-up
+    seconds = {path: [] for path in PATHS}
     for _ in range(repeats):
-        for name in seconds:
-            seconds[name].append(training_step(network, points, codes, name == "dense"))
+        for path in PATHS:
+            seconds[path].append(training_step(network, points, codes, path))
     point_count = points.shape[0] * points.shape[1]
     median = {name: statistics.median(values) for name, values in seconds.items()}
     return {
@@ -126,6 +163,7 @@ def time_paths(network: IdentityNetwork, points: torch.Tensor, codes: torch.Tens
         "seconds_all": seconds,
         "points_per_second": {name: point_count / value for name, value in median.items()},
         "speedup": median["dense"] / median["sparse"],
+        "speedup_over_sparse_autograd": median["sparse_autograd"] / median["sparse"],
     }
 
 
@@ -148,14 +186,19 @@ def run(subjects: int, point_count: int, repeats: int, seed: int) -> dict:
             variant_config = config.model_copy(update={"sparse_threshold": threshold})
             variant = IdentityNetwork(variant_config, layout, layout.template_positions)
             variant.load_state_dict(network.state_dict())
-            variant_seconds = statistics.median(training_step(variant, points, codes, False) for _ in range(repeats))
+            variant_seconds = statistics.median(training_step(variant, points, codes, "sparse") for _ in range(repeats))
             variant_comparison, _ = compare_paths(variant, points, codes, reference)
             sweep.append(
                 {"sparse_threshold": threshold, "sparse_seconds_per_step": variant_seconds, **variant_comparison}
             )
-        results[name] = {"code_std": float(scale), **timing, **comparison, "threshold_sweep": sweep}
+        explicit_vs_autograd = compare_sparse_paths(network, points, codes)
+        results[name] = {
+            "code_std": float(scale), **timing, **comparison,
+            "sparse_vs_sparse_autograd": explicit_vs_autograd, "threshold_sweep": sweep,
+        }
     return {
-        "benchmark": "identity network, forward + eikonal double backward per step, sparse vs dense",
+        "benchmark": "identity network, forward + backward of an eikonal loss per step: sparse (explicit gradient), "
+        "sparse_autograd (double backward, the previous path) and dense",
         "template": "synthetic head (seed 0), outer surface (face + head regions), NPHM units",
         "anchors": layout.count,
         "member_mlps": network.member_count,
@@ -178,7 +221,7 @@ def run(subjects: int, point_count: int, repeats: int, seed: int) -> dict:
             "torch": torch.__version__,
         },
         "note": (
-            "median step seconds after one warm-up, sparse and dense interleaved; differences are over all points "
+            "median step seconds after one warm-up, the paths interleaved; differences are over all points "
             "of the batch, gradients as vector norm and angle. The speedup exceeds the pair ratio: dense works on "
             "(K + 1) x B N-row tensors (256 MB activations at the defaults), sparse on per-member chunks of a few MB; "
             "on the 2-core benchmark machine batched products ran at ~110 GFLOPS against ~165 for per-member ones, "
@@ -198,8 +241,8 @@ def main() -> None:
     torch.set_num_threads(os.cpu_count())
     results = run(args.subjects, args.points, args.repeats, args.seed)
     write_json(args.out, results)
-    keys = ("points_per_second", "speedup", "mean_active_members_per_point")
-    keys += ("max_abs_sdf_difference", "max_gradient_difference")
+    keys = ("points_per_second", "speedup", "speedup_over_sparse_autograd", "mean_active_members_per_point")
+    keys += ("max_abs_sdf_difference", "max_gradient_difference", "sparse_vs_sparse_autograd")
     summary = {name: {key: values[key] for key in keys} for name, values in results["results"].items()}
     print(json.dumps(summary, indent=2))
 

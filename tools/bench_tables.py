@@ -171,8 +171,8 @@ def registration(results: Results) -> list[str]:
 
 def model(results: Results) -> list[str]:
     """``identity_network.json``: ``anchors``, ``symmetric``, ``config.{layers, hidden}`` and,
-    of ``results.trained_like``, ``code_std``, ``points_per_second.{sparse, dense}``,
-    ``speedup``, ``mean_active_members_per_point``, ``max_abs_sdf_difference`` and
+    of ``results.trained_like``, ``code_std``, ``points_per_second.{sparse, sparse_autograd, dense}``,
+    ``speedup``, ``speedup_over_sparse_autograd``, ``mean_active_members_per_point``, ``max_abs_sdf_difference`` and
     ``max_abs_sdf_difference_mm`` (members: the K anchors and the global one);
     ``marching.json``: ``resolution``, ``evaluations_coarse_to_fine``, ``evaluations_dense``,
     ``evaluation_ratio`` and ``meshes_identical`` (else ``max_vertex_difference``)."""
@@ -190,12 +190,18 @@ def model(results: Results) -> list[str]:
     return [
         *header("", "sparse / coarse-to-fine", "dense", "ratio"),
         row(
-            f"identity network at the paper's size (K = {anchors}{symmetric}, {size}), forward + backward with the eikonal"
-            f" double backward, points/s (codes ~N(0, {code_std:g}))",
+            f"identity network at the paper's size (K = {anchors}{symmetric}, {size}), forward + backward of an eikonal"
+            f" loss, points/s (codes ~N(0, {code_std:g})); sparse: the explicit gradient",
             count(results.number(network, *trained, "points_per_second", "sparse")),
             count(results.number(network, *trained, "points_per_second", "dense")),
             f"{fixed(results.number(network, *trained, 'speedup'), 1)}x ({members} of {anchors + 1} members per point;"
             f" max SDF difference {scientific(difference)} units = {difference_mm:.2g} mm)",
+        ),
+        row(
+            "the same, sparse with autograd's double backward (the previous path), points/s",
+            count(results.number(network, *trained, "points_per_second", "sparse_autograd")),
+            "",
+            f"explicit {fixed(results.number(network, *trained, 'speedup_over_sparse_autograd'), 2)}x faster",
         ),
         row(
             f"marching cubes at {int(results.number(marching, 'resolution'))}^3 of a head SDF, evaluations",
