@@ -92,6 +92,7 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--points", type=int, default=5000, help="points fitted per scan (mesh surface samples); 1000 of them per step")
     fit.add_argument("--resolution", type=int, default=128, help="marching cubes points per axis (at least)")
     fit.add_argument("--seed", type=int, default=0, help="seed of the samples and the point subsets")
+    fit.add_argument("--fixed-pose", action="store_true", help="keep the similarity from the landmarks as it is (default: refined with the codes)")
     fit.add_argument("--html", action="store_true", help=HTML_HELP)
     return parser
 
@@ -120,7 +121,7 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
     )
     fitted = model.fit(
         observations, landmarks=landmarks, units=args.units, mode=args.mode, params=params, points=args.points,
-        resolution=args.resolution, seed=args.seed,
+        resolution=args.resolution, seed=args.seed, refine_pose=not args.fixed_pose,
     )  # fmt: skip
     scans, renders, panels = {}, [], []
     to_scan = fitted.similarity

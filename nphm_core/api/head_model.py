@@ -437,6 +437,7 @@ class HeadModel:
         points: int = 5000,
         resolution: int = 128,
         seed: int = 0,
+        refine_pose: bool = True,
     ) -> FitResult:
         """Fit the model to one person's observations, the first of them the canonical
         (neutral) expression.
@@ -461,6 +462,11 @@ class HeadModel:
             points: most points fitted per observation (meshes: surface samples).
             resolution: of the fitted meshes.
             seed: of the samples and the fits' point subsets.
+            refine_pose: correct the similarity's scale, rotation and translation with
+                the identity code (``joint``: with all codes), so an observation whose
+                landmarks misjudge its size or pose is still fitted at its size; the
+                result's ``similarity`` is the corrected one. False keeps it as given or
+                found.
 
         Raises:
             ScanError: the observations cannot be in the declared units or frame, or no
@@ -489,26 +495,31 @@ class HeadModel:
         if similarity is None and landmarks is not None:
             similarity = self.similarity_from_landmarks(landmarks, units, "observation 0")
         similarity = similarity or Similarity(1.0, np.eye(3), np.zeros(3))
-        canonical = [
-            similarity.apply(sample_points(item, points, seed + index)).astype(np.float32)
-            for index, item in enumerate(items)
-        ]
+        samples = [sample_points(item, points, seed + index) for index, item in enumerate(items)]
+        canonical = [similarity.apply(sample).astype(np.float32) for sample in samples]
         for index, cloud in enumerate(canonical):
             self._check_extent(cloud, f"observation {index}", units)
         params = params or EvaluateFitParams()
-        clouds = [torch.as_tensor(cloud) for cloud in canonical]
         start = self.identity_codes.mean(dim=0)
         codes: list[torch.Tensor | None] = [None]
-        if mode == "joint" and len(clouds) > 1:
+        if mode == "joint" and len(canonical) > 1:
+            clouds = [torch.as_tensor(cloud) for cloud in canonical]
             initial = self.expression_codes.mean(dim=0)
-            joint = fit_jointly(self.identity, self.expression, clouds[0], clouds[1:], start, initial, params, seed)
+            joint = fit_jointly(
+                self.identity, self.expression, clouds[0], clouds[1:], start, initial, params, seed, refine_pose
+            )
             identity = joint.identity
             codes += list(joint.expressions)
+            similarity, canonical = _corrected(similarity, joint.pose, samples, canonical)
         else:
-            identity = fit_identity(self.identity, clouds[0], start, params, seed).code
-            for cloud in clouds[1:]:
+            fitted = fit_identity(self.identity, torch.as_tensor(canonical[0]), start, params, seed, refine_pose)
+            identity = fitted.code
+            similarity, canonical = _corrected(similarity, fitted.pose, samples, canonical)
+            for cloud in canonical[1:]:
                 initial = self.expression_codes.mean(dim=0)
-                codes.append(fit_expression(self.identity, identity, self.expression, cloud, initial, params, seed).code)
+                codes.append(
+                    fit_expression(self.identity, identity, self.expression, torch.as_tensor(cloud), initial, params, seed).code
+                )
         neutral = self.mesh(identity, None, resolution)
         meshes = [neutral if code is None else self.pose(neutral, identity, code) for code in codes]
         residual = [
@@ -539,6 +550,17 @@ class HeadModel:
     def _features(self, identity: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
             return self.identity.identity_features(identity.float()[None])
+
+
+def _corrected(
+    similarity: Similarity, pose: Similarity | None, samples: list[np.ndarray], canonical: list[np.ndarray]
+) -> tuple[Similarity, list[np.ndarray]]:
+    """The raw -> canonical similarity followed by a fitted pose correction, and the
+    observations' samples in it (as given without a correction)."""
+    if pose is None:
+        return similarity, canonical
+    similarity = similarity.then(pose)
+    return similarity, [similarity.apply(sample).astype(np.float32) for sample in samples]
 
 
 def _card_from_project(layout: Layout, model: str) -> dict:

@@ -26,7 +26,14 @@ in the canonical frame, NPHM units. The networks stay fixed; only latent codes m
   with respect to z_ex from the implicit function theorem
   (:func:`canonical_points_with_gradient`), so the iterations are never differentiated.
 
-Both run Adam on the code alone, the learning rate halving at given fractions of the
+- Pose (``refine_pose`` of :func:`fit_identity` and :func:`fit_jointly`): a similarity
+  correction of the observed points fitted with the codes, for observations whose
+  similarity into the canonical frame is only an estimate (from a real scan's landmarks):
+  x' = e^sigma R(omega) (x - c) + c + tau about the points' centroid c, the data term
+  measured in the observation's frame (mean |SDF(x')| / e^sigma), so shrinking the points
+  onto one surface point does not pay.
+
+Both run Adam on the code alone (and the pose), the learning rate halving at given fractions of the
 steps; each step may see a fresh random subset of the points (``batch_points``), which
 makes a step's cost independent of the input's size at little loss, since the code has
 far fewer unknowns than the points. They stop with ``ValueError`` as soon as the loss is non-finite. Non-finite points
@@ -45,6 +52,7 @@ from collections.abc import Callable, Iterator
 import torch
 
 from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.geometry.similarity import Similarity
 from nphm_core.models.expression_network import ExpressionNetwork, canonical_points_with_gradient, invert_deformation
 from nphm_core.models.identity_network import IdentityNetwork
 
@@ -65,6 +73,8 @@ class IdentityFit:
     code: torch.Tensor
     losses: list[float]
     seconds: float
+    pose: Similarity | None = None
+    """With ``refine_pose``: the fitted correction, canonical frame -> canonical frame."""
 
 
 @dataclasses.dataclass
@@ -112,6 +122,7 @@ def fit_identity(
     initial_code: torch.Tensor,
     params: EvaluateFitParams,
     seed: int = 0,
+    refine_pose: bool = False,
 ) -> IdentityFit:
     """Identity code whose zero level set passes through the observed points.
 
@@ -124,9 +135,11 @@ def fit_identity(
         params: the ``evaluate.fit`` section: steps, learning rate and its halvings,
             regularisation weights, points per step.
         seed: seed of the random point subsets (``params.batch_points``).
+        refine_pose: fit a similarity correction of the points with the code (see the
+            module docstring); the data term is then in the points' frame.
 
     Returns:
-        The fitted code, the data term per step and the wall time.
+        The fitted code (and pose), the data term per step and the wall time.
 
     Raises:
         ValueError: wrong shapes or non-finite inputs; "fit diverged: ..." (naming the
@@ -136,19 +149,27 @@ def fit_identity(
     _check_code(initial_code, network.code_dim, "initial_code")
     observed = points.detach()
     subsets = _point_subsets(len(observed), params.batch_points, seed, observed.device)
+    pose = _PoseCorrection(observed.mean(dim=0), network.code_dim) if refine_pose else None
 
-    def loss(code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        codes = code[None]
+    def loss(packed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        codes = packed[None, : network.code_dim]
         rows = next(subsets)
         # The sparse path drops members whose blend weight is NaN, so non-finite anchors
         # would give SDF 0 (a perfect fit) instead of NaN: check them explicitly.
         if not bool(torch.isfinite(network.anchor_positions(codes)).all()):
             raise FloatingPointError("anchor positions are non-finite")
-        data = network(observed[rows][None], codes).abs().mean()
+        if pose is None:
+            data = network(observed[rows][None], codes).abs().mean()
+        else:
+            data = network(pose.apply(packed, observed[rows])[None], codes).abs().mean() / pose.scale(packed)
         return data + identity_regulariser(network, codes, params)[0], data
 
-    code, losses, seconds = _minimise(loss, initial_code, params.identity_steps, params, "identity")
-    return IdentityFit(code=code, losses=losses, seconds=seconds)
+    initial = initial_code if pose is None else pose.extend(initial_code)
+    packed, losses, seconds = _minimise(loss, initial, params.identity_steps, params, "identity")
+    return IdentityFit(
+        code=packed[: network.code_dim], losses=losses, seconds=seconds,
+        pose=None if pose is None else pose.similarity(packed),
+    )
 
 
 def fit_expression(
@@ -245,6 +266,8 @@ class JointFit:
     expressions: torch.Tensor
     losses: list[float]
     seconds: float
+    pose: Similarity | None = None
+    """With ``refine_pose``: the fitted correction of every scan, canonical -> canonical."""
 
 
 def fit_jointly(
@@ -256,6 +279,7 @@ def fit_jointly(
     initial_expression: torch.Tensor,
     params: EvaluateFitParams,
     seed: int = 0,
+    refine_pose: bool = False,
 ) -> JointFit:
     """Identity and expression codes of one person fitted to all of their scans at once.
 
@@ -270,9 +294,11 @@ def fit_jointly(
         params: steps (``identity_steps``), learning rate and its halvings, regularisers,
             Newton iterations and points per step and scan.
         seed: seed of the point subsets (scan i draws from seed + i).
+        refine_pose: fit one similarity correction of all scans' points with the codes
+            (about the first scan's centroid; see the module docstring).
 
     Returns:
-        The codes, the mean data term per step and the wall time.
+        The codes (and pose), the mean data term per step and the wall time.
 
     Raises:
         ValueError: no scan, wrong shapes, non-finite inputs; "fit diverged: ..." as the
@@ -290,6 +316,8 @@ def fit_jointly(
     subsets = [_point_subsets(len(points), params.batch_points, seed + i, points.device) for i, points in enumerate(observed)]
     first_posed = 0 if neutral is None else 1
     identity_dim = identity.code_dim
+    codes_dim = identity_dim + len(posed) * expression_dim
+    pose = _PoseCorrection(observed[0].mean(dim=0), codes_dim) if refine_pose else None
     with torch.no_grad():
         features = identity.identity_features(initial_identity.detach()[None])
         roots = [
@@ -299,30 +327,37 @@ def fit_jointly(
 
     def loss(packed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         identity_code = packed[:identity_dim][None]
-        expression_codes = packed[identity_dim:].view(len(posed), expression_dim)
+        expression_codes = packed[identity_dim:codes_dim].view(len(posed), expression_dim)
         if not bool(torch.isfinite(identity.anchor_positions(identity_code)).all()):
             raise FloatingPointError("anchor positions are non-finite")
         identity_features = identity.identity_features(identity_code)
         data = []
         for index, points in enumerate(observed):
             rows = next(subsets[index])
+            chosen = points[rows] if pose is None else pose.apply(packed, points[rows])
             if index < first_posed:
-                data.append(identity(points[rows][None], identity_code).abs().mean())
+                data.append(identity(chosen[None], identity_code).abs().mean())
                 continue
             scan = index - first_posed
             term, roots[scan][rows] = _posed_data_term(
-                identity, identity_code, expression, points[rows], expression_codes[scan][None], identity_features,
+                identity, identity_code, expression, chosen, expression_codes[scan][None], identity_features,
                 roots[scan][rows], params,
             )  # fmt: skip
             data.append(term)
         mean_data = torch.stack(data).mean()
+        if pose is not None:
+            mean_data = mean_data / pose.scale(packed)
         regulariser = identity_regulariser(identity, identity_code, params)[0]
         regulariser = regulariser + params.expression_regularisation * expression_codes.square().sum()
         return mean_data + regulariser, mean_data
 
     initial = torch.cat([initial_identity.detach(), initial_expression.detach().repeat(len(posed))])
+    initial = initial if pose is None else pose.extend(initial)
     packed, losses, seconds = _minimise(loss, initial, params.identity_steps, params, "joint")
-    return JointFit(packed[:identity_dim], packed[identity_dim:].view(len(posed), expression_dim), losses, seconds)
+    return JointFit(
+        packed[:identity_dim], packed[identity_dim:codes_dim].view(len(posed), expression_dim), losses, seconds,
+        None if pose is None else pose.similarity(packed),
+    )
 
 
 def _posed_data_term(
@@ -355,6 +390,41 @@ def _posed_data_term(
         raise FloatingPointError("canonical correspondences are non-finite")
     canonical = canonical_points_with_gradient(expression, found, posed[None], expression_codes, identity_features)
     return identity(canonical, identity_codes).abs().mean(), found[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class _PoseCorrection:
+    """The pose correction x' = e^sigma R(omega) (x - c) + c + tau, its 7 parameters
+    [sigma, omega (a rotation vector), tau (NPHM units)] packed after the codes."""
+
+    centre: torch.Tensor
+    """(3,) c, the observed points' centroid."""
+    offset: int
+    """Where the pose starts in the packed variables."""
+
+    def extend(self, codes: torch.Tensor) -> torch.Tensor:
+        """The packed start: the codes, then the identity correction (zeros)."""
+        return torch.cat([codes.detach(), codes.new_zeros(7)])
+
+    def scale(self, packed: torch.Tensor) -> torch.Tensor:
+        return packed[self.offset].exp()
+
+    def apply(self, packed: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """(n, 3) points corrected, differentiable in ``packed``."""
+        pose = packed[self.offset : self.offset + 7]
+        # The exponential of the skew matrix: smooth at omega = 0, where Rodrigues' formula divides by |omega|.
+        zero = pose.new_zeros(())
+        x, y, z = pose[1], pose[2], pose[3]
+        skew = torch.stack([torch.stack([zero, -z, y]), torch.stack([z, zero, -x]), torch.stack([-y, x, zero])])
+        rotation = torch.linalg.matrix_exp(skew)
+        return pose[0].exp() * (points - self.centre) @ rotation.T + self.centre + pose[4:7]
+
+    def similarity(self, packed: torch.Tensor) -> Similarity:
+        """The fitted correction as a similarity (canonical frame -> canonical frame)."""
+        with torch.no_grad():
+            origin = self.apply(packed, self.centre.new_zeros(1, 3))[0]
+            rotation = (self.apply(packed, torch.eye(3, dtype=self.centre.dtype)) - origin) / self.scale(packed)
+        return Similarity(float(self.scale(packed)), rotation.T.double().numpy(), origin.double().numpy())
 
 
 DataTerm = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -438,8 +508,9 @@ def _minimise(
     """Adam on one code with the halving schedule; stops on a non-finite loss.
 
     Args:
-        loss: code (D,) -> (total loss, data term), both scalars; raises
-            ``FloatingPointError`` when an intermediate is non-finite.
+        loss: code (D,) (or several codes and a pose, packed) -> (total loss, data
+            term), both scalars; raises ``FloatingPointError`` when an intermediate is
+            non-finite.
         initial_code: (D,) start.
         steps: Adam steps.
         params: learning rate and halving fractions.

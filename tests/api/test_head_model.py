@@ -205,23 +205,61 @@ def test_the_documented_example_runs_as_written(toy_model, tmp_path, monkeypatch
     assert load_scan(tmp_path / "head.ply").vertices.shape[0] > 100
 
 
-def test_fitting_its_own_sample_gives_back_the_surface(toy_model):
+@pytest.mark.parametrize("refine_pose", [False, True])
+def test_fitting_its_own_sample_gives_back_the_surface(toy_model, refine_pose):
     """A head drawn from the model, meshed, sampled and fitted again (points given in a
-    'scanner' frame, mm, with the similarity): the refit surface matches the drawn one."""
+    'scanner' frame, mm, with the similarity): the refit surface matches the drawn one,
+    brought back through the fit's own similarity (corrected or not)."""
     drawn = toy_model.sample_identity(1, seed=3)[0]
     surface = toy_model.mesh(drawn, resolution=64)
     points = sample_surface(surface.vertices, np.asarray(surface.faces), 3000, np.random.default_rng(0)).points
     to_canonical = Similarity(0.004, random_rotation(np.random.default_rng(2)), np.array([0.1, -0.2, 0.05]))
     raw = (points - to_canonical.translation) @ to_canonical.rotation / to_canonical.scale
     params = EvaluateFitParams(identity_steps=300, learning_rate=0.01, batch_points=0)
-    fitted = toy_model.fit(raw, similarity=to_canonical, units="mm", params=params, resolution=64)
+    fitted = toy_model.fit(
+        raw, similarity=to_canonical, units="mm", params=params, resolution=64, refine_pose=refine_pose
+    )
     assert np.median(fitted.residual_mm[0]) < 0.5
     refit = fitted.meshes[0]
-    back = np.abs(toy_model.sdf(refit.vertices[::5], drawn)).mean() * 250
+    in_raw = (np.asarray(refit.vertices) - fitted.similarity.translation) @ fitted.similarity.rotation / fitted.similarity.scale
+    back = np.abs(toy_model.sdf(to_canonical.apply(in_raw)[::5], drawn)).mean() * 250
     assert back < 0.5, back
-    spread = toy_model.identity_codes.std(dim=0).norm()
-    # Measured: residual median 0.05 mm, drawn surface to refit 0.07 mm, code 0.2 spreads away.
-    assert (fitted.identity - drawn).norm() < 0.5 * spread
+    if not refine_pose:
+        # Measured: residual median 0.05 mm, drawn surface to refit 0.07 mm, code 0.2 spreads away.
+        # (A sphere's size is its code's or the pose's: only the fixed pose pins the code.)
+        spread = toy_model.identity_codes.std(dim=0).norm()
+        assert (fitted.identity - drawn).norm() < 0.5 * spread
+
+
+@pytest.mark.parametrize("mode", ["identity", "joint"])
+def test_a_misjudged_scale_is_corrected_by_the_fit(toy_model, mode):
+    """The frontal cap of a drawn head whose similarity says it is 1.4x its size (as a
+    real scan's landmarks can): with the pose refined, the fit lands on the observed
+    surface in its own frame and the similarity's scale moves most of the way back;
+    with the pose fixed, the codes cannot reach a head that large."""
+    drawn = toy_model.sample_identity(1, seed=4)[0]
+    surface = toy_model.mesh(drawn, resolution=64)
+    points = sample_surface(surface.vertices, np.asarray(surface.faces), 4000, np.random.default_rng(1)).points
+    points = points[points[:, 2] > 0.05]  # what a frontal depth map sees
+    true = Similarity(0.004, random_rotation(np.random.default_rng(5)), np.array([0.0, 0.05, -0.1]))
+    raw = (points - true.translation) @ true.rotation / true.scale
+    misjudged = Similarity(1.4 * true.scale, true.rotation, 1.4 * true.translation)
+    scans = raw if mode == "identity" else [raw, raw]
+    params = EvaluateFitParams(identity_steps=300, expression_steps=50, learning_rate=0.01, batch_points=0)
+    results = {}
+    for refine_pose in (False, True):
+        fitted = toy_model.fit(
+            scans, similarity=misjudged, units="mm", mode=mode, params=params, resolution=48, refine_pose=refine_pose
+        )
+        mesh = fitted.meshes[0]
+        in_raw = (np.asarray(mesh.vertices) - fitted.similarity.translation) @ fitted.similarity.rotation
+        in_raw = in_raw / fitted.similarity.scale
+        distance = closest_points(MeshRaycaster(in_raw, np.asarray(mesh.faces)), raw)[1]  # mm, the scan's frame
+        results[refine_pose] = (float(np.median(distance)), fitted.similarity.scale / true.scale)
+    # Measured (identity mode): fixed 0.68 mm at scale 1.4, refined 0.21 mm at 1.15. A
+    # sphere's size is both its code's and the pose's, so the codes take part of it.
+    assert results[True][0] < 0.5 and results[True][0] < 0.5 * results[False][0], results
+    assert abs(results[True][1] - 1.0) < 0.5 * abs(results[False][1] - 1.0), results
 
 
 def test_points_in_the_wrong_unit_or_frame_fail_with_one_line(toy_model):
@@ -309,7 +347,7 @@ def test_the_cli_fits_point_clouds_of_one_person_and_writes_them_in_their_frame(
     out = tmp_path / "fitted"
     head_model.main([
         "--model-dir", str(folder), "fit", str(out), str(scans), "--units", "mm", "--mode", "joint",
-        "--identity-steps", "60", "--points", "1500", "--resolution", "33", "--html",
+        "--identity-steps", "60", "--points", "1500", "--resolution", "33", "--html", "--fixed-pose",
     ])  # fmt: skip
     assert "2 fitted meshes" in capsys.readouterr().out
     panels = _scene((out / "heads.html").read_text())["panels"]
@@ -319,7 +357,7 @@ def test_the_cli_fits_point_clouds_of_one_person_and_writes_them_in_their_frame(
     assert record["mode"] == "joint" and list(record["scans"]) == ["a_neutral", "b_smile"]
     assert record["scans"]["a_neutral"]["expression"] is None and len(record["scans"]["b_smile"]["expression"]) == 4
     assert max(scan["residual_mm_median"] for scan in record["scans"].values()) < 2.0
-    # No landmarks or similarity: the points are canonical, so both copies coincide.
+    # No landmarks or similarity, and the pose kept: the points are canonical, so both copies coincide.
     np.testing.assert_allclose(load_scan(out / "b_smile.ply").vertices, load_scan(out / "b_smile_canonical.ply").vertices, atol=1e-6)
     assert (out / "sheet.png").exists()
     for bad, message in ((["--units", "auto"], "units='auto' needs a mesh"), (["--identity-steps", "0"], "at least 1")):

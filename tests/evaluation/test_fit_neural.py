@@ -15,7 +15,7 @@ import torch
 from toy_training import RADII, SMALL_NETWORK, identity_trainer, sphere_project
 
 from nphm_core.evaluation.config import EvaluateFitParams
-from nphm_core.evaluation.fit_neural import fit_expression, fit_identity
+from nphm_core.evaluation.fit_neural import _PoseCorrection, fit_expression, fit_identity
 from nphm_core.models.anchors import choose_anchors
 from nphm_core.models.config import ExpressionModelParams
 from nphm_core.models.expression_network import ExpressionNetwork, invert_deformation
@@ -330,3 +330,18 @@ def test_fits_on_random_point_subsets_recover_the_same_answers(toy_identity, fac
 def test_batch_points_must_be_non_negative():
     with pytest.raises(ValueError, match="batch_points"):
         fit_params(batch_points=-1)
+
+
+def test_the_pose_correction_is_the_similarity_it_reports():
+    generator = torch.Generator().manual_seed(0)
+    centre = torch.randn(3, generator=generator, dtype=torch.float64)
+    pose = _PoseCorrection(centre, offset=5)
+    packed = torch.randn(12, generator=generator, dtype=torch.float64) * 0.3
+    points = torch.randn(50, 3, generator=generator, dtype=torch.float64)
+    similarity = pose.similarity(packed)
+    np.testing.assert_allclose(similarity.apply(points.numpy()), pose.apply(packed, points).numpy(), atol=1e-12)
+    np.testing.assert_allclose(similarity.rotation @ similarity.rotation.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(similarity.rotation) > 0 and similarity.scale == pytest.approx(float(np.exp(packed[5])))
+    # The start (zeros after the codes) is no correction at all.
+    start = pose.extend(torch.randn(5, dtype=torch.float64))
+    np.testing.assert_allclose(pose.apply(start, points).numpy(), points.numpy(), atol=1e-12)
