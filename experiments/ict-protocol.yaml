@@ -1,6 +1,8 @@
 # The realistic protocol: ICT-FaceKit heads, 34 training and 6 held-out subjects, 5
-# expressions each, networks at the paper's code sizes with narrower members, trained and
-# evaluated end to end in about two hours on 2 CPU cores.
+# expressions each; NPHM's identity network at the paper's size (K = 39, codes
+# 64 + 40 x 32, members 4 x 200), the expression networks 4 x 256 (the paper: 6 x 512,
+# d_ex 200; what 2 CPU cores train in the protocol's time), trained and evaluated end to
+# end in about two and a half hours on 2 CPU cores.
 #
 #   make repro-ict      # = python -m tools.experiments experiments/ict-protocol.yaml,
 #                       #   then python -m tools.export_experiment ict-protocol
@@ -14,7 +16,7 @@ ict-protocol:
   data.subjects: 40
   split.held_out: 6
   data.expressions: [neutral_open, smile, brow_raise, mouth_open, jaw_left]
-  nphm.identity.hidden: 128
+  nphm.identity.hidden: 200
   nphm.identity.global_dim: 64
   nphm.identity.local_dim: 32
   npm.identity.hidden: 384
