@@ -17,7 +17,8 @@ median distance and the colours' scale); every file is written
 atomically. ``fit`` takes scan files (PLY/OBJ meshes or point clouds, ``.npy`` (N, 3)
 points) or a folder of them, one person, the first by name the neutral one; it writes
 each fitted mesh twice, ``<scan>.ply`` in the scan's own frame and units and
-``<scan>_canonical.ply``, and ``codes.json`` with the codes, the residuals, the similarity
+``<scan>_canonical.ply`` (``<scan>``: the file's stem, with its last folders where stems
+repeat), and ``codes.json`` with the codes, the residuals, the similarity
 and the landmarks it used. With ``--html`` each command also writes ``<out>/heads.html``, the
 heads side by side in 3D (for ``fit``: each scan with its fit), opening offline in any
 browser. A tool, not a DVC stage: it reads the training stages' artifacts (or a model
@@ -125,6 +126,18 @@ def _read_landmarks(path: Path) -> np.ndarray:
     return landmarks
 
 
+def output_names(paths: list[Path]) -> list[str]:
+    """A distinct name per scan file for its outputs: its stem, or, where stems repeat (a
+    pipeline's ``<subject>/<expression>/scan.ply``), as many of its last folders as make
+    every name distinct, joined by ``_``."""
+    paths = [path.resolve() for path in paths]
+    for depth in range(max(len(path.parts) for path in paths)):
+        names = ["_".join([*path.parent.parts[len(path.parent.parts) - depth :], path.stem]) for path in paths]
+        if len(set(names)) == len(names):
+            return names
+    raise ParamsError(f"the same scan file is given twice: {', '.join(map(str, paths))}")
+
+
 def _fit(model: HeadModel, args: argparse.Namespace) -> int:
     """Fit the scans, write the meshes, codes.json and sheet.png; the number of meshes."""
     for option in ("identity_steps", "expression_steps", "points"):
@@ -142,15 +155,15 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
     )  # fmt: skip
     scans, renders, panels = {}, [], []
     to_scan = fitted.similarity
-    for path, observation, mesh, code, residual in zip(
-        files, observations, fitted.meshes, fitted.expressions, fitted.residual_mm
+    for name, path, observation, mesh, code, residual in zip(
+        output_names(files), files, observations, fitted.meshes, fitted.expressions, fitted.residual_mm
     ):
-        with atomic_path(args.out / f"{path.stem}_canonical.ply") as tmp:
+        with atomic_path(args.out / f"{name}_canonical.ply") as tmp:
             mesh.export(tmp)
         in_scan_frame = (np.asarray(mesh.vertices) - to_scan.translation) @ to_scan.rotation / to_scan.scale
-        with atomic_path(args.out / f"{path.stem}.ply") as tmp:
+        with atomic_path(args.out / f"{name}.ply") as tmp:
             trimesh.Trimesh(in_scan_frame, mesh.faces, process=False).export(tmp)
-        scans[path.stem] = {
+        scans[name] = {
             "scan": str(path),
             "expression": None if code is None else code.tolist(),
             "residual_mm_median": float(np.median(residual)),
@@ -174,12 +187,12 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
                 seen,
                 render_mesh(mesh.vertices, mesh.faces, camera=camera),
                 colour_bar(SHEET_SIZE, SHEET_MAX_MM),
-                labels=[f"{path.stem}: distance to the fit", f"fit: {np.median(residual):.2f} mm median", ""],
+                labels=[f"{name}: distance to the fit", f"fit: {np.median(residual):.2f} mm median", ""],
             )
         )
         if args.html:
             fit_layer = Layer("fit", np.asarray(mesh.vertices), np.asarray(mesh.faces), visible=False)
-            panels.append(Panel(f"{path.stem}: {np.median(residual):.2f} mm median", [scan_layer, fit_layer]))
+            panels.append(Panel(f"{name}: {np.median(residual):.2f} mm median", [scan_layer, fit_layer]))
     summary = fitted.to_json()
     write_json(
         args.out / "codes.json",

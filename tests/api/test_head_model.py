@@ -331,8 +331,22 @@ def test_a_point_cloud_cannot_find_its_own_landmarks(toy_model):
             toy_model.find_landmarks(np.zeros((100, 3)))
         with pytest.raises(ValueError, match="units='auto' needs a mesh or depth map"):
             toy_model.fit(np.zeros((100, 3)), units="auto")
+        mesh = toy_model.mesh(toy_model.identity_codes[0], resolution=17)
+        with pytest.raises(ValueError, match="not from a similarity given; declare the units"):
+            toy_model.fit(mesh, similarity=Similarity(0.004, np.eye(3), np.zeros(3)), units="auto")
     finally:
         toy_model.landmarks = None
+
+
+def test_scans_of_one_file_name_get_distinct_output_names(tmp_path):
+    # A pipeline's own layout: <subject>/<expression>/scan.ply, every file named alike.
+    paths = [tmp_path / "006" / expression / "scan.ply" for expression in ("neutral_open", "smile")]
+    assert head_model.output_names(paths) == ["neutral_open_scan", "smile_scan"]
+    assert head_model.output_names([tmp_path / "a.npy", tmp_path / "b.npy"]) == ["a", "b"]
+    other = [tmp_path / "x" / "neutral" / "scan.ply", tmp_path / "y" / "neutral" / "scan.ply"]
+    assert head_model.output_names(other) == ["x_neutral_scan", "y_neutral_scan"]
+    with pytest.raises(ParamsError, match="the same scan file is given twice"):
+        head_model.output_names([paths[0], paths[0]])
 
 
 def test_the_cli_fits_point_clouds_of_one_person_and_writes_them_in_their_frame(toy_model, tmp_path, capsys):
