@@ -491,6 +491,9 @@ class HeadModel:
                 found = self._landmarks_on(surface, units, "observation 0")
                 landmarks, units = found.template_points, found.units
         if units == "auto":
+            given = "a similarity" if similarity is not None else "landmarks" if landmarks is not None else None
+            if given:
+                raise ValueError(f"units='auto' estimates the units from landmarks found here, not from {given} given; declare the units")
             raise ValueError("units='auto' needs a mesh or depth map to find the landmarks on; declare the units")
         if similarity is None and landmarks is not None:
             similarity = self.similarity_from_landmarks(landmarks, units, "observation 0")
