@@ -288,7 +288,8 @@ def _api_fit_matches_evaluate(root: Path, scan: ScanId) -> None:
     raw_points = _to_raw(frame, canonical)  # scanner frame, mm
     raw_landmarks, _ = read_lifted(layout, scan)
     params = EvaluateFitParams(**yaml.safe_load((root / "params.yaml").read_text())["evaluate"]["fit"])
-    fitted = model.fit(raw_points, landmarks=raw_landmarks, units="mm", params=params, resolution=33)
+    # The pose kept as the landmarks give it: evaluate's protocol, to compare with.
+    fitted = model.fit(raw_points, landmarks=raw_landmarks, units="mm", params=params, resolution=33, refine_pose=False)
     transform = read_transform(layout, scan)
     assert np.allclose(fitted.similarity.rotation, transform.rotation, atol=1e-9), "the API aligns by landmarks, as rigid_align"
     scan_points = load_canonical_scan(layout, scan).vertices
@@ -311,13 +312,14 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 def _api_front_half_matches_the_stages(model, layout: Layout, scan: ScanId, transform, params) -> None:
     """The raw scan mesh and the render stage's depth map (with its colours), fitted with
-    no landmarks or similarity, find their own: the similarity is rigid_align's."""
+    no landmarks or similarity and the pose kept as the landmarks give it, find their
+    own: the similarity is rigid_align's."""
     raw = load_scan(layout.scan_mesh(scan))
-    from_mesh = model.fit(raw, units="auto", mode="identity", params=params, resolution=33)
+    from_mesh = model.fit(raw, units="auto", mode="identity", params=params, resolution=33, refine_pose=False)
     assert _angle_deg(from_mesh.similarity.rotation, transform.rotation) < 1e-4
     assert from_mesh.similarity.scale == pytest.approx(transform.scale, rel=1e-6)
     depth = DepthMap(np.load(layout.render_depth(scan)), Camera.load(layout.camera(scan)), read_rgb(layout.render_rgb(scan)))
-    from_depth = model.fit(depth, units="auto", mode="identity", params=params, resolution=33)
+    from_depth = model.fit(depth, units="auto", mode="identity", params=params, resolution=33, refine_pose=False)
     # Its own frontal framing of the seen half: other pixels, landmarks within a few mm.
     assert _angle_deg(from_depth.similarity.rotation, transform.rotation) < 3.0
     assert from_depth.similarity.scale == pytest.approx(transform.scale, rel=0.05)
