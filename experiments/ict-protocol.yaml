@@ -2,7 +2,8 @@
 # expressions each; NPHM's identity network at the paper's size (K = 39, codes
 # 64 + 40 x 32, members 4 x 200), the expression networks 4 x 256 (the paper: 6 x 512,
 # d_ex 200; what 2 CPU cores train in the protocol's time), trained and evaluated end to
-# end in about two and a half hours on 2 CPU cores.
+# end in about two and a half hours on 2 CPU cores. The per-dataset training stages run
+# as 2 torchrun processes of base.threads (1) each, so that they use both cores.
 #
 #   make repro-ict      # = python -m tools.experiments experiments/ict-protocol.yaml,
 #                       #   then python -m tools.export_experiment ict-protocol
@@ -25,9 +26,11 @@ ict-protocol:
   imface.expression.hidden: 256
   train_identity.optimiser.steps: 2000
   train_identity.optimiser.halve_every: 700
+  train_identity.optimiser.processes: 2
   train_identity.batch_subjects: 8
   train_expression.optimiser.steps: 2000
   train_expression.optimiser.halve_every: 700
+  train_expression.optimiser.processes: 2
   train_expression.batch_scans: 16
   evaluate.fit.identity_steps: 200
   evaluate.fit.expression_steps: 300
