@@ -9,8 +9,14 @@ in ``params.yaml``, so a typo stops the run before it starts. Each experiment ru
 ``dvc exp run --temp -n <name> -S key=value ...`` in a copy under ``.dvc/tmp/exps/``, so
 a param that names a file outside the project (:data:`OUTSIDE_PATHS`) is passed as an
 absolute path when the experiment reads it (and left as it is otherwise, so that it does
-not change the params of stages that never read it). Completed stages are in DVC's run cache, so a killed run started again
-continues where it stopped.
+not change the params of stages that never read it).
+
+A killed run does not continue where it stopped: DVC's run cache takes no stage with a
+``persist: true`` output, and every stage but ``scan_manifest`` and ``train_pca``
+persists its outputs (the per-scan runner reuses them), so the copy's finished stages are
+lost with it. A protocol that must survive a kill runs as ``dvc exp run`` without
+``--temp`` in a checkout of its own (``--print`` gives the command), where each finished
+stage stays in the workspace and in its ``dvc.lock``.
 """
 
 from __future__ import annotations

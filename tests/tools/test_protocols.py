@@ -63,9 +63,10 @@ def test_a_bad_protocol_is_refused_in_one_line_naming_the_file(tmp_path, text, m
 
 
 def test_a_killed_experiment_run_again_continues_after_its_last_finished_stage(tmp_path):
-    """What ``make repro-ict`` relies on: ``dvc exp run --temp`` keeps each finished stage in
-    DVC's run cache, so the same protocol run again restores those stages instead of
-    computing them. A toy DAG: ``first`` counts its runs, ``second`` waits for a flag."""
+    """``dvc exp run --temp`` keeps each finished stage without persisted outputs in DVC's
+    run cache, so the same protocol run again restores those stages instead of computing
+    them. A toy DAG: ``first`` counts its runs, ``second`` waits for a flag. (The project's
+    own stages persist their outputs and are not kept: see ``tools/experiments.py``.)"""
     repo, runs, flag = tmp_path / "repo", tmp_path / "first_runs", tmp_path / "go"
     repo.mkdir()
     (repo / "params.yaml").write_text("data:\n  subjects: 1\n")
