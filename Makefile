@@ -68,10 +68,10 @@ check-repro: repro
 ICT_NPZ := $(shell awk '$$1 == "ict_path:" {print $$2}' params.yaml)
 
 # The realistic protocol (experiments/ict-protocol.yaml): ICT-FaceKit heads trained and
-# evaluated end to end as a DVC experiment in a temporary copy (`dvc exp show` lists it;
-# `dvc exp apply ict-protocol` brings it into the workspace); its params, metrics and
-# report are then copied to reports/ict-protocol/. It runs in a temporary copy, so a killed
-# run starts over (tools/experiments.py says how to run it resumably).
+# evaluated end to end as a DVC experiment in a checkout of its own under
+# .dvc/tmp/protocols/ (`dvc exp show` lists it; `dvc exp apply ict-protocol` brings it into
+# the workspace); its params, metrics and report are then copied to reports/ict-protocol/.
+# A killed run, started again, continues after its last finished stage.
 repro-ict: setup
 	$(BIN)/python -m tools.experiments experiments/ict-protocol.yaml
 	$(BIN)/python -m tools.export_experiment ict-protocol

@@ -8,10 +8,11 @@
 #   make repro-ict      # = python -m tools.experiments experiments/ict-protocol.yaml,
 #                       #   then python -m tools.export_experiment ict-protocol
 #
-# Each top-level key is one DVC experiment (`dvc exp run --temp -n <key>`); its entries are
-# the params it sets over params.yaml, as dotted keys. Params that name files outside the
-# project (data.ict_path) are given to the experiment as absolute paths, since it runs in a
-# copy under .dvc/tmp/exps/.
+# Each top-level key is one DVC experiment (`dvc exp run -n <key>` in a checkout of its own
+# under .dvc/tmp/protocols/<key>/, so that a killed run continues); its entries are the
+# params it sets over params.yaml, as dotted keys. Params that name files outside the
+# project (data.ict_path) are given to the experiment as absolute paths, since it runs in
+# that checkout.
 ict-protocol:
   data.source: ict
   data.subjects: 40

@@ -1,29 +1,36 @@
-"""Run the DVC experiments a protocol file names (``experiments/*.yaml``), one after another.
+"""Run the DVC experiments a protocol file names (``experiments/*.yaml``), one after another,
+each in a checkout of its own, so that a killed run continues where it stopped.
 
     python -m tools.experiments experiments/ict-protocol.yaml          # make repro-ict
     python -m tools.experiments experiments/ablations.yaml --print     # the commands only
 
 Each top-level key of the file is an experiment name; its entries are the params it sets
 over ``params.yaml``, as dotted keys (``nphm.identity.hidden: 200``). Every key must exist
-in ``params.yaml``, so a typo stops the run before it starts. Each experiment runs as
-``dvc exp run --temp -n <name> -S key=value ...`` in a copy under ``.dvc/tmp/exps/``, so
-a param that names a file outside the project (:data:`OUTSIDE_PATHS`) is passed as an
-absolute path when the experiment reads it (and left as it is otherwise, so that it does
-not change the params of stages that never read it).
+in ``params.yaml``, so a typo stops the run before it starts.
 
-A killed run does not continue where it stopped: DVC's run cache takes no stage with a
-``persist: true`` output, and every stage but ``scan_manifest`` and ``train_pca``
-persists its outputs (the per-scan runner reuses them), so the copy's finished stages are
-lost with it. A protocol that must survive a kill runs as ``dvc exp run`` without
-``--temp`` in a checkout of its own (``--print`` gives the command), where each finished
-stage stays in the workspace and in its ``dvc.lock``.
+An experiment runs as ``dvc exp run -n <name> -S key=value ...`` in the workspace of a
+clone of the project's committed ``HEAD`` under ``.dvc/tmp/protocols/<name>/`` (sharing
+the project's DVC cache and viewer bundle). Not ``--temp``: DVC's run cache takes no stage
+with a ``persist: true`` output, and every stage but ``scan_manifest`` and ``train_pca``
+persists its outputs (the per-scan runner reuses them), so a killed temporary copy loses
+every finished stage. In a checkout of its own each finished stage stays in the workspace
+and its ``dvc.lock``, and the same command run again skips it. When the experiment is
+done its Git ref is fetched into the project, where ``dvc exp show`` lists it and
+``tools.export_experiment`` reads it; run again, a finished experiment is not rerun.
+Uncommitted changes are not part of the run. A param that names a file outside the
+project (:data:`OUTSIDE_PATHS`) is passed as an absolute path when the experiment reads
+it (and left as it is otherwise, so that it does not change the params of stages that
+never read it).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
+import re
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -32,6 +39,15 @@ import yaml
 
 from nphm_core.pipeline.errors import ParamsError, one_line
 from nphm_core.pipeline.params import load_params_file
+
+logger = logging.getLogger("experiments")
+
+CHECKOUTS = Path(".dvc") / "tmp" / "protocols"
+"""Where each experiment's checkout lies (``<this>/<name>/``), relative to the project root."""
+
+SHARED_BUILDS = (Path("viewer") / "dist",)
+"""Build outputs that git ignores and the stages read (the viewer bundle, the plots
+template): linked from the project into each checkout."""
 
 OUTSIDE_PATHS = {"data.ict_path": ("data.source", "ict")}
 """Params holding a path relative to the project root that may lie outside it -> the
@@ -43,7 +59,8 @@ def read_protocol(path: Path, params: dict) -> dict[str, dict[str, object]]:
     against ``params`` (the loaded ``params.yaml``).
 
     Raises:
-        ParamsError: the file is unreadable, not a mapping of mappings, or names a key
+        ParamsError: the file is unreadable, not a mapping of mappings, names an
+            experiment in other characters than letters, digits and ``_ . -``, or a key
             ``params.yaml`` does not have (one line naming the file and the key).
     """
     try:
@@ -53,6 +70,8 @@ def read_protocol(path: Path, params: dict) -> dict[str, dict[str, object]]:
     if not isinstance(protocol, dict) or not protocol or not all(isinstance(v, dict) for v in protocol.values()):
         raise ParamsError(f"{path}: a protocol maps each experiment name to its params (dotted keys)")
     for name, overrides in protocol.items():
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", str(name)):
+            raise ParamsError(f"{path}: experiment name {name!r} is not letters, digits and _ . - (it names a Git ref and a folder)")
         for key in overrides:
             if not _has_key(params, str(key)):
                 raise ParamsError(f"{path}: experiment {name!r} sets {key!r}, which params.yaml does not have")
@@ -67,7 +86,7 @@ def experiment_command(dvc: str, name: str, overrides: dict[str, object], root: 
         if _setting(settings, params, switch) == reading and value is not None and not Path(str(value)).is_absolute():
             settings[key] = str((root / str(value)).resolve())
     flags = [f"{key}={_flow(value)}" for key, value in settings.items()]
-    return [dvc, "exp", "run", "--temp", "-n", name, *(arg for flag in flags for arg in ("-S", flag))]
+    return [dvc, "exp", "run", "-n", name, *(arg for flag in flags for arg in ("-S", flag))]
 
 
 def _flow(value: object) -> str:
@@ -97,12 +116,88 @@ def _has_key(params: dict, key: str) -> bool:
     return True
 
 
+class CheckoutError(RuntimeError):
+    """An experiment's checkout cannot be made or is not the project's commit (one line)."""
+
+
+def _run(command: list[str], cwd: Path) -> str:
+    """``command``'s stdout, stripped; :class:`CheckoutError` naming it when it fails."""
+    result = subprocess.run(command, cwd=cwd, capture_output=True, text=True, check=False)
+    if result.returncode != 0:
+        raise CheckoutError(f"{shlex.join(command)} in {cwd}: {one_line(result.stderr or result.stdout, 300)}")
+    return result.stdout.strip()
+
+
+def prepare_checkout(root: Path, checkout: Path, head: str, dvc: str) -> None:
+    """Make ``checkout`` a clone of ``root`` at commit ``head`` that shares ``root``'s DVC
+    cache and :data:`SHARED_BUILDS`, unless it is one already.
+
+    The clone is made beside ``checkout`` and renamed into place, so a killed preparation
+    leaves no half-made checkout.
+
+    Raises:
+        CheckoutError: a git or dvc command failed, or ``checkout`` holds another commit.
+    """
+    if checkout.exists():
+        at = _run(["git", "rev-parse", "HEAD"], checkout)
+        if at != head:
+            raise CheckoutError(
+                f"{checkout} runs commit {at[:10]} and the project is at {head[:10]}: remove it to run on {head[:10]}"
+            )
+        return
+    partial = checkout.with_name(checkout.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    _run(["git", "clone", "-q", "--shared", "--no-checkout", str(root), str(partial)], root)
+    _run(["git", "checkout", "-q", "--detach", head], partial)
+    _run([dvc, "cache", "dir", "--local", _run([dvc, "cache", "dir"], root)], partial)
+    for build in SHARED_BUILDS:
+        if (root / build).exists():
+            (partial / build).parent.mkdir(parents=True, exist_ok=True)
+            (partial / build).symlink_to(root / build, target_is_directory=True)
+    partial.rename(checkout)
+
+
+def finished_ref(checkout: Path, head: str, name: str) -> str | None:
+    """The Git ref of experiment ``name`` on baseline ``head`` in ``checkout``, or None
+    while it has not finished (DVC names it ``refs/exps/<head[:2]>/<head[2:]>/<name>``)."""
+    ref = f"refs/exps/{head[:2]}/{head[2:]}/{name}"
+    listed = _run(["git", "for-each-ref", "--format=%(refname)", ref], checkout)
+    return ref if listed == ref else None
+
+
+def run_experiment(root: Path, name: str, command: list[str], env: dict[str, str]) -> bool:
+    """Run one experiment in its checkout, continuing from its last finished stage, and
+    fetch its ref into ``root``; False when ``dvc exp run`` failed.
+
+    Raises:
+        CheckoutError: the checkout cannot be made or runs another commit.
+    """
+    head = _run(["git", "rev-parse", "HEAD"], root)
+    if _run(["git", "status", "--porcelain", "--untracked-files=no"], root):
+        logger.warning("%s: uncommitted changes are not part of experiment %s (it runs %s)", root, name, head[:10])
+    checkout = root / CHECKOUTS / name
+    prepare_checkout(root, checkout, head, command[0])
+    if finished_ref(checkout, head, name) is None:
+        logger.info("%s: running in %s", name, checkout)
+        if subprocess.run(command, cwd=checkout, env=env, check=False).returncode != 0:
+            return False
+    else:
+        logger.info("%s: finished on %s already (remove %s to run it again)", name, head[:10], checkout)
+    ref = finished_ref(checkout, head, name)
+    if ref is None:
+        raise CheckoutError(f"{checkout}: dvc exp run finished without the ref of experiment {name}")
+    _run(["git", "fetch", "-q", str(checkout), f"+{ref}:{ref}"], root)
+    return True
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m tools.experiments", description=__doc__.split("\n\n")[0])
     parser.add_argument("protocol", type=Path, help="a protocol file, e.g. experiments/ict-protocol.yaml")
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root (a DVC repo)")
-    parser.add_argument("--print", action="store_true", help="print the dvc commands instead of running them")
+    parser.add_argument("--print", action="store_true", help="print each experiment's checkout and dvc command instead of running them")
     args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     root = args.root.resolve()
     try:
         params = load_params_file(root / "params.yaml")
@@ -116,10 +211,15 @@ def main(argv: list[str] | None = None) -> None:
     for name, overrides in protocol.items():
         command = experiment_command(str(bin_dir / "dvc"), name, overrides, root, params)
         if args.print:
-            print(shlex.join(command))
+            print(f"cd {shlex.quote(str(root / CHECKOUTS / name))} && {shlex.join(command)}")
             continue
-        if subprocess.run(command, cwd=root, env=env, check=False).returncode != 0:
-            print(f"experiments: {name} failed; run the same command again to continue it", file=sys.stderr)
+        try:
+            done = run_experiment(root, name, command, env)
+        except CheckoutError as error:
+            print(f"experiments: {error}", file=sys.stderr)
+            raise SystemExit(1) from None
+        if not done:
+            print(f"experiments: {name} failed; run the same command again to continue it from its last finished stage", file=sys.stderr)
             raise SystemExit(1)
 
 

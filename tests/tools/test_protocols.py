@@ -9,11 +9,12 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 from conftest import PROJECT_ROOT
 
 from nphm_core.pipeline.errors import ParamsError
 from nphm_core.pipeline.params import load_params_file
-from tools.experiments import experiment_command, read_protocol
+from tools.experiments import CHECKOUTS, experiment_command, read_protocol
 
 PARAMS = load_params_file(PROJECT_ROOT / "params.yaml")
 
@@ -32,7 +33,7 @@ def test_each_committed_protocol_names_only_keys_params_yaml_has(name):
 def test_the_ict_protocol_reads_the_kit_by_an_absolute_path(tmp_path):
     protocol = read_protocol(PROJECT_ROOT / "experiments" / "ict-protocol.yaml", PARAMS)
     command = experiment_command("dvc", "ict-protocol", protocol["ict-protocol"], tmp_path, PARAMS)
-    assert command[:6] == ["dvc", "exp", "run", "--temp", "-n", "ict-protocol"]
+    assert command[:5] == ["dvc", "exp", "run", "-n", "ict-protocol"]
     settings = _settings(command)
     assert settings["data.ict_path"] == str((tmp_path / PARAMS["data"]["ict_path"]).resolve())
     assert settings["data.expressions"] == "[neutral_open, smile, brow_raise, mouth_open, jaw_left]"
@@ -62,11 +63,10 @@ def test_a_bad_protocol_is_refused_in_one_line_naming_the_file(tmp_path, text, m
     assert str(path) in str(raised.value) and "\n" not in str(raised.value)
 
 
-def test_a_killed_experiment_run_again_continues_after_its_last_finished_stage(tmp_path):
-    """``dvc exp run --temp`` keeps each finished stage without persisted outputs in DVC's
-    run cache, so the same protocol run again restores those stages instead of computing
-    them. A toy DAG: ``first`` counts its runs, ``second`` waits for a flag. (The project's
-    own stages persist their outputs and are not kept: see ``tools/experiments.py``.)"""
+def _toy_project(tmp_path: Path) -> tuple[Path, Path, Path, dict[str, str]]:
+    """A DVC project of two stages whose outputs persist, as the project's do: ``first``
+    appends to a counter file outside the project on each run, ``second`` waits for a flag
+    file. Returns the project, the counter, the flag and an environment for git and the tool."""
     repo, runs, flag = tmp_path / "repo", tmp_path / "first_runs", tmp_path / "go"
     repo.mkdir()
     (repo / "params.yaml").write_text("data:\n  subjects: 1\n")
@@ -76,27 +76,65 @@ def test_a_killed_experiment_run_again_continues_after_its_last_finished_stage(t
     )
     (repo / "dvc.yaml").write_text(
         "stages:\n"
-        "  first:\n    cmd: python first.py\n    deps: [first.py]\n    params: [data.subjects]\n    outs: [one.txt]\n"
-        "  second:\n    cmd: python second.py\n    deps: [second.py, one.txt]\n    outs: [two.txt]\n"
+        "  first:\n    cmd: python first.py\n    deps: [first.py]\n    params: [data.subjects]\n"
+        "    outs: [{one.txt: {persist: true}}]\n"
+        "  second:\n    cmd: python second.py\n    deps: [second.py, one.txt]\n    outs: [{two.txt: {persist: true}}]\n"
     )
     (repo / "protocol.yaml").write_text("toy:\n  data.subjects: 2\n")
     env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
     for command in (["git", "init", "-q"], [str(Path(sys.executable).with_name("dvc")), "init", "-q"], ["git", "add", "-A"], ["git", "commit", "-qm", "toy"]):
         subprocess.run(command, cwd=repo, env=env, check=True, capture_output=True, timeout=120)
-    tool = [sys.executable, "-m", "tools.experiments", str(repo / "protocol.yaml"), "--root", str(repo)]
     env["PYTHONPATH"] = str(PROJECT_ROOT)
+    return repo, runs, flag, env
+
+
+def test_the_project_stages_persist_their_outputs_as_the_toy_project_does():
+    """The kill test below stands for the project only while its stages persist their
+    outputs, which keeps them out of DVC's run cache (the reason for a checkout of its own)."""
+    stages = yaml.safe_load((PROJECT_ROOT / "dvc.yaml").read_text())["stages"]
+    kept_by_run_cache = {
+        name
+        for name, stage in stages.items()
+        if not any(isinstance(out, dict) and any(o.get("persist") for o in out.values()) for out in stage.get("outs", []))
+    }
+    assert kept_by_run_cache == {"scan_manifest", "train_pca"}
+
+
+def test_a_killed_experiment_run_again_continues_after_its_last_finished_stage(tmp_path):
+    repo, runs, flag, env = _toy_project(tmp_path)
+    tool = [sys.executable, "-m", "tools.experiments", str(repo / "protocol.yaml"), "--root", str(repo)]
+    checkout = repo / CHECKOUTS / "toy"
 
     killed = subprocess.Popen(tool, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     deadline = time.monotonic() + 120
-    while not (runs.exists() and list((repo / ".dvc" / "cache" / "runs").rglob("*"))) and time.monotonic() < deadline:
-        time.sleep(0.1)  # until `first` is done and in the run cache; `second` is waiting
+    while not (runs.exists() and (checkout / "one.txt").exists()) and time.monotonic() < deadline:
+        time.sleep(0.1)  # until `first` is done; `second` is waiting for the flag
     time.sleep(1.0)
     os.killpg(killed.pid, signal.SIGKILL)
     killed.wait(timeout=60)
-    assert runs.read_text() == "x" and list((repo / ".dvc" / "cache" / "runs").rglob("*")), "first ran and was cached before the kill"
+    assert runs.read_text() == "x", "first ran once before the kill"
 
     flag.write_text("")
     again = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-2000:]
-    assert runs.read_text() == "x", "the second run restored first from the run cache"
-    assert "toy" in subprocess.run(["git", "for-each-ref", "refs/exps/"], cwd=repo, capture_output=True, text=True).stdout
+    assert runs.read_text() == "x", "the run again kept first's outputs instead of running it"
+    refs = subprocess.run(["git", "for-each-ref", "--format=%(refname)", "refs/exps/"], cwd=repo, capture_output=True, text=True).stdout
+    assert refs.strip().endswith("/toy"), "the finished experiment's ref is in the project"
+    shown = subprocess.run(["git", "show", f"{refs.strip()}:params.yaml"], cwd=repo, capture_output=True, text=True).stdout
+    assert "subjects: 2" in shown
+
+    third = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert third.returncode == 0 and "finished" in third.stderr and runs.read_text() == "x"
+
+
+def test_a_checkout_of_another_commit_is_refused_in_one_line(tmp_path):
+    repo, _, flag, env = _toy_project(tmp_path)
+    flag.write_text("")
+    tool = [sys.executable, "-m", "tools.experiments", str(repo / "protocol.yaml"), "--root", str(repo)]
+    assert subprocess.run(tool, cwd=repo, env=env, capture_output=True, timeout=300).returncode == 0
+    (repo / "first.py").write_text((repo / "first.py").read_text() + "# changed\n")
+    subprocess.run(["git", "commit", "-qam", "changed"], cwd=repo, env=env, check=True, timeout=60)
+    refused = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 1
+    message = refused.stderr.strip().splitlines()[-1]
+    assert str(repo / CHECKOUTS / "toy") in message and "remove it" in message
