@@ -28,6 +28,7 @@ import pydantic
 import torch
 import trimesh
 
+from nphm_core.api.model_card import model_card
 from nphm_core.api.observations import Observation, as_scan, sample_points
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.evaluation.fit_neural import fit_expression, fit_identity, fit_jointly
@@ -48,7 +49,7 @@ from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.models.marching import extract_mesh
 from nphm_core.models.train_expression import load_expression_model
 from nphm_core.models.training import TrainingError
-from nphm_core.pipeline.atomic import write_json, write_torch
+from nphm_core.pipeline.atomic import write_bytes, write_json, write_torch
 from nphm_core.pipeline.errors import ParamsError, ScanError, one_line
 from nphm_core.pipeline.layout import Layout
 from nphm_core.pipeline.provenance import provenance
@@ -296,7 +297,8 @@ class HeadModel:
     def save(self, folder: Path | str) -> Path:
         """Write a model folder that :meth:`load` reads anywhere, without the pipeline's data:
         ``model.json`` (configs, bounds, code statistics, the model card), ``weights.pt``
-        (network weights and training codes), ``anchors.npz``."""
+        (network weights and training codes), ``anchors.npz`` and ``README.md`` (the card
+        as Markdown, :func:`~nphm_core.api.model_card.model_card`)."""
         folder = Path(folder)
         weights = {"identity": self.identity.state_dict(), "identity_codes": self.identity_codes}
         description = {
@@ -327,6 +329,7 @@ class HeadModel:
         write_torch(folder / "weights.pt", weights)
         self.identity.layout.save(folder / "anchors.npz")
         write_json(folder / "model.json", description)
+        write_bytes(folder / "README.md", model_card(description, folder.name).encode())
         return folder
 
     # codes ----------------------------------------------------------------------------------
@@ -569,7 +572,7 @@ def _corrected(
 def _card_from_project(layout: Layout, model: str) -> dict:
     """What a model folder says of its origin: the params the stages ran with, the code
     version and the machine (:func:`~nphm_core.pipeline.provenance.provenance`), the training
-    metrics."""
+    metrics and the evaluation's (``metrics/evaluate.json``; None before ``evaluate`` ran)."""
 
     def read(path: Path):
         try:
@@ -588,4 +591,5 @@ def _card_from_project(layout: Layout, model: str) -> dict:
         "identity_training": read(layout.metrics(layout.training_stage("identity", model))),
         "expression_training": read(layout.metrics(layout.training_stage("expression", model))),
         "data": read(layout.ground_truth_source()),
+        "evaluation": read(layout.metrics("evaluate")),
     }

@@ -79,6 +79,7 @@ def test_the_coarse_to_fine_mesh_equals_the_dense_one(toy_model):
 
 def test_a_model_folder_travels_and_loads_to_the_same_model(toy_model, tmp_path):
     saved = toy_model.save(tmp_path / "made_here")
+    assert "# Head model `made_here`" in (saved / "README.md").read_text(), "the folder carries its Markdown card"
     moved = tmp_path / "elsewhere" / "model"
     shutil.copytree(saved, moved)
     shutil.rmtree(saved)
