@@ -12,7 +12,8 @@ transfer an expression onto another head, fit the model to your own scans of a p
 Meshes go to ``<out>/*.ply`` (canonical frame, NPHM units), the codes of each to
 ``<out>/codes.json``, renders of them all to ``<out>/sheet.png``, each captioned with what
 it is (the identities and t of an interpolation; transfer's source, target and result;
-each fitted scan beside its fit with the median distance); every file is written
+each fitted scan, coloured by its distance to the fit in mm, beside the fit with the
+median distance and the colours' scale); every file is written
 atomically. ``fit`` takes scan files (PLY/OBJ meshes or point clouds, ``.npy`` (N, 3)
 points) or a folder of them, one person, the first by name the neutral one; it writes
 each fitted mesh twice, ``<scan>.ply`` in the scan's own frame and units and
@@ -40,12 +41,28 @@ from nphm_core.api import HeadModel
 from nphm_core.api.head_model import check_count, check_resolution
 from nphm_core.api.observations import observation_files, read_observation
 from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.geometry.raycast import MeshRaycaster, closest_points
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.pipeline.atomic import atomic_path, write_json
 from nphm_core.pipeline.errors import ParamsError, ScanError, WriteError
-from nphm_core.scans.previews import grid, label, render_mesh, save_png, side_by_side, splat_points
-from nphm_core.scans.render import RenderParams, frontal_camera
+from nphm_core.scans.previews import (
+    colour_bar,
+    distance_colours,
+    grid,
+    label,
+    render_mesh,
+    save_png,
+    side_by_side,
+    splat_points,
+)
+from nphm_core.scans.render import RenderParams, frontal_camera, render_scan
 from nphm_core.scans.scan_io import Scan
 from nphm_core.scans.viewer import Layer, Panel, ViewerError, write_viewer
+
+SHEET_SIZE = 256
+"""Pixels of each image of a fit's sheet."""
+SHEET_MAX_MM = 3.0
+"""Distance at the top of a fit sheet's colours (red), mm at the template's scale."""
 
 HTML_HELP = "also write heads.html: the heads in 3D side by side, one shared camera (opens offline)"
 
@@ -152,19 +169,25 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
             "residual_mm_median": float(np.median(residual)),
             "residual_mm_p95": float(np.percentile(residual, 95)),
         }
-        camera = frontal_camera(np.asarray(mesh.vertices), RenderParams(width=256, height=256))
+        camera = frontal_camera(np.asarray(mesh.vertices), RenderParams(width=SHEET_SIZE, height=SHEET_SIZE))
+        to_fit = MeshRaycaster(np.asarray(mesh.vertices), np.asarray(mesh.faces))
         if isinstance(observation, Scan):
             scan_vertices = to_scan.apply(observation.vertices)
-            seen = render_mesh(scan_vertices, observation.faces, camera=camera)
+            colours = distance_colours(closest_points(to_fit, scan_vertices)[1] * MM_PER_CANONICAL_UNIT, SHEET_MAX_MM)
+            coloured = Scan(vertices=scan_vertices, faces=observation.faces, vertex_colors=colours)
+            seen = render_scan(coloured, camera, shading=0.5, key_light_deg=0.0).rgb
             scan_layer = Layer("scan", scan_vertices, observation.faces, observation.vertex_colors)
         else:
-            seen = splat_points(to_scan.apply(observation), camera)
-            scan_layer = Layer("scan", to_scan.apply(observation), color="#c04040", point_size=2.0)
+            scan_points = to_scan.apply(observation)
+            colours = distance_colours(closest_points(to_fit, scan_points)[1] * MM_PER_CANONICAL_UNIT, SHEET_MAX_MM)
+            seen = splat_points(scan_points, camera, colours)
+            scan_layer = Layer("scan", scan_points, color="#c04040", point_size=2.0)
         renders.append(
             side_by_side(
                 seen,
                 render_mesh(mesh.vertices, mesh.faces, camera=camera),
-                labels=[f"{name} scan", f"fit: {np.median(residual):.2f} mm median"],
+                colour_bar(SHEET_SIZE, SHEET_MAX_MM),
+                labels=[f"{name}: distance to the fit", f"fit: {np.median(residual):.2f} mm median", ""],
             )
         )
         if args.html:

@@ -126,12 +126,15 @@ def grid(
     return np.concatenate(rows, axis=0)
 
 
-def splat_points(points: np.ndarray, camera: Camera, colour: tuple[int, int, int] = (230, 120, 40)) -> np.ndarray:
+def splat_points(
+    points: np.ndarray, camera: Camera, colour: tuple[int, int, int] | np.ndarray = (230, 120, 40)
+) -> np.ndarray:
     """(H, W, 3) uint8 image of (N, 3) points seen by ``camera``, one 2x2 dot each, nearer
-    points brighter."""
+    points brighter; ``colour`` one RGB for all, or (N, 3) uint8 per point."""
     image = np.full((camera.height, camera.width, 3), 30, dtype=np.uint8)
     pixels, depth = camera.project(points)
     inside = np.isfinite(pixels).all(axis=1)
+    colours = np.broadcast_to(np.asarray(colour, dtype=np.float64), (len(points), 3))[inside]
     pixels, depth = np.round(pixels[inside]).astype(int), depth[inside]
     if not len(depth):
         return image
@@ -140,5 +143,5 @@ def splat_points(points: np.ndarray, camera: Camera, colour: tuple[int, int, int
     for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
         x = np.clip(pixels[order, 0] + dx, 0, camera.width - 1)
         y = np.clip(pixels[order, 1] + dy, 0, camera.height - 1)
-        image[y, x] = (np.asarray(colour)[None] * shade[order, None]).astype(np.uint8)
+        image[y, x] = (colours[order] * shade[order, None]).astype(np.uint8)
     return image

@@ -23,6 +23,7 @@ from nphm_core.api.head_model import lattice_for
 from nphm_core.api.observations import as_scan, observation_files, observation_points, read_observation
 from nphm_core.evaluation.config import EvaluateFitParams
 from nphm_core.frontend.landmarks.calibration import LandmarkCalibration
+from nphm_core.frontend.steps import read_rgb
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.similarity import Similarity
 from nphm_core.geometry.surface_metrics import sample_surface
@@ -374,7 +375,13 @@ def test_the_cli_fits_point_clouds_of_one_person_and_writes_them_in_their_frame(
     assert max(scan["residual_mm_median"] for scan in record["scans"].values()) < 2.0
     # No landmarks or similarity, and the pose kept: the points are canonical, so both copies coincide.
     np.testing.assert_allclose(load_scan(out / "b_smile.ply").vertices, load_scan(out / "b_smile_canonical.ply").vertices, atol=1e-6)
-    assert (out / "sheet.png").exists()
+    # Each scan coloured by its distance to the fit (points within a few tenths of a mm:
+    # blue), beside the fit in grey and the colours' scale; two scans on one row.
+    sheet = read_rgb(out / "sheet.png")
+    assert sheet.shape[1] == 2 * (2 * head_model.SHEET_SIZE + 64)
+    scan_tile = sheet[-head_model.SHEET_SIZE :, : head_model.SHEET_SIZE].reshape(-1, 3).astype(int)
+    dots = scan_tile[(scan_tile.max(axis=1) - scan_tile.min(axis=1)) > 40]
+    assert len(dots) > 500 and (dots[:, 2] > dots[:, 0]).mean() > 0.9
     for bad, message in ((["--units", "auto"], "units='auto' needs a mesh"), (["--identity-steps", "0"], "at least 1")):
         with pytest.raises(SystemExit) as stopped:
             head_model.main(["--model-dir", str(folder), "fit", str(out), str(scans), *bad])
