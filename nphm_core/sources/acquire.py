@@ -12,7 +12,6 @@ canonical frame. Simulated sources also write ground truth, apart from the scans
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import shutil
@@ -30,7 +29,7 @@ from nphm_core.scans.scan_io import load_scan, save_scan
 from nphm_core.sources.albedo import paint_albedo
 from nphm_core.sources.config import DataParams, resolve_path
 from nphm_core.sources.expressions import EXPRESSIONS, expression_parameters
-from nphm_core.sources.folder_manifest import FolderManifest, list_folder
+from nphm_core.sources.folder_manifest import FolderManifest, file_sha256, list_folder
 from nphm_core.sources.scanner import SubjectStyle, simulate_scan
 
 logger = logging.getLogger(__name__)
@@ -65,12 +64,12 @@ def write_template_model(layout: Layout, data: DataParams, seed: int, computatio
     key = fingerprint(_model_source(layout.root, data), seed, computation)
     try:
         kept = json.loads(record.read_text())
-        if kept == {"fingerprint": key, "sha256": _sha256(path)}:
+        if kept == {"fingerprint": key, "sha256": file_sha256(path)}:
             return
     except (OSError, ValueError):
         pass  # no model yet, or no readable record: build it
     build_template_model(data, layout.root, seed).save(path)
-    write_json(record, {"fingerprint": key, "sha256": _sha256(path)})
+    write_json(record, {"fingerprint": key, "sha256": file_sha256(path)})
 
 
 def _model_source(root: Path, data: DataParams) -> list[str]:
@@ -80,15 +79,7 @@ def _model_source(root: Path, data: DataParams) -> list[str]:
         return ["synthetic"]
     kit = resolve_path(root, data.ict_path)
     files = sorted(p for p in kit.rglob("*") if p.is_file()) if kit.is_dir() else [kit]
-    return ["ict", *(f"{p.relative_to(kit) if kit.is_dir() else p.name}:{_sha256(p)}" for p in files)]
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as stream:
-        for block in iter(lambda: stream.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return ["ict", *(f"{p.relative_to(kit) if kit.is_dir() else p.name}:{file_sha256(p)}" for p in files)]
 
 
 def reset_ground_truth(layout: Layout, data: DataParams) -> None:

@@ -137,7 +137,7 @@ def list_folder(root: Path, known_hashes: dict[str, str]) -> tuple[FolderManifes
             elif stat.S_ISREG(info.st_mode):
                 key = f"{info.st_dev}:{info.st_ino}:{info.st_size}:{info.st_mtime_ns}"
                 try:
-                    hashes[key] = known_hashes.get(key) or _sha256(Path(entry.path))
+                    hashes[key] = known_hashes.get(key) or file_sha256(Path(entry.path), follow_links=False)
                 except OSError as error:
                     refused[relative] = f"cannot read: {error.strerror}"
                     continue
@@ -170,10 +170,16 @@ def _kind(mode: int) -> str:
     return "not a regular file"
 
 
-def _sha256(path: Path) -> str:
-    """The file's SHA-256, opened so that it cannot block or follow a link even if the
-    entry changed kind since it was listed."""
-    descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW)
+def file_sha256(path: Path, follow_links: bool = True) -> str:
+    """The file's SHA-256 (hex), opened so that it cannot block on a FIFO or device, nor,
+    with ``follow_links`` False, follow a link, even if the entry changed kind since it
+    was listed.
+
+    Raises:
+        OSError: the file cannot be opened, or is not a regular file.
+    """
+    flags = os.O_RDONLY | os.O_NONBLOCK | (0 if follow_links else os.O_NOFOLLOW)
+    descriptor = os.open(path, flags)
     with open(descriptor, "rb") as handle:
         if not stat.S_ISREG(os.fstat(descriptor).st_mode):
             raise OSError(0, "it stopped being a regular file while being listed")

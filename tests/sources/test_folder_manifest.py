@@ -1,6 +1,7 @@
 """The folder source's listing: every regular file hashed once, nothing else ever opened."""
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
 from pathlib import Path
@@ -50,8 +51,8 @@ def test_hashes_are_reused_while_a_file_is_unchanged(tmp_path, monkeypatch):
     cache = tmp_path / "runs/hashes.json"
     first = list_folder_cached(root, cache)
     read = []
-    real = folder_manifest._sha256
-    monkeypatch.setattr(folder_manifest, "_sha256", lambda path: read.append(path) or real(path))
+    real = folder_manifest.file_sha256
+    monkeypatch.setattr(folder_manifest, "file_sha256", lambda path, **options: read.append(path) or real(path, **options))
     (root / "b/neutral/scan.ply").write_bytes(b"replaced, longer than before")
     second = list_folder_cached(root, cache)
     assert [path.name for path in read] == ["scan.ply"] and read[0].parent.name == "neutral" and read[0].parent.parent.name == "b"
@@ -78,3 +79,13 @@ def test_devices_fifos_and_links_that_leave_or_loop_are_refused_without_opening_
     assert manifest.links == {"b/same.ply": "a/smile/scan.ply"}
     assert manifest.refused_in("a/neutral") == {"scan.obj": manifest.refused["a/neutral/scan.obj"]}
     assert set(manifest.files) == {"a/neutral/scan.ply", "a/smile/scan.ply", "b/neutral/scan.ply"}
+
+
+def test_a_file_hash_follows_a_link_only_when_asked(tmp_path):
+    target = tmp_path / "kit.npz"
+    target.write_bytes(b"model")
+    link = tmp_path / "link.npz"
+    link.symlink_to(target)
+    assert folder_manifest.file_sha256(link) == folder_manifest.file_sha256(target) == hashlib.sha256(b"model").hexdigest()
+    with pytest.raises(OSError):
+        folder_manifest.file_sha256(link, follow_links=False)
