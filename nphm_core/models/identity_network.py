@@ -448,10 +448,7 @@ class IdentityNetwork(torch.nn.Module):
         """
         batch, count = points.shape[:2]
         pairs = self._sparse_pairs(points, slot_anchors, log_weights, first_latent, skip_latent)
-        # split/unbind instead of slicing and indexing per member: their backward is one
-        # concatenation, not one zero-filled full-size gradient per member.
-        weights = [weight.unbind(0) for weight in self.weights]
-        biases = [bias.unbind(0) for bias in self.biases]
+        weights, biases = self._per_member_parameters()
         member_sdf = []
         for member, rows in enumerate(pairs.rows_per_member):
             if rows == 0:
@@ -482,8 +479,7 @@ class IdentityNetwork(torch.nn.Module):
         batch, count = points.shape[:2]
         pairs = self._sparse_pairs(points, slot_anchors, log_weights, first_latent, skip_latent)
         skip = config.skip_layer
-        weights = [weight.unbind(0) for weight in self.weights]
-        biases = [bias.unbind(0) for bias in self.biases]
+        weights, biases = self._per_member_parameters()
         member_sdf, member_gradient = [], []
         for member, rows in enumerate(pairs.rows_per_member):
             if rows == 0:
@@ -512,6 +508,14 @@ class IdentityNetwork(torch.nn.Module):
         gradient = points.new_zeros(batch * count, 3).index_add(0, pairs.flat_point, member_terms)
         gradient = gradient - sdf[:, None] * blend_gradient
         return sdf.view(batch, count), gradient.view(batch, count, 3)
+
+    def _per_member_parameters(self) -> tuple[list[tuple[torch.Tensor, ...]], list[tuple[torch.Tensor, ...]]]:
+        """Per layer, each member MLP's weight and bias, as views of the stacked parameters.
+
+        unbind instead of slicing and indexing per member: its backward is one
+        concatenation, not one zero-filled full-size gradient per member.
+        """
+        return [weight.unbind(0) for weight in self.weights], [bias.unbind(0) for bias in self.biases]
 
     def _member_stacks(self, first_latent: torch.Tensor, skip_latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Right-hand sides of the sparse path's design products, one per member MLP.
