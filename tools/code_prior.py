@@ -93,7 +93,6 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--residual", type=float, default=1.0, help="lambda_residual")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     layout = Layout(args.root.resolve())
     params = load_params_file(layout.root / "params.yaml")
     evaluate = EvaluateParams.model_validate(params["evaluate"])
