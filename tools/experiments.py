@@ -26,6 +26,7 @@ never read it).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import re
@@ -35,6 +36,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import psutil
 import yaml
 
 from nphm_core.pipeline.errors import ParamsError, one_line
@@ -158,6 +160,40 @@ def prepare_checkout(root: Path, checkout: Path, head: str, dvc: str) -> None:
     partial.rename(checkout)
 
 
+STAGE_LOCKS = Path(".dvc") / "tmp" / "rwlock"
+"""DVC's record of the processes reading and writing each stage's paths, in a checkout."""
+
+
+def _runs(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie (psutil counts a zombie as existing)."""
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
+        return False
+
+
+def clear_stale_stage_locks(checkout: Path) -> None:
+    """Remove ``checkout``'s :data:`STAGE_LOCKS` when no process it names still runs.
+
+    A ``dvc exp run`` killed by a signal leaves its entries behind; DVC skips entries of
+    processes that are gone, but a killed process whose parent died too stays a zombie
+    where nothing reaps orphans (a container's init that does not), and DVC then refuses
+    every later run as blocked by it. A lock held by a running process is left to DVC.
+    """
+    path = checkout / STAGE_LOCKS
+    try:
+        locks = json.loads(path.read_text())
+        holders = [info for infos in locks.get("read", {}).values() for info in infos] + list(locks.get("write", {}).values())
+        pids = {int(info["pid"]) for info in holders}
+    except FileNotFoundError:
+        return
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        raise CheckoutError(f"{path}: unreadable DVC stage lock ({one_line(error, 200)}); remove it if no dvc runs there") from None
+    if not any(_runs(pid) for pid in pids):
+        logger.info("%s: removing the stage locks of stopped dvc processes %s", checkout, sorted(pids))
+        path.unlink()
+
+
 def finished_ref(checkout: Path, head: str, name: str) -> str | None:
     """The Git ref of experiment ``name`` on baseline ``head`` in ``checkout``, or None
     while it has not finished (DVC names it ``refs/exps/<head[:2]>/<head[2:]>/<name>``)."""
@@ -180,6 +216,7 @@ def run_experiment(root: Path, name: str, command: list[str], env: dict[str, str
     prepare_checkout(root, checkout, head, command[0])
     if finished_ref(checkout, head, name) is None:
         logger.info("%s: running in %s", name, checkout)
+        clear_stale_stage_locks(checkout)
         if subprocess.run(command, cwd=checkout, env=env, check=False).returncode != 0:
             return False
     else:

@@ -1,6 +1,7 @@
 """The protocol files and the tool that runs them as DVC experiments."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -8,13 +9,21 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
 import pytest
 import yaml
 from conftest import PROJECT_ROOT
 
 from nphm_core.pipeline.errors import ParamsError
 from nphm_core.pipeline.params import load_params_file
-from tools.experiments import CHECKOUTS, experiment_command, read_protocol
+from tools.experiments import (
+    CHECKOUTS,
+    STAGE_LOCKS,
+    CheckoutError,
+    clear_stale_stage_locks,
+    experiment_command,
+    read_protocol,
+)
 
 PARAMS = load_params_file(PROJECT_ROOT / "params.yaml")
 
@@ -125,6 +134,42 @@ def test_a_killed_experiment_run_again_continues_after_its_last_finished_stage(t
 
     third = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
     assert third.returncode == 0 and "finished" in third.stderr and runs.read_text() == "x"
+
+
+def _write_stage_locks(checkout: Path, pids: list[int]) -> Path:
+    """DVC's stage-lock file as ``dvc exp run`` leaves it, one read entry per pid."""
+    path = checkout / STAGE_LOCKS
+    path.parent.mkdir(parents=True)
+    reads = {f"/x/stage_{pid}.py": [{"pid": pid, "cmd": "dvc exp run -n toy"}] for pid in pids}
+    path.write_text(json.dumps({"read": reads, "write": {"/x/out": {"pid": pids[0], "cmd": "dvc exp run -n toy"}}}))
+    return path
+
+
+def test_stage_locks_of_a_zombie_and_of_a_gone_process_are_removed(tmp_path):
+    """Where nothing reaps orphans, a killed dvc stays a zombie, and DVC (psutil.pid_exists)
+    counts it as running: every later run was refused as blocked (CI's container)."""
+    zombie = subprocess.Popen([sys.executable, "-c", "pass"])
+    deadline = time.monotonic() + 30
+    while psutil.Process(zombie.pid).status() != psutil.STATUS_ZOMBIE and time.monotonic() < deadline:
+        time.sleep(0.05)
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
+    try:
+        assert psutil.pid_exists(zombie.pid), "psutil counts the zombie as existing, as DVC's lock check does"
+        path = _write_stage_locks(tmp_path, [zombie.pid, int(gone.stdout)])
+        clear_stale_stage_locks(tmp_path)
+        assert not path.exists()
+    finally:
+        zombie.wait()
+
+
+def test_stage_locks_of_a_running_process_are_left_to_dvc(tmp_path):
+    path = _write_stage_locks(tmp_path, [os.getpid()])
+    clear_stale_stage_locks(tmp_path)
+    assert path.exists()
+    path.write_text('{"read": {"/x": [{"cmd": "no pid"}]}}')
+    with pytest.raises(CheckoutError, match="unreadable DVC stage lock") as raised:
+        clear_stale_stage_locks(tmp_path)
+    assert str(path) in str(raised.value)
 
 
 def test_a_checkout_of_another_commit_is_refused_in_one_line(tmp_path):
