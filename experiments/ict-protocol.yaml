@@ -8,8 +8,9 @@
 #   make repro-ict      # = python -m tools.experiments experiments/ict-protocol.yaml,
 #                       #   then python -m tools.export_experiment ict-protocol
 #
-# Each top-level key is one DVC experiment (`dvc exp run -n <key>` in a checkout of its own
-# under .dvc/tmp/protocols/<key>/, so that a killed run continues); its entries are the
+# Each top-level key is one DVC experiment (`dvc repro`, then `dvc exp save -n <key>`, in a
+# checkout of its own under .dvc/tmp/protocols/<key>/, so that a killed run continues where
+# it stopped: after its last finished stage, a training from its checkpoint); its entries are the
 # params it sets over params.yaml, as dotted keys. Params that name files outside the
 # project (data.ict_path) are given to the experiment as absolute paths, since it runs in
 # that checkout.

@@ -8,19 +8,23 @@ Each top-level key of the file is an experiment name; its entries are the params
 over ``params.yaml``, as dotted keys (``nphm.identity.hidden: 200``). Every key must exist
 in ``params.yaml``, so a typo stops the run before it starts.
 
-An experiment runs as ``dvc exp run -n <name> -S key=value ...`` in the workspace of a
-clone of the project's committed ``HEAD`` under ``.dvc/tmp/protocols/<name>/`` (sharing
-the project's DVC cache and viewer bundle). Not ``--temp``: DVC's run cache takes no stage
-with a ``persist: true`` output, and every stage but ``scan_manifest`` and ``train_pca``
-persists its outputs (the per-scan runner reuses them), so a killed temporary copy loses
-every finished stage. In a checkout of its own each finished stage stays in the workspace
-and its ``dvc.lock``, and the same command run again skips it. When the experiment is
-done its Git ref is fetched into the project, where ``dvc exp show`` lists it and
-``tools.export_experiment`` reads it; run again, a finished experiment is not rerun.
-Uncommitted changes are not part of the run. A param that names a file outside the
-project (:data:`OUTSIDE_PATHS`) is passed as an absolute path when the experiment reads
-it (and left as it is otherwise, so that it does not change the params of stages that
-never read it).
+An experiment runs in a clone of the project's committed ``HEAD`` under
+``.dvc/tmp/protocols/<name>/`` (sharing the project's DVC cache and viewer bundle): its
+params are written into the clone's ``params.yaml`` (comments kept), ``dvc repro`` runs
+it, and ``dvc exp save -n <name>`` records it. Not ``dvc exp run``: with ``--temp`` DVC's
+run cache takes no stage with a ``persist: true`` output, and every stage but
+``scan_manifest`` and ``train_pca`` persists its outputs (the per-scan runner reuses them,
+training resumes from its checkpoint), so a killed temporary copy loses every finished
+stage; in the workspace, ``dvc exp run`` first checks out every output with ``--force``,
+which deletes the outputs of the stage that was killed (a training checkpoint, the scans a
+per-scan stage had finished). ``dvc repro`` in a checkout of its own keeps both: the same
+command run again skips each finished stage and the killed one continues where it stopped.
+When the experiment is saved its Git ref is fetched into the project, where ``dvc exp
+show`` lists it and ``tools.export_experiment`` reads it; run again, a finished experiment
+is not rerun. Uncommitted changes are not part of the run. A param that names a file
+outside the project (:data:`OUTSIDE_PATHS`) is passed as an absolute path when the
+experiment reads it (and left as it is otherwise, so that it does not change the params of
+stages that never read it).
 """
 
 from __future__ import annotations
@@ -37,8 +41,10 @@ import sys
 from pathlib import Path
 
 import psutil
+import ruamel.yaml
 import yaml
 
+from nphm_core.pipeline.atomic import atomic_path
 from nphm_core.pipeline.errors import ParamsError, one_line
 from nphm_core.pipeline.params import load_params_file
 
@@ -80,19 +86,35 @@ def read_protocol(path: Path, params: dict) -> dict[str, dict[str, object]]:
     return protocol
 
 
-def experiment_command(dvc: str, name: str, overrides: dict[str, object], root: Path, params: dict) -> list[str]:
-    """The ``dvc exp run`` command line of one experiment."""
+def experiment_settings(overrides: dict[str, object], root: Path, params: dict) -> dict[str, object]:
+    """The params one experiment writes over ``params.yaml``: ``overrides``, with each
+    :data:`OUTSIDE_PATHS` param the experiment reads made absolute against ``root``."""
     settings = dict(overrides)
     for key, (switch, reading) in OUTSIDE_PATHS.items():
         value = _setting(settings, params, key)
         if _setting(settings, params, switch) == reading and value is not None and not Path(str(value)).is_absolute():
             settings[key] = str((root / str(value)).resolve())
-    flags = [f"{key}={_flow(value)}" for key, value in settings.items()]
-    return [dvc, "exp", "run", "-n", name, *(arg for flag in flags for arg in ("-S", flag))]
+    return settings
+
+
+def write_settings(params_path: Path, settings: dict[str, object]) -> None:
+    """Set each dotted key of ``settings`` in the YAML file ``params_path``, keeping its
+    comments and order (as ``dvc exp run -S`` does); written atomically."""
+    yaml_rt = ruamel.yaml.YAML()
+    yaml_rt.width = 10_000
+    document = yaml_rt.load(params_path.read_text())
+    for key, value in settings.items():
+        *parents, leaf = key.split(".")
+        node = document
+        for part in parents:
+            node = node[part]
+        node[leaf] = value
+    with atomic_path(params_path) as partial, partial.open("w") as stream:
+        yaml_rt.dump(document, stream)
 
 
 def _flow(value: object) -> str:
-    """A value as ``-S`` takes it: YAML flow style (``[a, b]``, ``true``, ``0.5``)."""
+    """A value in YAML flow style (``[a, b]``, ``true``, ``0.5``), for printing."""
     return yaml.safe_dump(value, default_flow_style=True, width=10_000).strip().removesuffix("...").strip()
 
 
@@ -202,9 +224,9 @@ def finished_ref(checkout: Path, head: str, name: str) -> str | None:
     return ref if listed == ref else None
 
 
-def run_experiment(root: Path, name: str, command: list[str], env: dict[str, str]) -> bool:
-    """Run one experiment in its checkout, continuing from its last finished stage, and
-    fetch its ref into ``root``; False when ``dvc exp run`` failed.
+def run_experiment(root: Path, name: str, settings: dict[str, object], dvc: str, env: dict[str, str]) -> bool:
+    """Run one experiment in its checkout, continuing from where it stopped, save it and
+    fetch its ref into ``root``; False when ``dvc repro`` or ``dvc exp save`` failed.
 
     Raises:
         CheckoutError: the checkout cannot be made or runs another commit.
@@ -213,17 +235,19 @@ def run_experiment(root: Path, name: str, command: list[str], env: dict[str, str
     if _run(["git", "status", "--porcelain", "--untracked-files=no"], root):
         logger.warning("%s: uncommitted changes are not part of experiment %s (it runs %s)", root, name, head[:10])
     checkout = root / CHECKOUTS / name
-    prepare_checkout(root, checkout, head, command[0])
+    prepare_checkout(root, checkout, head, dvc)
     if finished_ref(checkout, head, name) is None:
         logger.info("%s: running in %s", name, checkout)
         clear_stale_stage_locks(checkout)
-        if subprocess.run(command, cwd=checkout, env=env, check=False).returncode != 0:
-            return False
+        write_settings(checkout / "params.yaml", settings)
+        for command in ([dvc, "repro"], [dvc, "exp", "save", "-n", name]):
+            if subprocess.run(command, cwd=checkout, env=env, check=False).returncode != 0:
+                return False
     else:
         logger.info("%s: finished on %s already (remove %s to run it again)", name, head[:10], checkout)
     ref = finished_ref(checkout, head, name)
     if ref is None:
-        raise CheckoutError(f"{checkout}: dvc exp run finished without the ref of experiment {name}")
+        raise CheckoutError(f"{checkout}: dvc exp save finished without the ref of experiment {name}")
     _run(["git", "fetch", "-q", str(checkout), f"+{ref}:{ref}"], root)
     return True
 
@@ -232,7 +256,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m tools.experiments", description=__doc__.split("\n\n")[0])
     parser.add_argument("protocol", type=Path, help="a protocol file, e.g. experiments/ict-protocol.yaml")
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root (a DVC repo)")
-    parser.add_argument("--print", action="store_true", help="print each experiment's checkout and dvc command instead of running them")
+    parser.add_argument("--print", action="store_true", help="print each experiment's checkout, params and commands instead of running them")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     root = args.root.resolve()
@@ -246,19 +270,19 @@ def main(argv: list[str] | None = None) -> None:
     # the stages' commands call `python`: the one running this tool, whatever PATH says
     env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}"}
     for name, overrides in protocol.items():
-        command = experiment_command(str(bin_dir / "dvc"), name, overrides, root, params)
+        settings = experiment_settings(overrides, root, params)
         if args.print:
-            print(f"cd {shlex.quote(str(root / CHECKOUTS / name))} && {shlex.join(command)}")
+            flags = " ".join(f"{key}={_flow(value)}" for key, value in settings.items())
+            print(f"{name}: in {root / CHECKOUTS / name}, params.yaml with {flags}; dvc repro && dvc exp save -n {name}")
             continue
         try:
-            done = run_experiment(root, name, command, env)
+            done = run_experiment(root, name, settings, str(bin_dir / "dvc"), env)
         except CheckoutError as error:
             print(f"experiments: {error}", file=sys.stderr)
             raise SystemExit(1) from None
         if not done:
-            print(f"experiments: {name} failed; run the same command again to continue it from its last finished stage", file=sys.stderr)
+            print(f"experiments: {name} failed; run the same command again to continue it from where it stopped", file=sys.stderr)
             raise SystemExit(1)
-
 
 if __name__ == "__main__":
     main()

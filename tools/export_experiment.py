@@ -18,7 +18,7 @@ from nphm_core.pipeline.layout import Layout
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m tools.export_experiment", description=__doc__)
-    parser.add_argument("name", help="experiment name, as given to dvc exp run -n")
+    parser.add_argument("name", help="experiment name, as given to dvc exp run -n or dvc exp save -n")
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root (a DVC repo)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")

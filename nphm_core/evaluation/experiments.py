@@ -1,5 +1,5 @@
 """DVC experiments as records: a finished experiment's params, metrics and report copied out
-of its Git ref (``dvc exp run -n NAME`` commits them to ``refs/exps/<baseline>/NAME``, the
+of its Git ref (``dvc exp run -n NAME`` or ``dvc exp save -n NAME`` commits them to ``refs/exps/<baseline>/NAME``, the
 baseline commit split after two characters; ``tools.experiments`` fetches that ref into the
 project), so that the results of a long run can be read and committed next to
 the code that made them."""

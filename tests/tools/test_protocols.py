@@ -21,16 +21,12 @@ from tools.experiments import (
     STAGE_LOCKS,
     CheckoutError,
     clear_stale_stage_locks,
-    experiment_command,
+    experiment_settings,
     read_protocol,
+    write_settings,
 )
 
 PARAMS = load_params_file(PROJECT_ROOT / "params.yaml")
-
-
-def _settings(command: list[str]) -> dict[str, str]:
-    flags = [command[i + 1] for i, word in enumerate(command) if word == "-S"]
-    return dict(flag.split("=", 1) for flag in flags)
 
 
 @pytest.mark.parametrize("name", ["ict-protocol", "ablations"])
@@ -41,19 +37,26 @@ def test_each_committed_protocol_names_only_keys_params_yaml_has(name):
 
 def test_the_ict_protocol_reads_the_kit_by_an_absolute_path(tmp_path):
     protocol = read_protocol(PROJECT_ROOT / "experiments" / "ict-protocol.yaml", PARAMS)
-    command = experiment_command("dvc", "ict-protocol", protocol["ict-protocol"], tmp_path, PARAMS)
-    assert command[:5] == ["dvc", "exp", "run", "-n", "ict-protocol"]
-    settings = _settings(command)
+    settings = experiment_settings(protocol["ict-protocol"], tmp_path, PARAMS)
     assert settings["data.ict_path"] == str((tmp_path / PARAMS["data"]["ict_path"]).resolve())
-    assert settings["data.expressions"] == "[neutral_open, smile, brow_raise, mouth_open, jaw_left]"
-    assert settings["train_identity.optimiser.steps"] == "2000"
+    assert settings["data.expressions"] == ["neutral_open", "smile", "brow_raise", "mouth_open", "jaw_left"]
+    assert settings["train_identity.optimiser.steps"] == 2000
 
 
 def test_an_experiment_on_another_source_leaves_the_kit_path_alone(tmp_path):
     """Setting data.ict_path where no stage reads it would change acquire's params and rerun
     every stage of an ablation for nothing."""
-    command = experiment_command("dvc", "k12", {"nphm.identity.anchors": 12, "nphm.identity.symmetric": False}, tmp_path, PARAMS)
-    assert _settings(command) == {"nphm.identity.anchors": "12", "nphm.identity.symmetric": "false"}
+    overrides = {"nphm.identity.anchors": 12, "nphm.identity.symmetric": False}
+    assert experiment_settings(overrides, tmp_path, PARAMS) == overrides
+
+
+def test_settings_are_written_into_params_yaml_keeping_its_comments(tmp_path):
+    path = tmp_path / "params.yaml"
+    path.write_text("# the data\ndata:\n  subjects: 1  # people\n  expressions: [neutral]\nsplit:\n  held_out: 1\n")
+    write_settings(path, {"data.subjects": 40, "data.expressions": ["smile", "jaw_left"]})
+    text = path.read_text()
+    assert "# the data" in text and "# people" in text
+    assert yaml.safe_load(text) == {"data": {"subjects": 40, "expressions": ["smile", "jaw_left"]}, "split": {"held_out": 1}}
 
 
 @pytest.mark.parametrize(
@@ -74,20 +77,25 @@ def test_a_bad_protocol_is_refused_in_one_line_naming_the_file(tmp_path, text, m
 
 def _toy_project(tmp_path: Path) -> tuple[Path, Path, Path, dict[str, str]]:
     """A DVC project of two stages whose outputs persist, as the project's do: ``first``
-    appends to a counter file outside the project on each run, ``second`` waits for a flag
-    file. Returns the project, the counter, the flag and an environment for git and the tool."""
-    repo, runs, flag = tmp_path / "repo", tmp_path / "first_runs", tmp_path / "go"
+    appends to a counter file outside the project on each run; ``second`` writes half of its
+    output folder, notes outside the project when it finds that half from an earlier start
+    (as training finds its checkpoint), then waits for a flag file. Returns the project, the
+    counter, the flag and an environment for git and the tool."""
+    repo, runs, flag, resumed = tmp_path / "repo", tmp_path / "first_runs", tmp_path / "go", tmp_path / "second_resumed"
     repo.mkdir()
     (repo / "params.yaml").write_text("data:\n  subjects: 1\n")
     (repo / "first.py").write_text(f"open({str(runs)!r}, 'a').write('x')\nopen('one.txt', 'w').write('1')\n")
     (repo / "second.py").write_text(
-        f"import os, time\nwhile not os.path.exists({str(flag)!r}):\n    time.sleep(0.05)\nopen('two.txt', 'w').write('2')\n"
+        "import os, time\nos.makedirs('two', exist_ok=True)\n"
+        f"if os.path.exists('two/half'):\n    open({str(resumed)!r}, 'w').write('1')\n"
+        "open('two/half', 'w').write('h')\n"
+        f"while not os.path.exists({str(flag)!r}):\n    time.sleep(0.05)\nopen('two/done', 'w').write('2')\n"
     )
     (repo / "dvc.yaml").write_text(
         "stages:\n"
         "  first:\n    cmd: python first.py\n    deps: [first.py]\n    params: [data.subjects]\n"
         "    outs: [{one.txt: {persist: true}}]\n"
-        "  second:\n    cmd: python second.py\n    deps: [second.py, one.txt]\n    outs: [{two.txt: {persist: true}}]\n"
+        "  second:\n    cmd: python second.py\n    deps: [second.py, one.txt]\n    outs: [{two: {persist: true}}]\n"
     )
     (repo / "protocol.yaml").write_text("toy:\n  data.subjects: 2\n")
     env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@t"}
@@ -109,16 +117,15 @@ def test_the_project_stages_persist_their_outputs_as_the_toy_project_does():
     assert kept_by_run_cache == {"scan_manifest", "train_pca"}
 
 
-def test_a_killed_experiment_run_again_continues_after_its_last_finished_stage(tmp_path):
+def test_a_killed_experiment_run_again_continues_where_it_stopped(tmp_path):
     repo, runs, flag, env = _toy_project(tmp_path)
     tool = [sys.executable, "-m", "tools.experiments", str(repo / "protocol.yaml"), "--root", str(repo)]
     checkout = repo / CHECKOUTS / "toy"
 
     killed = subprocess.Popen(tool, cwd=repo, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     deadline = time.monotonic() + 120
-    while not (runs.exists() and (checkout / "one.txt").exists()) and time.monotonic() < deadline:
-        time.sleep(0.1)  # until `first` is done; `second` is waiting for the flag
-    time.sleep(1.0)
+    while not (checkout / "two" / "half").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)  # until `first` is done and `second` has written half and waits for the flag
     os.killpg(killed.pid, signal.SIGKILL)
     killed.wait(timeout=60)
     assert runs.read_text() == "x", "first ran once before the kill"
@@ -127,10 +134,12 @@ def test_a_killed_experiment_run_again_continues_after_its_last_finished_stage(t
     again = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-2000:]
     assert runs.read_text() == "x", "the run again kept first's outputs instead of running it"
+    assert (tmp_path / "second_resumed").exists(), "second found the half it wrote before the kill"
     refs = subprocess.run(["git", "for-each-ref", "--format=%(refname)", "refs/exps/"], cwd=repo, capture_output=True, text=True).stdout
     assert refs.strip().endswith("/toy"), "the finished experiment's ref is in the project"
-    shown = subprocess.run(["git", "show", f"{refs.strip()}:params.yaml"], cwd=repo, capture_output=True, text=True).stdout
-    assert "subjects: 2" in shown
+    saved = {path: subprocess.run(["git", "show", f"{refs.strip()}:{path}"], cwd=repo, capture_output=True, text=True).stdout for path in ("params.yaml", "dvc.lock")}
+    assert "subjects: 2" in saved["params.yaml"]
+    assert "path: two" in saved["dvc.lock"] and "subjects: 2" in saved["dvc.lock"], "the saved lock records both stages on the new params"
 
     third = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
     assert third.returncode == 0 and "finished" in third.stderr and runs.read_text() == "x"
