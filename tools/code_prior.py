@@ -33,7 +33,7 @@ import torch
 from nphm_core.evaluation.config import EvaluateParams
 from nphm_core.evaluation.evaluate import Reconstruction, compare, registration_topology, scan_truth
 from nphm_core.evaluation.metrics import evaluation_rows
-from nphm_core.evaluation.region_errors import head_regions, region_distances
+from nphm_core.evaluation.region_errors import region_distances, scan_regions
 from nphm_core.models.identity_model import load_identity_model, reconstruct
 from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.pipeline.atomic import write_json
@@ -41,7 +41,6 @@ from nphm_core.pipeline.layout import Layout, ScanId
 from nphm_core.pipeline.params import load_params_file
 from nphm_core.pipeline.runner import read_report
 from nphm_core.scans.canonical import load_canonical_scan
-from nphm_core.scans.scan_io import load_scan
 
 logger = logging.getLogger("tools.code_prior")
 
@@ -108,8 +107,8 @@ def main(argv: list[str] | None = None) -> None:
         scan = load_canonical_scan(layout, scan_id)
         rng = np.random.default_rng(0)
         truth = scan_truth(layout, scan_id, scan, evaluate.metric_points, rng)
+        regions = scan_regions(layout, scan_id, truth.samples.points, topology["face_mask"])
         observed = np.load(layout.evaluation_input(scan_id))["points"]
-        regions = head_regions(truth.samples.points, load_scan(layout.registration(scan_id)).vertices, topology["face_mask"], observed)
         variants = {"evaluate": torch.tensor(json.loads(layout.evaluation_codes(scan_id, "nphm").read_text())["identity"])}
         points = torch.as_tensor(observed, dtype=torch.float32)
         for weight in args.span:

@@ -25,8 +25,8 @@ from nphm_core.evaluation.region_errors import (
     REGIONS,
     SEEN_DISTANCE_MM,
     global_member_share,
-    head_regions,
     region_distances,
+    scan_regions,
 )
 from nphm_core.geometry.surface_metrics import sample_surface
 from nphm_core.models.config import identity_model_name
@@ -57,9 +57,7 @@ def region_table(layout: Layout, points: int, seed: int) -> dict:
         scan_id = ScanId.parse(name)
         scan = load_canonical_scan(layout, scan_id)
         samples = sample_surface(scan.vertices, scan.faces, points, np.random.default_rng([seed, len(per_scan)])).points
-        observed = np.load(layout.evaluation_input(scan_id))["points"]
-        registration = load_scan(layout.registration(scan_id)).vertices
-        regions = head_regions(samples, registration, topology["face_mask"], observed)
+        regions = scan_regions(layout, scan_id, samples, topology["face_mask"])
         fractions.setdefault(task, []).append({region: float(regions[region].mean()) for region in REGIONS})
         for method, fitted in rows[task].items():
             if not any(row["scan"] == name and "error" not in row for row in fitted):

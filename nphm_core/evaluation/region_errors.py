@@ -19,6 +19,8 @@ from nphm_core.geometry.raycast import MeshRaycaster, closest_points
 from nphm_core.geometry.regions import region_masks
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.identity_network import IdentityNetwork
+from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.scans.scan_io import load_scan
 
 SEEN_DISTANCE_MM = 3.0
 """A scan point within this distance of a depth-map point counts as seen (about twice the
@@ -43,6 +45,13 @@ def head_regions(
     near = cKDTree(observed).query(points, workers=-1)[0] * MM_PER_CANONICAL_UNIT < SEEN_DISTANCE_MM
     rest = masks["head"] & ~masks["face"]
     return {"face": masks["face"], "seen": rest & near, "unseen": rest & ~near}
+
+
+def scan_regions(layout: Layout, scan_id: ScanId, points: np.ndarray, face_mask: np.ndarray) -> dict[str, np.ndarray]:
+    """:func:`head_regions` of a held-out scan's ``points`` (N, 3), read with the subject's
+    registration and the depth map's points its fits saw from ``layout``'s artifacts."""
+    observed = np.load(layout.evaluation_input(scan_id))["points"]
+    return head_regions(points, load_scan(layout.registration(scan_id)).vertices, face_mask, observed)
 
 
 def region_distances(points: np.ndarray, regions: dict[str, np.ndarray], vertices: np.ndarray, faces: np.ndarray) -> dict[str, float]:
