@@ -3,9 +3,16 @@ of what the depth map saw and what it did not (:mod:`nphm_core.evaluation.region
 per task, as JSON; NPHM's entry also gives the global member's blend share per region.
 
     python -m tools.region_errors --out reports/ict-protocol/region_errors.json [--root .] [--points 20000]
+    python -m tools.region_errors --training --out training_errors.json   # the training people
 
-A tool, not a stage: it reads ``evaluate``'s outputs (the fitted meshes and codes, the
-depth inputs) and the aligned scans, and changes nothing of them.
+With ``--training`` it splits the training reconstructions' error instead (each identity
+model's ``reconstructions/`` against the training scans): in the face and the rest of the
+head, each way (scan to model: what the model misses; model to scan: surface the scan does
+not have), which tells a model that cannot represent the head from one that its fit to a
+depth map leaves wrong.
+
+A tool, not a stage: it reads ``evaluate``'s or the training stages' outputs and the
+aligned scans, and changes nothing of them.
 """
 
 from __future__ import annotations
@@ -27,12 +34,15 @@ from nphm_core.evaluation.region_errors import (
     global_member_share,
     region_distances,
     scan_regions,
+    two_way_distances,
 )
+from nphm_core.geometry.regions import region_masks
 from nphm_core.geometry.surface_metrics import sample_surface
 from nphm_core.models.config import identity_model_name
 from nphm_core.models.identity_model import load_identity_model
+from nphm_core.models.sample_sdf import SubjectSamples
 from nphm_core.pipeline.atomic import write_json
-from nphm_core.pipeline.layout import Layout, ScanId
+from nphm_core.pipeline.layout import Layout, ScanId, SubjectId
 from nphm_core.pipeline.runner import read_report
 from nphm_core.scans.canonical import load_canonical_scan
 from nphm_core.scans.scan_io import load_scan
@@ -79,15 +89,71 @@ def region_table(layout: Layout, points: int, seed: int) -> dict:
     return table
 
 
+TRAINING_MODELS = ("nphm", "npm")
+"""Identity models whose training reconstructions ``--training`` splits."""
+
+
+def training_table(layout: Layout, points: int, seed: int) -> dict:
+    """{model: {"mm": {region: {"scan_to_model", "model_to_scan"}}, "global_share":
+    {region: mean} (NPHM), "subjects": n}}, means over the training subjects, regions the
+    face and the rest of the head (:func:`~nphm_core.geometry.regions.region_masks`)."""
+    topology = registration_topology(layout)
+    table = {}
+    for model in TRAINING_MODELS:
+        try:
+            identity = load_identity_model(layout, identity_model_name(model))
+        except (OSError, LookupError) as error:
+            logger.warning("%s: no trained identity model (%s); skipped", model, error)
+            continue
+        entries = []
+        for index, subject in enumerate(identity.subjects):
+            canonical = SubjectSamples(layout, SubjectId(subject)).manifest["canonical_expression"]
+            scan = load_canonical_scan(layout, ScanId(subject, canonical))
+            registration = load_scan(layout.registration(ScanId(subject, canonical))).vertices
+            mesh = load_scan(layout.reconstruction(model, SubjectId(subject)))
+            rng = np.random.default_rng([seed, index])
+            scan_points = sample_surface(scan.vertices, scan.faces, points, rng).points
+            model_points = sample_surface(mesh.vertices, mesh.faces, points, rng).points
+            regions = [_face_and_rest(p, registration, topology["face_mask"]) for p in (scan_points, model_points)]
+            entry = {"mm": two_way_distances(scan_points, regions[0], model_points, regions[1])}
+            if model in LOCAL_MODELS:
+                entry["global_share"] = global_member_share(identity.network, identity.codes[index], scan_points, regions[0])
+            entries.append(entry)
+            logger.info("%s %s: %s", model, subject, entry["mm"])
+        table[model] = {
+            "mm": {
+                region: {side: float(np.nanmean([e["mm"][region][side] for e in entries])) for side in ("scan_to_model", "model_to_scan")}
+                for region in TRAINING_REGIONS
+            },
+            **({"global_share": {r: float(np.nanmean([e["global_share"][r] for e in entries])) for r in TRAINING_REGIONS}} if model in LOCAL_MODELS else {}),
+            "subjects": len(entries),
+        }
+    return table
+
+
+TRAINING_REGIONS = ("face", "rest")
+"""The head region split for training people (no depth map: nothing is unseen)."""
+
+
+def _face_and_rest(points: np.ndarray, registration: np.ndarray, face_mask: np.ndarray) -> dict[str, np.ndarray]:
+    masks = region_masks(points, registration, face_mask)
+    return {"face": masks["face"], "rest": masks["head"] & ~masks["face"]}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m tools.region_errors", description=__doc__.split("\n\n")[0])
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root whose data/evaluate/ is finished")
     parser.add_argument("--out", type=Path, required=True, help="JSON file to write")
     parser.add_argument("--points", type=int, default=20_000, help="scan surface samples per scan")
     parser.add_argument("--seed", type=int, default=0, help="seed of the samples")
+    parser.add_argument("--training", action="store_true", help="split the training reconstructions' error instead of evaluate's")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     layout = Layout(args.root.resolve())
+    if args.training:
+        write_json(args.out, {"points_per_scan": args.points, "training": training_table(layout, args.points, args.seed)})
+        logger.info("wrote %s", args.out)
+        return
     if not layout.report("evaluate").exists():
         print(f"region_errors: {layout.report('evaluate')}: no evaluate report; run `dvc repro evaluate` first", file=sys.stderr)
         raise SystemExit(1)

@@ -68,6 +68,33 @@ def region_distances(points: np.ndarray, regions: dict[str, np.ndarray], vertice
     return {name: float(distance_mm[mask].mean()) if mask.any() else float("nan") for name, mask in regions.items()}
 
 
+def two_way_distances(
+    scan_points: np.ndarray, scan_regions: dict[str, np.ndarray], model_points: np.ndarray, model_regions: dict[str, np.ndarray]
+) -> dict[str, dict[str, float]]:
+    """Per region, the mean one-sided distances (mm) between a scan and a reconstruction,
+    both as surface samples: ``scan_to_model`` (how far the scan's surface is from the
+    model's: what the model misses or misplaces) and ``model_to_scan`` (how far the
+    model's surface in that region is from the scan's: surface the scan does not have).
+    Their average is close to the region's L1-Chamfer (which matches each side within the
+    region only; here the other side is whole, so a region's border adds nothing); NaN
+    where a side has no points.
+
+    Args:
+        scan_points, model_points: (N, 3) and (M, 3) samples, canonical frame, NPHM units.
+        scan_regions, model_regions: the same region names -> (N,) and (M,) bool masks.
+    """
+    scan_to_model = cKDTree(model_points).query(scan_points, workers=-1)[0] * MM_PER_CANONICAL_UNIT
+    model_to_scan = cKDTree(scan_points).query(model_points, workers=-1)[0] * MM_PER_CANONICAL_UNIT
+
+    def mean(values: np.ndarray, mask: np.ndarray) -> float:
+        return float(values[mask].mean()) if mask.any() else float("nan")
+
+    return {
+        name: {"scan_to_model": mean(scan_to_model, scan_regions[name]), "model_to_scan": mean(model_to_scan, model_regions[name])}
+        for name in scan_regions
+    }
+
+
 def global_member_share(network: IdentityNetwork, code: torch.Tensor, points: np.ndarray, regions: dict[str, np.ndarray]) -> dict[str, float]:
     """Mean blend weight of the global member at the scan points of each region (0: local
     members alone, 1: the global member alone); NaN for an empty region.

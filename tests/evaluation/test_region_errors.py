@@ -7,7 +7,7 @@ import numpy as np
 import torch
 import trimesh
 
-from nphm_core.evaluation.region_errors import global_member_share, head_regions, region_distances
+from nphm_core.evaluation.region_errors import global_member_share, head_regions, region_distances, two_way_distances
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 from nphm_core.models.anchors import choose_anchors
 from nphm_core.models.config import IdentityModelParams
@@ -44,6 +44,24 @@ def test_region_distances_give_the_offset_of_a_grown_sphere_in_mm():
     assert abs(distances["face"] - 0.004 * MM_PER_CANONICAL_UNIT) < 0.1
     assert abs(distances["unseen"] - 0.004 * MM_PER_CANONICAL_UNIT) < 0.1
     assert np.isnan(distances["seen"])
+
+
+def test_two_way_distances_tell_a_grown_surface_from_an_extra_one():
+    """A model 1 mm out reads 1 mm both ways; a model with a patch the scan lacks reads
+    0 from the scan and the patch's distance from the model, in the patch's region only."""
+    scan = np.asarray(trimesh.sample.sample_surface(_sphere(), 4000, seed=2)[0])
+    scan_regions = {"front": scan[:, 2] > 0.0, "back": scan[:, 2] <= 0.0}
+    grown = scan * (RADIUS + 0.004) / RADIUS
+    both = two_way_distances(scan, scan_regions, grown, {"front": grown[:, 2] > 0.0, "back": grown[:, 2] <= 0.0})
+    for region in ("front", "back"):
+        assert all(abs(both[region][side] - 1.0) < 0.05 for side in ("scan_to_model", "model_to_scan"))
+
+    patch = np.random.default_rng(3).uniform(-0.05, 0.05, (500, 3)) + [0.0, 0.0, -RADIUS - 0.04]  # 10 mm behind
+    model = np.concatenate([scan, patch])
+    model_regions = {"front": model[:, 2] > 0.0, "back": model[:, 2] <= 0.0}
+    extra = two_way_distances(scan, scan_regions, model, model_regions)
+    assert extra["front"]["scan_to_model"] == 0.0 and extra["front"]["model_to_scan"] == 0.0
+    assert extra["back"]["scan_to_model"] == 0.0 and extra["back"]["model_to_scan"] > 0.5
 
 
 def test_the_global_member_decides_only_far_from_every_anchor():
