@@ -71,7 +71,8 @@ ICT_NPZ := $(shell awk '$$1 == "ict_path:" {print $$2}' params.yaml)
 # evaluated end to end as a DVC experiment in a checkout of its own under
 # .dvc/tmp/protocols/ (`dvc exp show` lists it; `dvc exp apply ict-protocol` brings it into
 # the workspace); its params, metrics and report are then copied to reports/ict-protocol/.
-# A killed run, started again, continues after its last finished stage.
+# A killed run, started again, skips its finished stages and continues the killed one
+# (training from its checkpoint, a per-scan stage after its finished scans).
 repro-ict: setup
 	$(BIN)/python -m tools.experiments experiments/ict-protocol.yaml
 	$(BIN)/python -m tools.export_experiment ict-protocol
