@@ -39,8 +39,23 @@ def best_rotations(rest: torch.Tensor, deformed: torch.Tensor, edges: torch.Tens
     return left @ (fix[:, :, None] * right_t)
 
 
-def arap_energy(rest: torch.Tensor, deformed: torch.Tensor, rotations: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
-    """Scalar ARAP energy (sum over directed edges), differentiable in ``deformed``."""
+def rotated_rest_edges(rest: torch.Tensor, rotations: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    """(2E, 3) the rest edges turned by their first vertex's rotation, R_v (r_v - r_u).
+
+    Fixed while the rotations are, so an optimiser that holds them between closed-form
+    updates computes these once per update rather than once per energy evaluation.
+    """
     v, u = edges[:, 0], edges[:, 1]
-    predicted = torch.einsum("eij,ej->ei", rotations[v], rest[v] - rest[u])
-    return ((deformed[v] - deformed[u] - predicted) ** 2).sum()
+    return torch.einsum("eij,ej->ei", rotations[v], rest[v] - rest[u])
+
+
+def arap_energy(deformed: torch.Tensor, edge_targets: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    """Scalar ARAP energy (sum over directed edges), differentiable in ``deformed``.
+
+    Args:
+        deformed: (V, 3) current positions.
+        edge_targets: (2E, 3) from :func:`rotated_rest_edges`.
+        edges: (2E, 2) directed edges (v, u).
+    """
+    v, u = edges[:, 0], edges[:, 1]
+    return ((deformed[v] - deformed[u] - edge_targets) ** 2).sum()

@@ -26,7 +26,7 @@ from nphm_core.pipeline.atomic import write_npz
 from nphm_core.pipeline.layout import Layout, ScanId
 from nphm_core.pipeline.runner import SKIPPED, ItemRecord, fingerprint, read_report
 from nphm_core.pipeline.threads import pin_threads
-from nphm_core.registration.arap import arap_energy, best_rotations, directed_edges
+from nphm_core.registration.arap import arap_energy, best_rotations, directed_edges, rotated_rest_edges
 from nphm_core.registration.config import ArapRefineParams
 from nphm_core.registration.flame_fit import ScanTarget, distance_preview, scan_target
 from nphm_core.scans.canonical import load_canonical_scan, read_canonical_transform
@@ -124,15 +124,17 @@ def refine(initial: np.ndarray, topology: RegistrationTopology, target: ScanTarg
         return rest.index_add(0, free, offsets)
 
     def data_term(current: torch.Tensor, pairs: tuple, widen: float = 1.0) -> torch.Tensor:
-        nearest, valid = pairs
-        distance = ((current[face_index] - scan_points[nearest]) * scan_normals[nearest]).sum(-1)
+        points, normals, valid = pairs
+        distance = ((current[face_index] - points) * normals).sum(-1)
         scale = params.robust_mm * widen
         robust = distance**2 / (distance**2 + scale**2) * scale
         return (robust * valid).sum() / valid.sum().clamp(min=1)
 
     def pairs_for(current: torch.Tensor, widen: float = 1.0) -> tuple:
+        """Each face vertex's nearest scan point, its normal, and whether it is within the cut-off."""
         distance, nearest = tree.query(current[face_index].detach().numpy(), workers=-1)
-        return torch.as_tensor(nearest), torch.as_tensor(distance < params.cutoff_mm * widen)
+        nearest = torch.as_tensor(nearest)
+        return scan_points[nearest], scan_normals[nearest], torch.as_tensor(distance < params.cutoff_mm * widen)
 
     def landmark_term(current: torch.Tensor) -> torch.Tensor:
         predicted = torch.einsum("lkc,lk->lc", current[corners], bary)
@@ -149,7 +151,9 @@ def refine(initial: np.ndarray, topology: RegistrationTopology, target: ScanTarg
         widen = params.anneal ** (1.0 - round_index / max(params.rounds - 1, 1))
         with torch.no_grad():
             current = positions()
-            rotations = best_rotations(rest, current, edges)
+            # Rotations and pairs hold for the round: their gathers are done once here,
+            # not in every one of L-BFGS's evaluations.
+            edge_targets = rotated_rest_edges(rest, best_rotations(rest, current, edges), edges)
             pairs = pairs_for(current, widen)
 
         def closure() -> torch.Tensor:
@@ -158,7 +162,7 @@ def refine(initial: np.ndarray, topology: RegistrationTopology, target: ScanTarg
             terms.update(
                 data=params.data_weight * data_term(current, pairs, widen),
                 landmark=params.landmark_weight * landmark_term(current),
-                arap=params.arap_weight * arap_energy(rest, current, rotations, edges) / len(edges),
+                arap=params.arap_weight * arap_energy(current, edge_targets, edges) / len(edges),
             )
             loss = sum(terms.values())
             loss.backward()
