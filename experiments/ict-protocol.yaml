@@ -2,8 +2,9 @@
 # expressions each; NPHM's identity network at the paper's size (K = 39, codes
 # 64 + 40 x 32, members 4 x 200), the expression networks 4 x 256 (the paper: 6 x 512,
 # d_ex 200; what 2 CPU cores train in the protocol's time), trained and evaluated end to
-# end in about two and a half hours on 2 CPU cores. The per-dataset training stages run
-# as 2 torchrun processes of base.threads (1) each, so that they use both cores.
+# end: over 2 h 37 min on 2 CPU cores (docs/method.md has the stage times). The per-dataset
+# training stages run as 2 torchrun processes of base.threads (1) each, so that they use
+# both cores.
 #
 #   make repro-ict      # = python -m tools.experiments experiments/ict-protocol.yaml,
 #                       #   then python -m tools.export_experiment ict-protocol
