@@ -197,7 +197,7 @@ def _runs(pid: int) -> bool:
 def clear_stale_stage_locks(checkout: Path) -> None:
     """Remove ``checkout``'s :data:`STAGE_LOCKS` when no process it names still runs.
 
-    A ``dvc exp run`` killed by a signal leaves its entries behind; DVC skips entries of
+    A ``dvc`` killed by a signal leaves its entries behind; DVC skips entries of
     processes that are gone, but a killed process whose parent died too stays a zombie
     where nothing reaps orphans (a container's init that does not), and DVC then refuses
     every later run as blocked by it. A lock held by a running process is left to DVC.
@@ -283,6 +283,7 @@ def main(argv: list[str] | None = None) -> None:
         if not done:
             print(f"experiments: {name} failed; run the same command again to continue it from where it stopped", file=sys.stderr)
             raise SystemExit(1)
+
 
 if __name__ == "__main__":
     main()
