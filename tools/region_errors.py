@@ -142,7 +142,7 @@ def _face_and_rest(points: np.ndarray, registration: np.ndarray, face_mask: np.n
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m tools.region_errors", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root whose data/evaluate/ is finished")
+    parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root: data/evaluate/ finished, or with --training the training stages")
     parser.add_argument("--out", type=Path, required=True, help="JSON file to write")
     parser.add_argument("--points", type=int, default=20_000, help="scan surface samples per scan")
     parser.add_argument("--seed", type=int, default=0, help="seed of the samples")
