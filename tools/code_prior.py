@@ -38,7 +38,7 @@ from nphm_core.models.identity_model import load_identity_model, reconstruct
 from nphm_core.models.identity_network import IdentityNetwork
 from nphm_core.pipeline.atomic import write_json
 from nphm_core.pipeline.layout import Layout, ScanId
-from nphm_core.pipeline.params import load_params_file
+from nphm_core.pipeline.params import load_params_file, parse_section
 from nphm_core.pipeline.runner import read_report
 from nphm_core.scans.canonical import load_canonical_scan
 
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     layout = Layout(args.root.resolve())
     params = load_params_file(layout.root / "params.yaml")
-    evaluate = EvaluateParams.model_validate(params["evaluate"])
+    evaluate = parse_section(params, "evaluate", EvaluateParams)
     identity = load_identity_model(layout, "nphm")
     for parameter in identity.network.parameters():
         parameter.requires_grad_(False)
@@ -108,9 +108,8 @@ def main(argv: list[str] | None = None) -> None:
         rng = np.random.default_rng(0)
         truth = scan_truth(layout, scan_id, scan, evaluate.metric_points, rng)
         regions = scan_regions(layout, scan_id, truth.samples.points, topology["face_mask"])
-        observed = np.load(layout.evaluation_input(scan_id))["points"]
         variants = {"evaluate": torch.tensor(json.loads(layout.evaluation_codes(scan_id, "nphm").read_text())["identity"])}
-        points = torch.as_tensor(observed, dtype=torch.float32)
+        points = torch.as_tensor(np.load(layout.evaluation_input(scan_id))["points"], dtype=torch.float32)
         for weight in args.span:
             started = time.perf_counter()
             variants[f"span_{weight:g}"] = fit_in_span(identity.network, points, mean, basis, evaluate, weight, args.residual, 0)
