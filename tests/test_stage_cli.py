@@ -1,11 +1,14 @@
 """What every stage CLI does with faults: one line naming the file or key, a status."""
 from __future__ import annotations
 
+import os
+import subprocess
 from pathlib import Path
 
 import pytest
 import torch
 import yaml
+from conftest import PROJECT_ROOT
 
 from nphm_core.models.training import resolve_device
 from nphm_core.pipeline.atomic import write_json
@@ -77,3 +80,18 @@ def test_a_cuda_device_that_is_not_there_is_a_params_error(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     with pytest.raises(ParamsError, match=r"^params: base.device: cuda, but no CUDA device is available"):
         resolve_device("cuda")
+
+
+def test_the_stages_interpreter_imports_torch_without_a_warning_and_keeps_the_users_filters():
+    """``tools/python`` (every stage's command) hides the deprecation notice of dvclive's
+    pynvml dependency, which torch's import would print in every stage, and nothing else."""
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONWARNINGS"}
+    code = "import sys, torch; print(sys.warnoptions)"
+    quiet = subprocess.run([str(PROJECT_ROOT / "tools/python"), "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
+    kept = subprocess.run(
+        [str(PROJECT_ROOT / "tools/python"), "-c", code], env={**env, "PYTHONWARNINGS": "error::DeprecationWarning"},
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert kept.returncode == 0, kept.stderr
+    assert kept.stdout.strip() == "['error::DeprecationWarning', 'ignore:The pynvml package is deprecated:FutureWarning']"
