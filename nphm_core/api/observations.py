@@ -165,10 +165,12 @@ def read_observation(path: Path) -> Scan | np.ndarray:
     """A mesh as a :class:`Scan` (colours kept), a point cloud as (N, 3) float64 points.
 
     Raises:
-        ScanError: unreadable, or ``.npy`` points that are not finite (N, 3).
+        ScanError: unreadable, not a regular file, or ``.npy`` points that are not finite (N, 3).
     """
     if path.suffix.lower() != ".npy":
         return load_observation(path)
+    if not path.is_file():  # a FIFO or device would block np.load or never end
+        raise ScanError(f"{path}: not a regular file")
     try:
         points = np.asarray(np.load(path), dtype=np.float64)
     except (OSError, ValueError) as error:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import shutil
 
 import numpy as np
@@ -427,3 +428,16 @@ def test_observation_files_and_points_are_checked_with_one_line_each(tmp_path):
     np.save(tmp_path / "a.npy", np.ones((4, 3)))
     assert [p.name for p in observation_files([tmp_path])] == ["a.npy", "b.npy", "flat.npy"]
     assert read_observation(tmp_path / "a.npy").shape == (4, 3)
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs POSIX FIFOs")
+def test_a_fifo_among_the_observations_is_refused_without_blocking(tmp_path):
+    """A FIFO named like points (or a link to a device) in a person's folder would block
+    ``np.load`` until something writes to it; it is refused in one line instead."""
+    os.mkfifo(tmp_path / "points.npy")
+    (tmp_path / "zeros.npy").symlink_to("/dev/zero")
+    listed = observation_files([tmp_path])
+    assert [path.name for path in listed] == ["points.npy", "zeros.npy"]
+    for path in listed:
+        with pytest.raises(ScanError, match=rf"{path.name}: not a regular file"):
+            read_observation(path)
