@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -95,3 +96,13 @@ def test_the_stages_interpreter_imports_torch_without_a_warning_and_keeps_the_us
     )  # fmt: skip
     assert kept.returncode == 0, kept.stderr
     assert kept.stdout.strip() == "['error::DeprecationWarning', 'ignore:The pynvml package is deprecated:FutureWarning']"
+
+
+def test_a_tool_that_imports_torch_prints_its_help_alone():
+    """The tools hide the same notice (``tools/__init__.py``): ``--help`` is the help text only."""
+    env = {key: value for key, value in os.environ.items() if key != "PYTHONWARNINGS"}
+    shown = subprocess.run(
+        [sys.executable, "-m", "tools.head_model", "--help"], cwd=PROJECT_ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert shown.returncode == 0 and shown.stderr == "", shown.stderr
+    assert shown.stdout.startswith("usage: python -m tools.head_model")
