@@ -94,7 +94,9 @@ bench: setup
 	$(BIN)/python -m bench.identity_spread --out bench/results/identity_spread.json
 	$(BIN)/python -m bench.own_scans --out bench/results/own_scans.json
 	if [ -f $(ICT_NPZ) ]; then $(BIN)/python -m bench.frontend --source ict --out bench/results/frontend_ict.json && \
-	$(BIN)/python -m bench.kit_landmarks --out bench/results/kit_landmarks.json; \
+	$(BIN)/python -m bench.kit_landmarks --out bench/results/kit_landmarks.json && \
+	$(BIN)/python -m bench.identity_spread --role held_out --sources ict --spreads 2 --seeds 2 3 4 5 6 7 8 9 \
+	  --out bench/results/identity_spread_held_out.json; \
 	else echo "ICT-FaceKit not found at $(ICT_NPZ): ICT benchmark skipped"; fi
 	$(BIN)/python -m bench.scaleout --out bench/results/scaleout.json
 	$(BIN)/python tools/bench_tables.py

@@ -10,8 +10,14 @@ landmarks (median mm), rigid rotation (median deg; and split, see ``FIGURES``), 
 and ARAP correspondence (median mm). Output: one JSON (every point, and the median over seeds per spread) and a
 plot of the four figures against the spread, one line per source.
 
+The project's registration params were chosen on the curve's seeds (``--role tuning``, 0 and
+1); ``--role held_out`` marks a run on seeds the tuning never saw (other people, poses and
+noise), whose medians are checked against the bars (``bars_met``):
+
     python -m bench.identity_spread --out bench/results/identity_spread.json \\
         [--sources synthetic ict] [--spreads 1 1.5 2 2.5] [--seeds 0 1] [--subjects 3]
+    python -m bench.identity_spread --out bench/results/identity_spread_held_out.json \\
+        --role held_out --sources ict --spreads 2 --seeds 2 3 4 5 6 7 8 9
 """
 
 from __future__ import annotations
@@ -62,6 +68,8 @@ BARS = {
 }  # fmt: skip
 """Issue 14's bars at twice the default spread on ICT, drawn on the plot (the back-projection
 bar on both conventions, the rotation bar on both parts of the split)."""
+TUNING_SEEDS = (0, 1)
+"""The seeds the registration params were chosen on: a held-out run may not use them."""
 
 
 def run_point(work: Path, source: str, spread: float, seed: int, args: argparse.Namespace) -> dict:
@@ -111,6 +119,15 @@ def summarise(points: list[dict]) -> dict:
     }
 
 
+def bars_met(summary: dict) -> dict[str, bool]:
+    """figure -> whether ICT's median over the seeds at twice the default spread is within its
+    :data:`BARS` (empty when the run has no ICT point at 2 sd)."""
+    at_2x = summary.get("ict", {}).get("2")
+    if at_2x is None:
+        return {}
+    return {name: at_2x[name] is not None and at_2x[name] <= bar for name, bar in BARS.items()}
+
+
 def plot(summary: dict, path: Path) -> None:
     """One panel per figure (two a row) of the median against the spread, a line per source."""
     width, height, margin = 360, 260, 40
@@ -152,7 +169,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="JSON of the points and medians; the plot beside it (.png)")
     parser.add_argument("--sources", nargs="+", default=["synthetic", "ict"], choices=["synthetic", "ict"])
     parser.add_argument("--spreads", nargs="+", type=float, default=[1.0, 1.5, 2.0, 2.5])
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    parser.add_argument("--seeds", nargs="+", type=int, default=list(TUNING_SEEDS))
+    parser.add_argument(
+        "--role", choices=["tuning", "held_out"], default="tuning",
+        help="held_out: seeds the params were not chosen on (refused if any is a tuning seed); the bars are checked",
+    )  # fmt: skip
     parser.add_argument("--subjects", type=int, default=3)
     parser.add_argument("--expressions", nargs="+", default=["neutral_open"])
     parser.add_argument("--vertices", type=int, default=60000, help="scanner vertices per scan")
@@ -161,6 +182,8 @@ def main() -> None:
     parser.add_argument("--work", type=Path, help="keep the projects here (default: a temporary folder)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.role == "held_out" and set(args.seeds) & set(TUNING_SEEDS):
+        parser.error(f"--role held_out: seeds {sorted(set(args.seeds) & set(TUNING_SEEDS))} are tuning seeds {list(TUNING_SEEDS)}")
     sources = [s for s in args.sources if s != "ict" or Path(args.ict_path).exists()]
     if sources != args.sources:
         logger.warning("ICT-FaceKit not found at %s: the ICT curve is skipped", args.ict_path)
@@ -176,12 +199,15 @@ def main() -> None:
         args.out,
         {
             "benchmark": "front half and registration against the identity spread (data.scanner.identity_std)",
+            "role": args.role,
+            "seeds": args.seeds,
             "subjects_per_point": args.subjects,
             "expressions": args.expressions,
             "scanner_vertices": args.vertices,
             "overrides": args.set,
             "bars_at_2x_on_ict": BARS,
             "median_over_seeds": summary,
+            **({"bars_met": bars_met(summary)} if args.role == "held_out" else {}),
             "points": points,
             "seconds": time.perf_counter() - started,
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},

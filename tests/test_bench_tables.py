@@ -139,3 +139,28 @@ def test_own_scans_shows_each_scan_where_they_differ(tmp_path):
         "| a floor 1.3 m below and a ball 1.2 m away | +z colour (650 vertices dropped) | 2.15, 2.15 (2.74, 2.74) | 0.16, 0.16 | 0.034 / 0.14, 0.034 / 0.14 |",
         "| new case | +z grey, not found | 2.15, - (2.74, -) | 0.16, - | 0.034 / 0.14, - |",
     ]
+
+
+def test_the_held_out_spread_table_has_a_row_per_seed_the_median_and_the_bars(tmp_path):
+    def figures(value: float) -> dict:
+        keys = ("backproject_mm", "backproject_detected_mm", *bench_tables.SPREAD_FIGURES)
+        return {key: value + offset for offset, key in enumerate(keys)}
+
+    bars = {key: 3.0 for key in ("backproject_mm", "backproject_detected_mm", *bench_tables.SPREAD_FIGURES)}
+    held_out = {
+        "role": "held_out",
+        "points": [{"source": "ict", "spread": 2.0, "seed": seed, **figures(seed / 10)} for seed in (3, 2)],
+        "median_over_seeds": {"ict": {"2": figures(0.25)}},
+        "bars_at_2x_on_ict": bars,
+        "bars_met": {key: key != "arap_correspondence_mm" for key in bars},
+    }
+    lines = bench_tables.identity_spread_held_out(bench_tables.Results(results_folder(tmp_path, identity_spread_held_out=held_out)))
+    assert lines[2:] == [
+        "| 2 | 0.20 (1.20) | 2.20 | 3.20 | 4.20 | 5.20 |",
+        "| 3 | 0.30 (1.30) | 2.30 | 3.30 | 4.30 | 5.30 |",
+        "| median over 2 seeds | 0.25 (1.25) | 2.25 | 3.25 | 4.25 | 5.25 |",
+        "| bar | <= 3: met (<= 3: met) | <= 3: met | <= 3: met | <= 3: met | <= 3: not met |",
+    ]
+    tuning = bench_tables.Results(results_folder(tmp_path, identity_spread_held_out={**held_out, "role": "tuning"}))
+    with pytest.raises(bench_tables.TableError, match='identity_spread_held_out.json: key role is not "held_out"'):
+        bench_tables.identity_spread_held_out(tuning)

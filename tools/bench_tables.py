@@ -245,6 +245,45 @@ def identity_spread(results: Results) -> list[str]:
     return lines
 
 
+SPREAD_FIGURES = ("rotation_deg", "canonical_rotation_deg", "flame_correspondence_mm", "arap_correspondence_mm")
+"""The figures after the back-projection in an identity-spread table's row, in its column order."""
+
+
+def identity_spread_held_out(results: Results) -> list[str]:
+    """``identity_spread_held_out.json`` (``--role held_out``): ICT at 2 sd on seeds the
+    params were not chosen on, a row per seed, then the median over them and whether each
+    bar is met (``bars_met``), in :func:`identity_spread`'s columns."""
+    name = "identity_spread_held_out.json"
+    if results.get(name, "role") != "held_out":
+        raise TableError(f"{shown(results.folder / name)}: key role is not \"held_out\"")
+    lines = header(
+        "ICT at 2 sd, held-out seed", "back-projection mm (as detected)", "rigid rotation deg (landmark frame)",
+        "canonical frame rotation deg", "FLAME correspondence mm", "ARAP correspondence mm",
+    )  # fmt: skip
+
+    def cells(values: dict, where: str) -> list[str]:
+        def number(key: str) -> str:
+            value = values.get(key)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise TableError(f"{shown(results.folder / name)}: key {where}.{key} is {json.dumps(value)}, not a number")
+            return fixed(value)
+
+        return [f"{number('backproject_mm')} ({number('backproject_detected_mm')})", *(number(key) for key in SPREAD_FIGURES)]
+
+    points = [point for point in results.get(name, "points") if point.get("source") == "ict" and point.get("spread") == 2.0]
+    for index, point in enumerate(sorted(points, key=lambda point: point["seed"])):
+        lines.append(row(str(point["seed"]), *cells(point, f"points[{index}]")))
+    median = results.get(name, "median_over_seeds", "ict", "2")
+    lines.append(row(f"median over {len(points)} seeds", *cells(median, "median_over_seeds.ict.2")))
+    met, bars = results.get(name, "bars_met"), results.get(name, "bars_at_2x_on_ict")
+
+    def bar(key: str) -> str:
+        return f"<= {bars[key]:g}: {'met' if met[key] else 'not met'}"
+
+    lines.append(row("bar", f"{bar('backproject_mm')} ({bar('backproject_detected_mm')})", *(bar(key) for key in SPREAD_FIGURES)))
+    return lines
+
+
 CASE_LABELS = {
     "as_scanned": "as scanned",
     "turned_70deg": "turned 70 deg",
@@ -350,6 +389,7 @@ TABLES: dict[str, Table] = {
     "registration": Table(registration, ("registration.json",)),
     "model": Table(model, ("identity_network.json", "marching.json")),
     "identity-spread": Table(identity_spread, ("identity_spread.json",)),
+    "identity-spread-held-out": Table(identity_spread_held_out, ("identity_spread_held_out.json",)),
     "own-scans": Table(own_scans, ("own_scans.json",)),
     "scaleout": Table(scaleout, ("scaleout.json",)),
 }
