@@ -57,6 +57,7 @@ stages:
       - nphm_core/pipeline/threads.py
       - nphm_core/scans/flame_pickle.py
       - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_cleanup.py
       - nphm_core/scans/scan_io.py
       - nphm_core/sources/acquire.py

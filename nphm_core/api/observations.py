@@ -15,6 +15,7 @@ import trimesh
 
 from nphm_core.pipeline.errors import ParamsError, ScanError, one_line
 from nphm_core.scans.render import Camera
+from nphm_core.scans.scan_assets import check_scan_assets
 from nphm_core.scans.scan_cleanup import clean_scan
 from nphm_core.scans.scan_io import SCAN_SUFFIXES, Scan, load_observation
 
@@ -167,10 +168,12 @@ def read_observation(path: Path) -> Scan | np.ndarray:
     Raises:
         ScanError: unreadable, not a regular file, or ``.npy`` points that are not finite (N, 3).
     """
-    if path.suffix.lower() != ".npy":
-        return load_observation(path)
-    if not path.is_file():  # a FIFO or device would block np.load or never end
+    if path.exists() and not path.is_file():  # a FIFO or device would block a reader or never end
         raise ScanError(f"{path}: not a regular file")
+    if path.suffix.lower() != ".npy":
+        if path.is_file():
+            check_scan_assets(path, path.parent)
+        return load_observation(path)
     try:
         points = np.asarray(np.load(path), dtype=np.float64)
     except (OSError, ValueError) as error:
