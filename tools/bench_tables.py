@@ -62,6 +62,9 @@ class Results:
                 raise TableError(f"{self._shown(name)}: not readable as JSON ({error})") from None
         value: Any = self._read[name]
         for depth, key in enumerate(keys):
+            if isinstance(value, list) and key.isdigit() and int(key) < len(value):
+                value = value[int(key)]  # a list's item by its index (``get("x.json", "points", "0")``)
+                continue
             if not isinstance(value, dict) or key not in value:
                 raise TableError(f"{self._shown(name)}: no key {'.'.join(keys[: depth + 1])}")
             value = value[key]
@@ -213,6 +216,11 @@ def model(results: Results) -> list[str]:
 
 
 SOURCE_LABELS = {"synthetic": "synthetic", "ict": "ICT"}
+SPREAD_COLUMNS = (
+    "back-projection mm (as detected)", "rigid rotation deg (landmark frame)", "canonical frame rotation deg",
+    "FLAME correspondence mm", "ARAP correspondence mm",
+)  # fmt: skip
+"""The identity-spread tables' columns after the first."""
 
 
 def identity_spread(results: Results) -> list[str]:
@@ -222,10 +230,7 @@ def identity_spread(results: Results) -> list[str]:
     ``flame_correspondence_mm`` and ``arap_correspondence_mm``."""
     name = "identity_spread.json"
     sources = results.get(name, "median_over_seeds")
-    lines = header(
-        "source, spread (sd)", "back-projection mm (as detected)", "rigid rotation deg (landmark frame)",
-        "canonical frame rotation deg", "FLAME correspondence mm", "ARAP correspondence mm",
-    )  # fmt: skip
+    lines = header("source, spread (sd)", *SPREAD_COLUMNS)
     for source in sources:
         spreads = sorted(results.get(name, "median_over_seeds", source), key=float)
 
@@ -256,30 +261,23 @@ def identity_spread_held_out(results: Results) -> list[str]:
     name = "identity_spread_held_out.json"
     if results.get(name, "role") != "held_out":
         raise TableError(f"{shown(results.folder / name)}: key role is not \"held_out\"")
-    lines = header(
-        "ICT at 2 sd, held-out seed", "back-projection mm (as detected)", "rigid rotation deg (landmark frame)",
-        "canonical frame rotation deg", "FLAME correspondence mm", "ARAP correspondence mm",
-    )  # fmt: skip
+    lines = header("ICT at 2 sd, held-out seed", *SPREAD_COLUMNS)
 
-    def cells(values: dict, where: str) -> list[str]:
-        def number(key: str) -> str:
-            value = values.get(key)
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise TableError(f"{shown(results.folder / name)}: key {where}.{key} is {json.dumps(value)}, not a number")
-            return fixed(value)
+    def cells(*keys: str) -> list[str]:
+        def figure(key: str) -> str:
+            return fixed(results.number(name, *keys, key))
 
-        return [f"{number('backproject_mm')} ({number('backproject_detected_mm')})", *(number(key) for key in SPREAD_FIGURES)]
-
-    points = [point for point in results.get(name, "points") if point.get("source") == "ict" and point.get("spread") == 2.0]
-    for index, point in enumerate(sorted(points, key=lambda point: point["seed"])):
-        lines.append(row(str(point["seed"]), *cells(point, f"points[{index}]")))
-    median = results.get(name, "median_over_seeds", "ict", "2")
-    lines.append(row(f"median over {len(points)} seeds", *cells(median, "median_over_seeds.ict.2")))
-    met, bars = results.get(name, "bars_met"), results.get(name, "bars_at_2x_on_ict")
+        return [f"{figure('backproject_mm')} ({figure('backproject_detected_mm')})", *(figure(key) for key in SPREAD_FIGURES)]
 
     def bar(key: str) -> str:
-        return f"<= {bars[key]:g}: {'met' if met[key] else 'not met'}"
+        met = results.get(name, "bars_met", key)
+        return f"<= {results.number(name, 'bars_at_2x_on_ict', key):g}: {'met' if met else 'not met'}"
 
+    points = results.get(name, "points")
+    at_2x = [str(i) for i, point in enumerate(points) if point.get("source") == "ict" and point.get("spread") == 2.0]
+    for index in sorted(at_2x, key=lambda index: results.number(name, "points", index, "seed")):
+        lines.append(row(f"{results.number(name, 'points', index, 'seed'):g}", *cells("points", index)))
+    lines.append(row(f"median over {len(at_2x)} seeds", *cells("median_over_seeds", "ict", "2")))
     lines.append(row("bar", f"{bar('backproject_mm')} ({bar('backproject_detected_mm')})", *(bar(key) for key in SPREAD_FIGURES)))
     return lines
 
