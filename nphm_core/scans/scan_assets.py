@@ -12,6 +12,7 @@ the scan without colour.
 
 from __future__ import annotations
 
+import mmap
 import re
 import stat
 from pathlib import Path
@@ -19,15 +20,12 @@ from pathlib import Path
 import PIL.Image
 
 from nphm_core.pipeline.errors import ScanError, one_line
+from nphm_core.scans.scan_io import ply_texture_names
 
 MAX_ASSET_BYTES = 1 << 30
 """The largest material library or texture image a scan may name (1 GiB)."""
 
-_HEADER_BYTES = 1 << 16
-"""How much of a PLY is read for its header's texture name (real headers are far shorter)."""
-
 _MTLLIB = re.compile(rb"^[ \t]*mtllib[ \t]+([^\r\n]+)", re.MULTILINE)
-_TEXTURE_FILE = re.compile(rb"^[ \t]*(?:comment|obj_info)[ \t]+texturefile[ \t]+([^\r\n]+)", re.MULTILINE | re.IGNORECASE)
 _MAP = re.compile(r"^\s*(map_\w+|bump|disp|decal|refl|norm)\s+(.+?)\s*$", re.MULTILINE | re.IGNORECASE)
 
 
@@ -44,6 +42,8 @@ def check_scan_assets(scan_path: Path, root: Path) -> None:
         ScanError: one line naming the scan, the named file and what is wrong with it.
     """
     suffix = scan_path.suffix.lower()
+    if scan_path.stat().st_size == 0:  # names nothing (and cannot be mapped); the reader reports it
+        return
     if suffix == ".obj":
         for library in _names(_MTLLIB, scan_path):
             found = _checked(scan_path, library, root)
@@ -52,17 +52,15 @@ def check_scan_assets(scan_path: Path, root: Path) -> None:
             for image in _material_images(found):
                 _checked_image(scan_path, _checked(scan_path, image, root, found.parent))
     elif suffix == ".ply":
-        for image in _names(_TEXTURE_FILE, scan_path, limit=_HEADER_BYTES, until=b"end_header"):
+        for image in ply_texture_names(scan_path):
             _checked_image(scan_path, _checked(scan_path, image, root))
 
 
-def _names(pattern: re.Pattern[bytes], path: Path, limit: int | None = None, until: bytes | None = None) -> list[str]:
-    """The names ``pattern`` captures in ``path`` (its first ``limit`` bytes, up to ``until``)."""
-    with open(path, "rb") as handle:
-        data = handle.read() if limit is None else handle.read(limit)
-    if until is not None and until in data:
-        data = data[: data.index(until)]
-    return [found.group(1).decode("utf-8", errors="replace").strip() for found in pattern.finditer(data)]
+def _names(pattern: re.Pattern[bytes], path: Path) -> list[str]:
+    """The names ``pattern`` captures in ``path``, searched through a memory map (an OBJ
+    of 1.5M vertices is ~100 MB: read whole, it would be copied into memory)."""
+    with open(path, "rb") as handle, mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        return [found.group(1).decode("utf-8", errors="replace").strip() for found in pattern.finditer(data)]
 
 
 def _material_images(library: Path) -> list[str]:
@@ -89,14 +87,14 @@ def _checked(scan_path: Path, name: str, root: Path, folder: Path | None = None)
     resolved = path.resolve()
     if not resolved.is_relative_to(root.resolve()):
         raise ScanError(f"{where}, which lies outside {root} (at {resolved}); refused")
-    if not resolved.exists():  # a broken link inside the root: the reader warns
+    try:
+        info = resolved.stat()
+    except FileNotFoundError:  # a broken link inside the root: the reader warns
         return None
-    mode = resolved.stat().st_mode
-    if not stat.S_ISREG(mode):
+    if not stat.S_ISREG(info.st_mode):
         raise ScanError(f"{where}, which is not a regular file (a FIFO, device or socket); refused")
-    size = resolved.stat().st_size
-    if size > MAX_ASSET_BYTES:
-        raise ScanError(f"{where}, a file of {size} bytes (at most {MAX_ASSET_BYTES}); refused")
+    if info.st_size > MAX_ASSET_BYTES:
+        raise ScanError(f"{where}, a file of {info.st_size} bytes (at most {MAX_ASSET_BYTES}); refused")
     return resolved
 
 

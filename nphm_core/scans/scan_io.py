@@ -29,6 +29,9 @@ SCAN_SUFFIXES = (".ply", ".obj")
 PLY_TEXTURE_FILE_KEYWORD = "texturefile"
 """PLY header comments name the texture as ``comment TextureFile <name>``."""
 
+PLY_HEADER_BYTES = 1 << 16
+"""The most of a PLY read as its header (real headers are far shorter)."""
+
 
 @dataclasses.dataclass
 class Scan:
@@ -59,8 +62,10 @@ def load_scan(path: Path | str) -> Scan:
 
     Raises:
         ScanError: the file is missing, unreadable, empty, has no faces or no surface,
-            has NaN or infinite coordinates, or faces that index missing vertices.
+            has NaN or infinite coordinates, or faces that index missing vertices; a PLY
+            whose header does not start with ``ply`` or has no ``end_header``.
     """
+    path = Path(path)
     mesh, assets = _read_mesh(_checked_file(path))
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
@@ -182,9 +187,29 @@ class _AssetLog(trimesh.resolvers.FilePathResolver):
         return data
 
 
+def ply_header(path: Path) -> list[str]:
+    """The header lines of the PLY at ``path``, ``ply`` up to before ``end_header``.
+
+    Raises:
+        ScanError: the file does not start with ``ply``, or has no ``end_header`` line in
+            its first :data:`PLY_HEADER_BYTES` (trimesh's reader would misreport both).
+    """
+    with open(path, "rb") as handle:
+        start = handle.read(PLY_HEADER_BYTES)
+    lines = start.decode("ascii", errors="replace").splitlines()
+    if not lines or lines[0].strip() != "ply":
+        raise ScanError(f"{path}: not a PLY file (it does not start with a 'ply' line)")
+    for index, line in enumerate(lines):
+        if line.strip() == "end_header":
+            return lines[:index]
+    raise ScanError(f"{path}: PLY header without an 'end_header' line in its first {PLY_HEADER_BYTES} bytes")
+
+
 def _read_mesh(path: Path) -> tuple[trimesh.Trimesh, _AssetLog]:
     """Load ``path`` as one mesh (what ``trimesh.load(force='mesh')`` does, keeping the
     scene so that a point cloud can be told from an empty file)."""
+    if path.suffix.lower() == ".ply":
+        ply_header(path)
     assets = _AssetLog(path)
     # PLY textures are read here, not by trimesh, which substitutes a placeholder image
     # for a missing one
@@ -251,7 +276,7 @@ def _with_colour(path: Path, scan: Scan, visual: trimesh.visual.base.Visuals, as
 
 def _ply_texture(path: Path) -> np.ndarray | None:
     """(H, W, 3) uint8 image named by the PLY header's TextureFile comment, or None (warned)."""
-    name = _ply_texture_file_name(path)
+    name = next(iter(ply_texture_names(path)), None)
     if name is None:
         log.warning("%s: texture coordinates but no 'comment TextureFile' line; the scan has no colour", path)
         return None
@@ -267,17 +292,18 @@ def _ply_texture(path: Path) -> np.ndarray | None:
         return None
 
 
-def _ply_texture_file_name(path: Path) -> str | None:
-    """The name in a ``comment TextureFile <name>`` (or ``obj_info``) header line, or None."""
-    with open(path, "rb") as handle:
-        for raw_line in handle:
-            line = raw_line.decode("ascii", errors="replace").strip()
-            if line == "end_header":
-                break
-            words = line.split(maxsplit=2)
-            if len(words) == 3 and words[0] in ("comment", "obj_info") and words[1].lower() == PLY_TEXTURE_FILE_KEYWORD:
-                return words[2]
-    return None
+def ply_texture_names(path: Path) -> list[str]:
+    """The names in the PLY header's ``comment TextureFile <name>`` (or ``obj_info``) lines.
+
+    Raises:
+        ScanError: as :func:`ply_header`.
+    """
+    names = []
+    for line in ply_header(path):
+        words = line.strip().split(maxsplit=2)
+        if len(words) == 3 and words[0] in ("comment", "obj_info") and words[1].lower() == PLY_TEXTURE_FILE_KEYWORD:
+            names.append(words[2])
+    return names
 
 
 def _obj_texture(path: Path, material: trimesh.visual.material.Material, assets: _AssetLog) -> np.ndarray | None:
@@ -299,6 +325,8 @@ def _obj_texture(path: Path, material: trimesh.visual.material.Material, assets:
         missing = [name for name in named if not (path.parent / name).exists()]
         if missing:
             log.warning("%s: its material names the texture %s, which is not beside it; the scan has no colour", path, ", ".join(missing))
+        elif named:
+            log.warning("%s: its texture image %s could not be decoded; the scan has no colour", path, ", ".join(named))
         else:
             log.warning("%s: its material library names no texture image (map_Kd); the scan has no colour", path)
         return None

@@ -186,6 +186,25 @@ def test_missing_obj_texture_image_warns_and_leaves_scan_uncoloured(tmp_path, ca
     assert any("head.obj" in message and "skin.png" in message and "not beside it" in message for message in messages)
 
 
+def test_an_obj_texture_that_cannot_be_decoded_is_named_as_such(tmp_path, caplog):
+    obj_path, _, _ = _write_textured_obj(tmp_path)
+    (tmp_path / "skin.png").write_bytes(b"not an image at all")
+    with caplog.at_level(logging.WARNING, logger="nphm_core.scans.scan_io"):
+        scan = load_scan(obj_path)
+    assert scan.texture is None and scan.vertex_colors is None
+    messages = [record.getMessage() for record in caplog.records if record.name == "nphm_core.scans.scan_io"]
+    assert any("skin.png could not be decoded" in message for message in messages), messages
+
+
+def test_a_textured_ply_loads_from_a_path_given_as_text(tmp_path):
+    sphere = _sphere()
+    uv, _ = _texel_centre_uv(len(sphere.vertices))
+    Image.fromarray(_texture()).save(tmp_path / "skin.png")
+    properties = {"texture_u": uv[:, 0], "texture_v": uv[:, 1]}
+    path = _write_ascii_ply(tmp_path / "scan.ply", sphere.vertices, sphere.faces, properties, ("TextureFile skin.png",))
+    np.testing.assert_array_equal(load_scan(str(path)).texture, _texture())
+
+
 def test_obj_without_material_library_gets_no_placeholder_texture(tmp_path, caplog):
     sphere = _sphere()
     uv, _ = _texel_centre_uv(len(sphere.vertices))
@@ -312,6 +331,18 @@ def _zero_area_obj(folder: Path) -> Path:
     return path
 
 
+def _ply_without_end_header(folder: Path) -> Path:
+    path = folder / "noend.ply"
+    path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n\x00\x13garbage")
+    return path
+
+
+def _not_a_ply(folder: Path) -> Path:
+    path = folder / "notply.ply"
+    path.write_text("solid head\nendsolid head\n")
+    return path
+
+
 def _unsupported_suffix(folder: Path) -> Path:
     path = folder / "scan.stl"
     path.write_bytes(trimesh.exchange.stl.export_stl(_sphere()))
@@ -321,7 +352,7 @@ def _unsupported_suffix(folder: Path) -> Path:
 BAD_INPUTS = [
     _missing, _garbage_ply, _garbage_obj, _truncated_binary_ply, _empty_ply, _empty_obj, _header_only_ply,
     _point_cloud_ply, _polyline_obj, _nan_ply, _inf_obj, _out_of_range_ply, _out_of_range_obj, _zero_area_obj,
-    _unsupported_suffix,
+    _ply_without_end_header, _not_a_ply, _unsupported_suffix,
 ]
 
 
@@ -349,6 +380,8 @@ def test_bad_input_is_a_one_line_scan_error_naming_the_file(tmp_path, make_bad_f
         (_empty_obj, "empty"),
         (_zero_area_obj, "zero area"),
         (_truncated_binary_ply, "unreadable"),
+        (_ply_without_end_header, "without an 'end_header' line"),
+        (_not_a_ply, "not a PLY file"),
     ],
     ids=lambda value: value.__name__.lstrip("_") if callable(value) else value,
 )
