@@ -117,6 +117,11 @@ def folder_run(tmp_path_factory, synthetic_head):
     save_scan(folder("noface", "neutral_open") / "scan.ply", Scan(np.asarray(ball.vertices), np.asarray(ball.faces), None))
     folder("missing", "smile")  # expression folder without a scan file
     (scans / "nothing").mkdir()  # subject without expression folders
+    (scans / "alias").symlink_to(scans / "good")  # a second name for a subject
+    elsewhere = root / "elsewhere"
+    elsewhere.mkdir()
+    folder("outside", "smile")
+    (scans / "outside" / "neutral_open").symlink_to(elsewhere)  # an expression folder out of data.root
 
     return _run_front_half(root)
 
@@ -198,6 +203,8 @@ def test_a_full_disk_under_a_stage_is_one_line_and_status_1_and_the_rerun_finish
         ("nothing/-", "acquire", ["no expression folders", "nothing"]),
         ("noface/neutral_open", "landmarks", ["no face found", "scan.ply", "24 retried views"]),
         ("metres/neutral_open", "rigid_align", ["looks like it is in m, not mm", "scan.ply"]),
+        ("alias/neutral_open", "acquire", ["a link to", "acquired as", "good/neutral_open"]),
+        ("outside/neutral_open", "acquire", ["refused, a symbolic link out of data.root"]),
     ],
 )
 def test_each_bad_scan_has_a_one_line_reason(folder_run, item, stage, words):
@@ -251,6 +258,25 @@ def test_folder_names_the_layout_cannot_hold_get_safe_ids(tmp_path):
     reasons = {record.item: record.reason for record in failed}
     assert "Zoë Smith/neutral open: its id Zoe_Smith/neutral_open is already" in reasons["Zoe_Smith/neutral_open"]
     assert "no usable id" in reasons["unnamed/smile"] and "???/smile" in reasons["unnamed/smile"]
+
+
+def test_subject_and_expression_folders_may_be_links_inside_the_root(tmp_path):
+    """A linked folder is acquired from where it leads, a second name for a listed folder
+    fails naming both, and an expression folder linking out of the root is refused."""
+    scans = tmp_path / "scans"
+    for relative in ("store/2024/ann/neutral", "bob/neutral"):
+        (scans / relative).mkdir(parents=True)
+        (scans / relative / "scan.ply").write_bytes(relative.encode())
+    (scans / "ann").symlink_to(scans / "store/2024/ann")
+    (scans / "bob/smile").symlink_to(scans / "bob/neutral")
+    (scans / "bob/out").symlink_to(tmp_path)
+    items, failed, folders = folder_scan_ids(scans)
+    assert folders["ann/neutral"] == "store/2024/ann/neutral" and folders["bob/neutral"] == "bob/neutral"
+    reasons = {record.item: record.reason for record in failed}
+    assert "bob/smile" not in folders and "acquired as" in reasons["bob/smile"] and "bob/neutral" in reasons["bob/smile"]
+    assert "refused, a symbolic link out of data.root" in reasons["bob/out"]
+    (scans / "store/2024/ann/neutral/scan.ply").write_bytes(b"another scan")
+    assert folder_scan_ids(scans)[0][ScanId("ann", "neutral")] != items[ScanId("ann", "neutral")]
 
 
 def test_a_scan_replaced_under_the_same_name_is_acquired_again(tmp_path):

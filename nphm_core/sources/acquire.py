@@ -109,27 +109,33 @@ def folder_scan_ids(
     A folder name the layout cannot hold (spaces, accents, ...) gets a safe id
     (:func:`~nphm_core.pipeline.layout.safe_name`; ``Zoë Smith/neutral open`` ->
     ``Zoe_Smith/neutral_open``) and keeps its name in the map; a name with no safe id, or
-    one whose safe id another folder already has, fails with the reason. An expression
-    folder without a scan file is listed: its failure is reported with the other scans'
-    when it is acquired.
+    one whose safe id another folder already has, fails with the reason. Subject and
+    expression folders may be links inside ``root`` (the map holds where they lead); a
+    second name for a folder already listed fails, as does a subject or expression entry
+    the listing refused (a link out of ``root``, a FIFO, ...). An expression folder
+    without a scan file is listed: its failure is reported with the other scans' when it
+    is acquired.
 
     Returns:
         items: scan id -> a hash of its folder's files (:meth:`FolderManifest.content`),
             so a scan replaced under the same name is acquired again.
         failed: records of the folders that cannot be acquired.
-        folders: ``str(scan id)`` -> the folder's path relative to ``root``.
+        folders: ``str(scan id)`` -> the folder's real path relative to ``root`` (links
+            followed).
     """
     if not root.is_dir():
         raise ParamsError(f"params: data.root: {root} is not a folder (expected <subject>/<expression>/scan.ply under it)")
     manifest = manifest or list_folder(root, {})[0]
     items, failed, folders = {}, [], {}
-    expressions_of: dict[str, list[str]] = {path: [] for path in manifest.folders if "/" not in path}
-    for path in manifest.folders:
-        if path.count("/") == 1:
-            subject, expression = path.split("/")
-            expressions_of.setdefault(subject, []).append(expression)
-    for subject, expressions in expressions_of.items():
+    for path, why in manifest.refused.items():
+        if path.count("/") <= 1:  # where a subject or an expression folder would be
+            subject, _, expression = path.partition("/")
+            item = f"{safe_name(subject) or 'unnamed'}/{safe_name(expression) or '-'}"
+            failed.append(ItemRecord(item, FAILED, f"{root / path}: refused, {why}"))
+    listed: list[tuple[ScanId, str]] = []
+    for subject in (path for path in manifest.folders if "/" not in path):
         subject_id = safe_name(subject)
+        expressions = manifest.subfolders(subject)
         if not expressions:
             failed.append(ItemRecord(f"{subject_id or 'unnamed'}/-", FAILED, f"{root / subject}: no expression folders (expected <subject>/<expression>/scan.ply)"))
         for expression in expressions:
@@ -138,12 +144,19 @@ def folder_scan_ids(
             if not subject_id or not expression_id:
                 failed.append(ItemRecord(f"{subject_id or 'unnamed'}/{expression_id or 'unnamed'}", FAILED, f"{root / relative}: no usable id in this folder name; rename it with letters or digits"))
                 continue
-            scan_id = ScanId(subject_id, expression_id)
-            if str(scan_id) in folders:
-                failed.append(ItemRecord(f"{scan_id}", FAILED, f"{root / relative}: its id {scan_id} is already {root / folders[str(scan_id)]}'s; rename one of them"))
-                continue
-            items[scan_id] = manifest.content(relative)
-            folders[str(scan_id)] = relative
+            listed.append((ScanId(subject_id, expression_id), relative))
+    # A folder reached through no link is acquired under its own name before any link to it.
+    claimed: dict[str, str] = {}  # real folder -> the listed one acquired from it
+    for scan_id, relative in sorted(listed, key=lambda entry: (manifest.resolve(entry[1]) != entry[1], entry[1])):
+        real = manifest.resolve(relative)
+        if str(scan_id) in folders:
+            failed.append(ItemRecord(f"{scan_id}", FAILED, f"{root / relative}: its id {scan_id} is already {root / claimed[folders[str(scan_id)]]}'s; rename one of them"))
+        elif real in claimed:
+            failed.append(ItemRecord(f"{scan_id}", FAILED, f"{root / relative}: a link to {root / real}, which is acquired as {root / claimed[real]}; remove one of them"))
+        else:
+            claimed[real] = relative
+            items[scan_id] = manifest.content(real)
+            folders[str(scan_id)] = real
     return items, failed, folders
 
 

@@ -57,17 +57,39 @@ class FolderManifest:
     def load(cls, path: Path) -> FolderManifest:
         return cls.from_json(json.loads(Path(path).read_text()))
 
+    def resolve(self, path: str) -> str:
+        """``path`` with every link along it replaced by its target: where it really is."""
+        real = ""
+        for part in path.split("/"):
+            real = f"{real}/{part}" if real else part
+            real = self.links.get(real, real)
+            real = "" if real == "." else real  # a link to the root itself
+        return real
+
+    def subfolders(self, folder: str) -> list[str]:
+        """The names of the folders (and links to folders) directly in ``folder``, through links."""
+        return sorted(self._folders_by_folder.get(self.resolve(folder), ()))
+
     def content(self, folder: str) -> str:
-        """A hash of the names, sizes and hashes of the files directly in ``folder`` (links
-        by their targets' content), so a scan replaced under the same name reads as new."""
+        """A hash of the names, sizes and hashes of the files in ``folder`` and the folders
+        under it (through links, each real folder once; links to files by their targets'
+        content), so a scan or a texture replaced under the same name reads as new."""
         digest = hashlib.sha256()
-        for name, entry in sorted(self._files_by_folder.get(folder, {}).items()):
-            digest.update(f"{name}:{entry['size']}:{entry['sha256']}:".encode())
+        pending, seen = [("", folder)], set()
+        while pending:
+            prefix, current = pending.pop()
+            real = self.resolve(current)
+            if real in seen:
+                continue
+            seen.add(real)
+            for name, entry in sorted(self._files_by_folder.get(real, {}).items()):
+                digest.update(f"{prefix}{name}:{entry['size']}:{entry['sha256']}:".encode())
+            pending += [(f"{prefix}{name}/", f"{current}/{name}") for name in reversed(self.subfolders(current))]
         return digest.hexdigest()[:16]
 
     def refused_in(self, folder: str) -> dict[str, str]:
-        """The refused entries directly in ``folder``: name -> why."""
-        return dict(self._refused_by_folder.get(folder, {}))
+        """The refused entries directly in ``folder`` (through links): name -> why."""
+        return dict(self._refused_by_folder.get(self.resolve(folder), {}))
 
     @functools.cached_property
     def _files_by_folder(self) -> dict[str, dict[str, dict]]:
@@ -75,6 +97,10 @@ class FolderManifest:
         built once: a listing of thousands of scan folders is looked up once per scan."""
         entries = ((path, self.files.get(self.links.get(path, path))) for path in [*self.files, *self.links])
         return _by_folder((path, entry) for path, entry in entries if entry is not None)
+
+    @functools.cached_property
+    def _folders_by_folder(self) -> dict[str, dict[str, str]]:
+        return _by_folder((path, path) for path in self.folders)
 
     @functools.cached_property
     def _refused_by_folder(self) -> dict[str, dict[str, str]]:

@@ -46,6 +46,29 @@ def test_a_changed_file_changes_its_folders_content_only(tmp_path):
     assert after.content("a/neutral") == before.content("a/neutral")
 
 
+def test_a_texture_in_a_subfolder_is_part_of_its_scans_content(tmp_path):
+    root = _folder(tmp_path / "scans")
+    (root / "a/smile/textures").mkdir()
+    (root / "a/smile/textures/skin.png").write_bytes(b"one texture")
+    before = list_folder(root, {})[0]
+    (root / "a/smile/textures/skin.png").write_bytes(b"another texture")
+    after = list_folder(root, {})[0]
+    assert after.content("a/smile") != before.content("a/smile")
+    assert after.content("a/neutral") == before.content("a/neutral")
+
+
+def test_links_to_folders_are_followed_for_subfolders_and_content(tmp_path):
+    root = _folder(tmp_path / "scans")
+    (root / "c").symlink_to(root / "a")
+    (root / "a/frown").symlink_to(root / "a/smile")
+    manifest = list_folder(root, {})[0]
+    assert manifest.resolve("c/frown/scan.ply") == "a/smile/scan.ply"
+    assert manifest.subfolders("c") == manifest.subfolders("a") == ["frown", "neutral", "smile"]
+    assert manifest.content("c/frown") == manifest.content("a/smile") != manifest.content("a/neutral")
+    (root / "a/up").symlink_to(root)  # a loop back up is hashed once, not forever
+    assert list_folder(root, {})[0].content("a") != manifest.content("a")
+
+
 def test_hashes_are_reused_while_a_file_is_unchanged(tmp_path, monkeypatch):
     root = _folder(tmp_path / "scans")
     cache = tmp_path / "runs/hashes.json"
