@@ -202,7 +202,7 @@ def test_a_full_disk_under_a_stage_is_one_line_and_status_1_and_the_rerun_finish
         ("missing/smile", "acquire", ["no scan.ply or scan.obj", "missing/smile"]),
         ("nothing/-", "acquire", ["no expression folders", "nothing"]),
         ("noface/neutral_open", "landmarks", ["no face found", "scan.ply", "24 retried views"]),
-        ("metres/neutral_open", "rigid_align", ["looks like it is in m, not mm", "scan.ply"]),
+        ("metres/neutral_open", "rigid_align", ["looks like it is in m, not mm", "(from data.root/metres/neutral_open/scan.ply)"]),
         ("alias/neutral_open", "acquire", ["a link to", "acquired as", "good/neutral_open"]),
         ("outside/neutral_open", "acquire", ["refused, a symbolic link out of data.root"]),
     ],

@@ -36,6 +36,16 @@ from nphm_core.scans.scan_io import Scan, load_scan
 logger = logging.getLogger(__name__)
 
 
+def scan_origin(layout: Layout, scan_id: ScanId) -> str:
+    """The acquired scan's path and, when the folder source acquired it, the user's file it
+    came from (``data.root/<subject>/<expression>/scan.ply``): what a unit error names,
+    since the fix is in that file or in ``data.scan_units``."""
+    mesh = layout.scan_mesh(scan_id)
+    record = layout.record("acquire", scan_id)
+    source = json.loads(record.read_text()).get("values", {}).get("source_file") if record.is_file() else None
+    return f"{mesh} (from data.root/{source})" if source else str(mesh)
+
+
 def read_rgb(path) -> np.ndarray:
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
@@ -181,7 +191,7 @@ class BackprojectStep:
         canonical = canonical_landmarks(self.layout)
         lifted, units, estimate = lift_landmarks(
             through_pixels, view.camera, view.depth, pixels, self.params, self.scan_units, canonical,
-            str(self.layout.scan_mesh(scan_id)),
+            scan_origin(self.layout, scan_id),
         )  # fmt: skip
         offsets = self.calibration.offsets(view.colours)
         template = apply_calibration(lifted.points, canonical, offsets, closest)
@@ -248,7 +258,7 @@ class RigidAlignStep:
         points, units = read_lifted(self.layout, scan_id)
         fit, used = align_landmarks(points, target, self.params, str(self.layout.landmarks_3d(scan_id)))
         transform = fit.transform
-        check_units(transform.scale, units, str(self.layout.scan_mesh(scan_id)))
+        check_units(transform.scale, units, scan_origin(self.layout, scan_id))
         residual_mm = fit.residuals[fit.inliers] * MM_PER_CANONICAL_UNIT
         write_json(
             self.layout.transform(scan_id),
