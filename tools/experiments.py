@@ -9,7 +9,8 @@ over ``params.yaml``, as dotted keys (``nphm.identity.hidden: 200``). Every key 
 in ``params.yaml``, so a typo stops the run before it starts.
 
 An experiment runs in a clone of the project's committed ``HEAD`` under
-``.dvc/tmp/protocols/<name>/`` (sharing the project's DVC cache and viewer bundle): its
+``.dvc/tmp/protocols/<name>/`` (sharing the project's DVC cache and viewer bundle; a
+clone left at an earlier commit is moved to ``HEAD`` with the run's work kept): its
 params are written into the clone's ``params.yaml`` (comments kept), ``dvc repro`` runs
 it, and ``dvc exp save -n <name>`` records it. Not ``dvc exp run``: with ``--temp`` DVC's
 run cache takes no stage with a ``persist: true`` output, and every stage but
@@ -154,20 +155,19 @@ def _run(command: list[str], cwd: Path) -> str:
 
 def prepare_checkout(root: Path, checkout: Path, head: str, dvc: str) -> None:
     """Make ``checkout`` a clone of ``root`` at commit ``head`` that shares ``root``'s DVC
-    cache and :data:`SHARED_BUILDS`, unless it is one already.
+    cache and :data:`SHARED_BUILDS`, unless it is one already; a checkout of an earlier
+    commit is moved to ``head`` keeping the experiment's work (:func:`advance_checkout`).
 
     The clone is made beside ``checkout`` and renamed into place, so a killed preparation
     leaves no half-made checkout.
 
     Raises:
-        CheckoutError: a git or dvc command failed, or ``checkout`` holds another commit.
+        CheckoutError: a git or dvc command failed, or a dvc process runs in ``checkout``.
     """
     if checkout.exists():
         at = _run(["git", "rev-parse", "HEAD"], checkout)
         if at != head:
-            raise CheckoutError(
-                f"{checkout} runs commit {at[:10]} and the project is at {head[:10]}: remove it to run on {head[:10]}"
-            )
+            advance_checkout(checkout, at, head)
         return
     partial = checkout.with_name(checkout.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
@@ -182,6 +182,32 @@ def prepare_checkout(root: Path, checkout: Path, head: str, dvc: str) -> None:
     partial.rename(checkout)
 
 
+def advance_checkout(checkout: Path, at: str, head: str) -> None:
+    """Move ``checkout`` from commit ``at`` to ``head``, keeping what the experiment wrote.
+
+    The tracked files the run changed (``dvc.lock``, metrics, reports) are kept as the run
+    left them and its data (ignored by Git) stays; ``dvc repro`` then reruns exactly the
+    stages whose code, params or deps differ at ``head``, and each per-item runner the items
+    whose code changed. So a protocol longer than one sitting survives commits to the
+    project meanwhile (docs, results, code of other stages) without starting over.
+
+    Raises:
+        CheckoutError: a dvc process still runs in ``checkout``, or a git command failed.
+    """
+    running = _stage_lock_holders(checkout, running=True)
+    if running:
+        raise CheckoutError(f"{checkout}: dvc processes {sorted(running)} run there; let them finish or stop them first")
+    changed = _run(["git", "diff", "--name-only", "-z", "HEAD"], checkout).split("\0")
+    # params.yaml is written afresh from the new commit's (it may have new keys)
+    kept = {path: (checkout / path).read_bytes() for path in changed if path not in ("", "params.yaml") and (checkout / path).is_file()}
+    # the clone shares the project's objects (--shared), so ``head`` is there to check out
+    _run(["git", "checkout", "-q", "-f", "--detach", head], checkout)
+    for path, data in kept.items():
+        (checkout / path).parent.mkdir(parents=True, exist_ok=True)
+        (checkout / path).write_bytes(data)
+    logger.info("%s: moved from %s to %s, keeping the run's %d changed files", checkout, at[:10], head[:10], len(kept))
+
+
 STAGE_LOCKS = Path(".dvc") / "tmp" / "rwlock"
 """DVC's record of the processes reading and writing each stage's paths, in a checkout."""
 
@@ -194,6 +220,25 @@ def _runs(pid: int) -> bool:
         return False
 
 
+def _stage_lock_holders(checkout: Path, running: bool) -> set[int]:
+    """The pids in ``checkout``'s :data:`STAGE_LOCKS` (only those still running with
+    ``running``); empty without the file.
+
+    Raises:
+        CheckoutError: the file is unreadable.
+    """
+    path = checkout / STAGE_LOCKS
+    try:
+        locks = json.loads(path.read_text())
+        holders = [info for infos in locks.get("read", {}).values() for info in infos] + list(locks.get("write", {}).values())
+        pids = {int(info["pid"]) for info in holders}
+    except FileNotFoundError:
+        return set()
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        raise CheckoutError(f"{path}: unreadable DVC stage lock ({one_line(error, 200)}); remove it if no dvc runs there") from None
+    return {pid for pid in pids if _runs(pid)} if running else pids
+
+
 def clear_stale_stage_locks(checkout: Path) -> None:
     """Remove ``checkout``'s :data:`STAGE_LOCKS` when no process it names still runs.
 
@@ -202,18 +247,10 @@ def clear_stale_stage_locks(checkout: Path) -> None:
     where nothing reaps orphans (a container's init that does not), and DVC then refuses
     every later run as blocked by it. A lock held by a running process is left to DVC.
     """
-    path = checkout / STAGE_LOCKS
-    try:
-        locks = json.loads(path.read_text())
-        holders = [info for infos in locks.get("read", {}).values() for info in infos] + list(locks.get("write", {}).values())
-        pids = {int(info["pid"]) for info in holders}
-    except FileNotFoundError:
-        return
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
-        raise CheckoutError(f"{path}: unreadable DVC stage lock ({one_line(error, 200)}); remove it if no dvc runs there") from None
-    if not any(_runs(pid) for pid in pids):
+    pids = _stage_lock_holders(checkout, running=False)
+    if pids and not _stage_lock_holders(checkout, running=True):
         logger.info("%s: removing the stage locks of stopped dvc processes %s", checkout, sorted(pids))
-        path.unlink()
+        (checkout / STAGE_LOCKS).unlink()
 
 
 def finished_ref(checkout: Path, head: str, name: str) -> str | None:

@@ -20,6 +20,7 @@ from tools.experiments import (
     CHECKOUTS,
     STAGE_LOCKS,
     CheckoutError,
+    advance_checkout,
     clear_stale_stage_locks,
     experiment_settings,
     read_protocol,
@@ -181,14 +182,29 @@ def test_stage_locks_of_a_running_process_are_left_to_dvc(tmp_path):
     assert str(path) in str(raised.value)
 
 
-def test_a_checkout_of_another_commit_is_refused_in_one_line(tmp_path):
-    repo, _, flag, env = _toy_project(tmp_path)
+def test_a_checkout_of_an_earlier_commit_moves_on_rerunning_only_what_changed(tmp_path):
+    """A protocol longer than a sitting outlives commits to the project: run again on a
+    later commit, its checkout moves there, keeps the run's lock and outputs, and reruns
+    only the stage whose code changed."""
+    repo, runs, flag, env = _toy_project(tmp_path)
     flag.write_text("")
     tool = [sys.executable, "-m", "tools.experiments", str(repo / "protocol.yaml"), "--root", str(repo)]
     assert subprocess.run(tool, cwd=repo, env=env, capture_output=True, timeout=300).returncode == 0
-    (repo / "first.py").write_text((repo / "first.py").read_text() + "# changed\n")
+    (repo / "second.py").write_text((repo / "second.py").read_text() + "# changed\n")
+    (repo / "params.yaml").write_text("data:\n  subjects: 1\n  added: 3\n")
     subprocess.run(["git", "commit", "-qam", "changed"], cwd=repo, env=env, check=True, timeout=60)
-    refused = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
-    assert refused.returncode == 1
-    message = refused.stderr.strip().splitlines()[-1]
-    assert str(repo / CHECKOUTS / "toy") in message and "remove it" in message
+    again = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-2000:]
+    assert "moved from" in again.stderr and runs.read_text() == "x", "first kept, not rerun"
+    assert (tmp_path / "second_resumed").exists(), "second, whose code changed, ran again"
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True).stdout.strip()
+    ref = f"refs/exps/{head[:2]}/{head[2:]}/toy"
+    saved = subprocess.run(["git", "show", f"{ref}:params.yaml"], cwd=repo, capture_output=True, text=True).stdout
+    assert "subjects: 2" in saved and "added: 3" in saved, "the new commit's params with the protocol's settings"
+
+
+def test_a_checkout_is_not_moved_under_a_running_dvc(tmp_path):
+    _write_stage_locks(tmp_path, [os.getpid()])
+    with pytest.raises(CheckoutError, match="run there") as raised:
+        advance_checkout(tmp_path, "a" * 40, "b" * 40)
+    assert str(tmp_path) in str(raised.value)
