@@ -122,6 +122,7 @@ stages:
       - nphm_core/scans/morphable.py
       - nphm_core/scans/previews.py
       - nphm_core/scans/render.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - data/acquire
     params:
@@ -167,6 +168,7 @@ stages:
       - nphm_core/scans/morphable.py
       - nphm_core/scans/previews.py
       - nphm_core/scans/render.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - data/acquire
       - data/render
@@ -215,6 +217,7 @@ stages:
       - nphm_core/scans/morphable.py
       - nphm_core/scans/previews.py
       - nphm_core/scans/render.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - nphm_core/sources/config.py
       - data/acquire
@@ -265,6 +268,7 @@ stages:
       - nphm_core/scans/morphable.py
       - nphm_core/scans/previews.py
       - nphm_core/scans/render.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - data/acquire
       - data/render
@@ -324,6 +328,7 @@ stages:
       - nphm_core/scans/morphable.py
       - nphm_core/scans/previews.py
       - nphm_core/scans/render.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - data/acquire
       - data/render
@@ -385,6 +390,7 @@ stages:
       - nphm_core/scans/morphable.py
       - nphm_core/scans/previews.py
       - nphm_core/scans/render.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - data/acquire
       - data/backproject
@@ -426,6 +432,7 @@ stages:
       - nphm_core/scans/canonical.py
       - nphm_core/scans/flame_pickle.py
       - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - nphm_core/scans/split.py
       - data/acquire
@@ -474,6 +481,7 @@ stages:
       - nphm_core/scans/canonical.py
       - nphm_core/scans/flame_pickle.py
       - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - data/acquire
       - data/arap_refine
@@ -555,6 +563,7 @@ stages:
       - nphm_core/scans/morphable.py
       - nphm_core/scans/previews.py
       - nphm_core/scans/render.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - nphm_core/scans/viewer.py
       - viewer/package-lock.json
@@ -631,6 +640,7 @@ stages:
       - nphm_core/scans/morphable.py
       - nphm_core/scans/previews.py
       - nphm_core/scans/render.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - data/acquire
       - data/flame_fit
@@ -743,6 +753,7 @@ stages:
       - nphm_core/scans/canonical.py
       - nphm_core/scans/flame_pickle.py
       - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - data/sample_sdf
       - data/train_identity
@@ -807,6 +818,7 @@ stages:
       - nphm_core/scans/canonical.py
       - nphm_core/scans/flame_pickle.py
       - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - data/sample_sdf
       - data/train_identity_npm
@@ -872,6 +884,7 @@ stages:
       - nphm_core/scans/canonical.py
       - nphm_core/scans/flame_pickle.py
       - nphm_core/scans/morphable.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - data/sample_sdf
       - data/train_identity_npm
@@ -966,6 +979,7 @@ stages:
       - nphm_core/scans/morphable.py
       - nphm_core/scans/previews.py
       - nphm_core/scans/render.py
+      - nphm_core/scans/scan_assets.py
       - nphm_core/scans/scan_io.py
       - nphm_core/scans/split.py
       - nphm_core/scans/viewer.py

@@ -15,7 +15,6 @@ import trimesh
 
 from nphm_core.pipeline.errors import ParamsError, ScanError, one_line
 from nphm_core.scans.render import Camera
-from nphm_core.scans.scan_assets import check_scan_assets
 from nphm_core.scans.scan_cleanup import clean_scan
 from nphm_core.scans.scan_io import SCAN_SUFFIXES, Scan, load_observation
 
@@ -171,9 +170,7 @@ def read_observation(path: Path) -> Scan | np.ndarray:
     if path.exists() and not path.is_file():  # a FIFO or device would block a reader or never end
         raise ScanError(f"{path}: not a regular file")
     if path.suffix.lower() != ".npy":
-        if path.is_file():
-            check_scan_assets(path, path.parent)
-        return load_observation(path)
+        return load_observation(path)  # the files it names are read only from its own folder
     try:
         points = np.asarray(np.load(path), dtype=np.float64)
     except (OSError, ValueError) as error:

@@ -8,12 +8,15 @@ PLY with vertex colours, textures baked into those colours.
 
 Anything wrong with the file itself raises :class:`~nphm_core.pipeline.errors.ScanError` with one
 line naming the file; a missing texture image only logs a warning and leaves the scan
-uncoloured.
+uncoloured. The files a scan names (material library, texture image) are read through
+:func:`~nphm_core.scans.scan_assets.read_scan_asset` alone, held to lie in ``asset_root``.
 """
 from __future__ import annotations
 
 import dataclasses
+import io
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +25,7 @@ import trimesh
 
 from nphm_core.pipeline.atomic import write_bytes
 from nphm_core.pipeline.errors import ScanError, one_line
+from nphm_core.scans.scan_assets import MATERIAL_SUFFIX, read_scan_asset
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +56,7 @@ class Scan:
     texture: np.ndarray | None = None
 
 
-def load_scan(path: Path | str) -> Scan:
+def load_scan(path: Path | str, asset_root: Path | None = None) -> Scan:
     """Read a PLY or OBJ scan, keeping the file's vertex order.
 
     Polygons are split into triangles. OBJ vertices that carry several texture
@@ -60,20 +64,28 @@ def load_scan(path: Path | str) -> Scan:
     used by no face are dropped (trimesh's OBJ reader); otherwise the vertices are the
     file's, in its order.
 
+    Args:
+        path: the scan file.
+        asset_root: the folder every file the scan names must lie in (default: the
+            scan's folder; the folder source passes its ``data.root``).
+
     Raises:
         ScanError: the file is missing, unreadable, empty, has no faces or no surface,
             has NaN or infinite coordinates, or faces that index missing vertices; a PLY
-            whose header does not start with ``ply`` or has no ``end_header``.
+            whose header does not start with ``ply``, has no ``end_header``, or declares
+            more vertices or faces than the file holds; a file the scan names that
+            :func:`~nphm_core.scans.scan_assets.read_scan_asset` refuses.
     """
     path = Path(path)
-    mesh, assets = _read_mesh(_checked_file(path))
+    asset_root = path.parent if asset_root is None else Path(asset_root)
+    mesh, assets = _read_mesh(_checked_file(path), asset_root)
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
     _check_geometry(path, vertices, faces)
     return _with_colour(path, Scan(vertices=vertices, faces=faces), mesh.visual, assets)
 
 
-def load_observation(path: Path | str) -> Scan | np.ndarray:
+def load_observation(path: Path | str, asset_root: Path | None = None) -> Scan | np.ndarray:
     """A surface mesh as :func:`load_scan` reads it, or a point cloud's (N, 3) float64
     vertices (a PLY or OBJ with vertices and no faces).
 
@@ -82,7 +94,7 @@ def load_observation(path: Path | str) -> Scan | np.ndarray:
     """
     path = Path(path)
     try:
-        return load_scan(path)
+        return load_scan(path, asset_root)
     except NoFacesError as error:
         not_finite = ~np.isfinite(error.points).all(axis=1)
         if not_finite.any():
@@ -174,16 +186,29 @@ def sample_texture_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return np.rint(top * (1.0 - down) + bottom * down).clip(0, 255).astype(np.uint8)
 
 
-class _AssetLog(trimesh.resolvers.FilePathResolver):
-    """trimesh's file resolver, remembering the names of the assets (MTL, images) it read."""
+class _AssetResolver(trimesh.resolvers.FilePathResolver):
+    """trimesh's file resolver, reading only what :func:`read_scan_asset` allows.
 
-    def __init__(self, source: Path):
+    trimesh catches every error its resolver raises while it reads materials (and reads
+    the scan without them), so a refusal is also kept in ``refusals`` for the loader to
+    raise; ``read`` keeps each file read, by the name trimesh asked for.
+    """
+
+    def __init__(self, source: Path, root: Path):
         super().__init__(str(source))
-        self.read_names: list[str] = []
+        self.source, self.root = source, root
+        self.read: dict[str, bytes] = {}
+        self.refusals: list[str] = []
 
     def get(self, name: str) -> bytes:
-        data = super().get(name)
-        self.read_names.append(name)
+        try:
+            data = read_scan_asset(self.source, name, Path(self.parent), self.root)
+        except ScanError as error:
+            self.refusals.append(str(error))
+            raise
+        if data is None:
+            raise FileNotFoundError(name)
+        self.read[name] = data
         return data
 
 
@@ -205,12 +230,11 @@ def ply_header(path: Path) -> list[str]:
     raise ScanError(f"{path}: PLY header without an 'end_header' line in its first {PLY_HEADER_BYTES} bytes")
 
 
-def _read_mesh(path: Path) -> tuple[trimesh.Trimesh, _AssetLog]:
+def _read_mesh(path: Path, asset_root: Path) -> tuple[trimesh.Trimesh, _AssetResolver]:
     """Load ``path`` as one mesh (what ``trimesh.load(force='mesh')`` does, keeping the
     scene so that a point cloud can be told from an empty file)."""
-    if path.suffix.lower() == ".ply":
-        ply_header(path)
-    assets = _AssetLog(path)
+    header = ply_header(path) if path.suffix.lower() == ".ply" else None
+    assets = _AssetResolver(path, asset_root)
     # PLY textures are read here, not by trimesh, which substitutes a placeholder image
     # for a missing one
     options = {"skip_materials": True} if path.suffix.lower() == ".ply" else {}
@@ -219,6 +243,7 @@ def _read_mesh(path: Path) -> tuple[trimesh.Trimesh, _AssetLog]:
             # PLY holds one mesh: its reader alone is ~20x faster than a scene at 1.5M vertices.
             with open(path, "rb") as handle:
                 loaded = trimesh.exchange.ply.load_ply(handle, **options)
+            _check_ply_counts(path, header, loaded)
             geometry = trimesh.Trimesh(**loaded, process=False) if len(loaded.get("faces", ())) else trimesh.PointCloud(loaded["vertices"])
             scene = trimesh.Scene(geometry)
             mesh = geometry if isinstance(geometry, trimesh.Trimesh) else None
@@ -226,10 +251,14 @@ def _read_mesh(path: Path) -> tuple[trimesh.Trimesh, _AssetLog]:
             scene = trimesh.load_scene(str(path), process=False, resolver=assets, **options)
             surfaces = [geometry for geometry in scene.geometry.values() if isinstance(geometry, trimesh.Trimesh)]
             mesh = scene.to_mesh() if surfaces else None
+    except ScanError:
+        raise
     except IndexError as error:
         raise ScanError(f"{path}: faces index vertices that do not exist ({type(error).__name__}: {one_line(error)})") from error
     except Exception as error:  # trimesh's readers raise many types on malformed input
         raise ScanError(f"{path}: unreadable mesh file ({type(error).__name__}: {one_line(error)})") from error
+    if assets.refusals:
+        raise ScanError(assets.refusals[0])
     if mesh is None or len(mesh.faces) == 0:
         point_count = sum(len(getattr(geometry, "vertices", ())) for geometry in scene.geometry.values())
         if point_count == 0:
@@ -237,6 +266,20 @@ def _read_mesh(path: Path) -> tuple[trimesh.Trimesh, _AssetLog]:
         points = np.concatenate([np.asarray(getattr(g, "vertices", np.zeros((0, 3))), np.float64).reshape(-1, 3) for g in scene.geometry.values()])
         raise NoFacesError(f"{path}: no faces, {point_count} points only (a point cloud or polylines, not a surface mesh)", points)
     return mesh, assets
+
+
+_PLY_ELEMENT = re.compile(r"^\s*element\s+(\w+)\s+(\d+)\s*$")
+
+
+def _check_ply_counts(path: Path, header: list[str], loaded: dict) -> None:
+    """Raise ScanError when the PLY holds fewer vertices or faces than its header declares
+    (trimesh's ASCII reader returns what rows it finds: a cut file reads as a smaller mesh).
+    Polygons are split into triangles, so a whole file has at least as many as declared."""
+    declared = {found[1]: int(found[2]) for line in header if (found := _PLY_ELEMENT.match(line))}
+    for element, key in (("vertex", "vertices"), ("face", "faces")):
+        held = len(loaded.get(key, ()))
+        if element in declared and held < declared[element]:
+            raise ScanError(f"{path}: its header declares {declared[element]} {key}, the file holds {held} (cut short?)")
 
 
 def _check_geometry(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -259,7 +302,7 @@ def _any_face_has_area(vertices: np.ndarray, faces: np.ndarray) -> bool:
     return bool((np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1) > 0).any())
 
 
-def _with_colour(path: Path, scan: Scan, visual: trimesh.visual.base.Visuals, assets: _AssetLog) -> Scan:
+def _with_colour(path: Path, scan: Scan, visual: trimesh.visual.base.Visuals, assets: _AssetResolver) -> Scan:
     """``scan`` with the colour the file carries: vertex colours, face colours averaged
     onto vertices, or uv and texture image."""
     if visual.kind in ("vertex", "face"):
@@ -270,25 +313,25 @@ def _with_colour(path: Path, scan: Scan, visual: trimesh.visual.base.Visuals, as
     if uv is None or uv.shape != (len(scan.vertices), 2):
         log.warning("%s: texture without one uv per vertex; the scan has no colour", path)
         return scan
-    texture = _ply_texture(path) if path.suffix.lower() == ".ply" else _obj_texture(path, visual.material, assets)
+    texture = _ply_texture(path, assets.root) if path.suffix.lower() == ".ply" else _obj_texture(path, visual.material, assets)
     return dataclasses.replace(scan, uv=uv, texture=texture)
 
 
-def _ply_texture(path: Path) -> np.ndarray | None:
+def _ply_texture(path: Path, asset_root: Path) -> np.ndarray | None:
     """(H, W, 3) uint8 image named by the PLY header's TextureFile comment, or None (warned)."""
     name = next(iter(ply_texture_names(path)), None)
     if name is None:
         log.warning("%s: texture coordinates but no 'comment TextureFile' line; the scan has no colour", path)
         return None
-    image_path = path.parent / name
-    if not image_path.is_file():
-        log.warning("%s: texture image %s not found; the scan has no colour", path, image_path)
+    data = read_scan_asset(path, name, path.parent, asset_root)
+    if data is None:
+        log.warning("%s: texture image %s not found; the scan has no colour", path, path.parent / name)
         return None
     try:
-        with PIL.Image.open(image_path) as image:
+        with PIL.Image.open(io.BytesIO(data)) as image:
             return _rgb_array(image)
     except OSError as error:
-        log.warning("%s: texture image %s unreadable (%s); the scan has no colour", path, image_path, f"{type(error).__name__}: {one_line(error)}")
+        log.warning("%s: texture image %s unreadable (%s); the scan has no colour", path, path.parent / name, f"{type(error).__name__}: {one_line(error)}")
         return None
 
 
@@ -306,13 +349,13 @@ def ply_texture_names(path: Path) -> list[str]:
     return names
 
 
-def _obj_texture(path: Path, material: trimesh.visual.material.Material, assets: _AssetLog) -> np.ndarray | None:
+def _obj_texture(path: Path, material: trimesh.visual.material.Material, assets: _AssetResolver) -> np.ndarray | None:
     """(H, W, 3) uint8 texture of the OBJ's material, or None (warned).
 
     trimesh gives a material without a material library a placeholder image, so an image
     only counts when an MTL file was actually read.
     """
-    read_material_library = any(name.lower().endswith(".mtl") for name in assets.read_names)
+    read_material_library = any(name.lower().endswith(MATERIAL_SUFFIX) for name in assets.read)
     if isinstance(material, trimesh.visual.material.PBRMaterial):
         image = material.baseColorTexture
     else:
@@ -337,14 +380,15 @@ def _obj_texture(path: Path, material: trimesh.visual.material.Material, assets:
         return None
 
 
-def _mtl_texture_names(path: Path, assets: _AssetLog) -> list[str]:
+def _mtl_texture_names(path: Path, assets: _AssetResolver) -> list[str]:
     """The image files the ``map_Kd`` lines of the material libraries read for ``path`` name."""
     names = []
-    for library in (name for name in assets.read_names if name.lower().endswith(".mtl")):
-        for line in (path.parent / library).read_text(errors="replace").splitlines():
-            parts = line.split()
-            if len(parts) >= 2 and parts[0] == "map_Kd":
-                names.append(parts[-1])
+    for library, data in assets.read.items():
+        if library.lower().endswith(MATERIAL_SUFFIX):
+            for line in data.decode("utf-8", errors="replace").splitlines():
+                parts = line.split()
+                if len(parts) >= 2 and parts[0].lower() == "map_kd":
+                    names.append(parts[-1])
     return names
 
 

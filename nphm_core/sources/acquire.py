@@ -24,7 +24,6 @@ from nphm_core.pipeline.errors import ParamsError, ScanError
 from nphm_core.pipeline.layout import Layout, ScanId, safe_name
 from nphm_core.pipeline.runner import FAILED, ItemRecord, fingerprint
 from nphm_core.scans.morphable import MorphableModel, load_model_cached
-from nphm_core.scans.scan_assets import check_scan_assets
 from nphm_core.scans.scan_cleanup import clean_scan
 from nphm_core.scans.scan_io import load_scan, save_scan
 from nphm_core.sources.albedo import paint_albedo
@@ -203,8 +202,9 @@ class FolderAcquisition:
         found = [folder / name for name in names if (folder / name).exists()]
         if not found:
             raise ScanError(f"{folder}: no scan.ply or scan.obj in this expression folder")
-        check_scan_assets(found[0], self.scans_root)
-        scan, dropped = clean_scan(load_scan(found[0]), self.interior, self.clutter, found[0])
+        if len(found) > 1:
+            logger.warning("%s: both %s; acquiring %s", folder, " and ".join(path.name for path in found), found[0].name)
+        scan, dropped = clean_scan(load_scan(found[0], asset_root=self.scans_root), self.interior, self.clutter, found[0])
         save_scan(self.layout.scan_mesh(scan_id), scan)
         return {
             "vertices": len(scan.vertices),

@@ -445,5 +445,5 @@ def test_a_fifo_among_the_observations_is_refused_without_blocking(tmp_path):
     (tmp_path / "mesh").mkdir()
     (tmp_path / "mesh" / "scan.obj").write_text("mtllib scan.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     os.mkfifo(tmp_path / "mesh" / "scan.mtl")
-    with pytest.raises(ScanError, match="names 'scan.mtl', which is not a regular file"):
+    with pytest.raises(ScanError, match="names 'scan.mtl', which is a FIFO, not a regular file"):
         read_observation(tmp_path / "mesh" / "scan.obj")

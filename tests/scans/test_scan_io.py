@@ -337,6 +337,18 @@ def _ply_without_end_header(folder: Path) -> Path:
     return path
 
 
+def _cut_ascii_ply(folder: Path) -> Path:
+    path = _write_ascii_ply(folder / "cut.ply", _sphere().vertices, _sphere().faces)
+    path.write_text("\n".join(path.read_text().splitlines()[:-200]) + "\n")
+    return path
+
+
+def _more_vertices_declared_than_held(folder: Path) -> Path:
+    path = _write_ascii_ply(folder / "declared.ply", _sphere().vertices, _sphere().faces)
+    path.write_text(path.read_text().replace(f"element vertex {len(_sphere().vertices)}\n", "element vertex 1000000000000\n"))
+    return path
+
+
 def _not_a_ply(folder: Path) -> Path:
     path = folder / "notply.ply"
     path.write_text("solid head\nendsolid head\n")
@@ -352,7 +364,7 @@ def _unsupported_suffix(folder: Path) -> Path:
 BAD_INPUTS = [
     _missing, _garbage_ply, _garbage_obj, _truncated_binary_ply, _empty_ply, _empty_obj, _header_only_ply,
     _point_cloud_ply, _polyline_obj, _nan_ply, _inf_obj, _out_of_range_ply, _out_of_range_obj, _zero_area_obj,
-    _ply_without_end_header, _not_a_ply, _unsupported_suffix,
+    _ply_without_end_header, _not_a_ply, _cut_ascii_ply, _more_vertices_declared_than_held, _unsupported_suffix,
 ]
 
 
@@ -382,6 +394,8 @@ def test_bad_input_is_a_one_line_scan_error_naming_the_file(tmp_path, make_bad_f
         (_truncated_binary_ply, "unreadable"),
         (_ply_without_end_header, "without an 'end_header' line"),
         (_not_a_ply, "not a PLY file"),
+        (_cut_ascii_ply, "its header declares 320 faces, the file holds 120"),
+        (_more_vertices_declared_than_held, "declares 1000000000000 vertices, the file holds"),
     ],
     ids=lambda value: value.__name__.lstrip("_") if callable(value) else value,
 )
