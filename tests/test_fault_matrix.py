@@ -203,7 +203,7 @@ def test_a_full_disk_under_a_stage_is_one_line_and_status_1_and_the_rerun_finish
         ("nothing/-", "acquire", ["no expression folders", "nothing"]),
         ("noface/neutral_open", "landmarks", ["no face found", "scan.ply", "24 retried views"]),
         ("metres/neutral_open", "rigid_align", ["looks like it is in m, not mm", "(from data.root/metres/neutral_open/scan.ply)"]),
-        ("alias/neutral_open", "acquire", ["a link to", "acquired as", "good/neutral_open"]),
+        ("alias/neutral_open", "acquire", ["which is acquired as", "good/neutral_open"]),
         ("outside/neutral_open", "acquire", ["refused, a symbolic link out of data.root"]),
     ],
 )
@@ -256,7 +256,7 @@ def test_folder_names_the_layout_cannot_hold_get_safe_ids(tmp_path):
     assert folders == {"Zoe_Smith/neutral_open": "Zoe Smith/neutral_open", "ok/smile": "ok/smile"}
     assert sorted(str(s) for s in items) == sorted(folders)
     reasons = {record.item: record.reason for record in failed}
-    assert "Zoë Smith/neutral open: its id Zoe_Smith/neutral_open is already" in reasons["Zoe_Smith/neutral_open"]
+    assert "Zoë Smith/neutral open: its id Zoe_Smith/neutral_open is already" in reasons["Zoe_Smith/neutral_open_2"]
     assert "no usable id" in reasons["unnamed/smile"] and "???/smile" in reasons["unnamed/smile"]
 
 
@@ -275,8 +275,26 @@ def test_subject_and_expression_folders_may_be_links_inside_the_root(tmp_path):
     reasons = {record.item: record.reason for record in failed}
     assert "bob/smile" not in folders and "acquired as" in reasons["bob/smile"] and "bob/neutral" in reasons["bob/smile"]
     assert "refused, a symbolic link out of data.root" in reasons["bob/out"]
+    (scans / "cy/neutral").mkdir(parents=True)
+    (scans / "cy/neutral/scan.ply").symlink_to(scans / "bob/neutral/scan.ply")  # a second name for a scan file
+    (scans / "all").symlink_to(scans)
+    items, failed, folders = folder_scan_ids(scans)
+    reasons = {record.item: record.reason for record in failed}
+    assert "cy/neutral" not in folders and "which is acquired as" in reasons["cy/neutral"]
+    assert reasons["all/-"].endswith("a link to data.root itself; refused") and not any(item.startswith("all/") and item != "all/-" for item in reasons)
     (scans / "store/2024/ann/neutral/scan.ply").write_bytes(b"another scan")
     assert folder_scan_ids(scans)[0][ScanId("ann", "neutral")] != items[ScanId("ann", "neutral")]
+
+
+def test_failures_of_entries_sharing_an_id_keep_both_reasons_in_one_line_each(tmp_path):
+    scans = tmp_path / "scans"
+    for relative in ("!!/smile", "!!!/smile", "ok/smile"):
+        (scans / relative).mkdir(parents=True)
+    os.mkfifo(scans / "ok" / "odd\nname")
+    _, failed, folders = folder_scan_ids(scans)
+    items = [record.item for record in failed]
+    assert len(items) == len(set(items)) and {"unnamed/smile", "unnamed/smile_2"} <= set(items), items
+    assert all("\n" not in record.reason for record in failed) and folders == {"ok/smile": "ok/smile"}
 
 
 def test_a_scan_replaced_under_the_same_name_is_acquired_again(tmp_path):
@@ -299,6 +317,10 @@ def test_inspect_takes_folder_names_says_why_a_subject_folder_failed_and_refuses
     assert capsys.readouterr().out.startswith("scan Zoe_Smith/neutral_open")
     inspect_scan.main(["nothing", *root])
     assert "subject nothing: acquire: failed - " in capsys.readouterr().out
+    inspect_scan.main(["nothing/-", *root])  # the form a report lists it in
+    assert "subject nothing: acquire: failed - " in capsys.readouterr().out
+    inspect_scan.main(["alias/neutral_open", *root])  # failed as the folder was listed: no folder of its own
+    assert "scan alias/neutral_open: acquire: failed - " in capsys.readouterr().out
     with pytest.raises(SystemExit) as stopped:
         inspect_scan.main(["nosuch/x", *root])
     assert stopped.value.code == 2 and "inspect: no scan 'nosuch/x'" in capsys.readouterr().err

@@ -34,11 +34,14 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     layout = Layout(args.root.resolve())
     acquired = {record.item: record for record in read_report(layout, "acquire").records}
-    wanted = "/".join(safe_name(part) for part in args.scan.strip("/").split("/"))
+    wanted = "/".join(part if part == "-" else safe_name(part) for part in args.scan.strip("/").split("/"))
     if "/" not in wanted and f"{wanted}/-" in acquired:
         wanted = f"{wanted}/-"
-    if wanted in acquired and not acquired[wanted].ok and wanted.endswith("/-"):
-        print(f"subject {wanted[:-2]}: acquire: {acquired[wanted].status} - {acquired[wanted].reason}")  # a folder, not a scan
+    record = acquired.get(wanted)
+    if record is not None and not record.ok and (wanted.endswith("/-") or not layout.record("acquire", ScanId.parse(wanted)).exists()):
+        # refused when the folder was listed: no scan folder of its own to summarise
+        kind = "subject" if wanted.endswith("/-") else "scan"
+        print(f"{kind} {wanted.removesuffix('/-')}: acquire: {record.status} - {record.reason}")
         return
     if wanted not in acquired:
         known = ", ".join(sorted(acquired)[:8]) + (" ..." if len(acquired) > 8 else "")

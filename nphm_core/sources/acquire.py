@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from nphm_core.pipeline.atomic import write_json, write_npz
-from nphm_core.pipeline.errors import ParamsError, ScanError
+from nphm_core.pipeline.errors import ParamsError, ScanError, one_line
 from nphm_core.pipeline.layout import Layout, ScanId, safe_name
 from nphm_core.pipeline.runner import FAILED, ItemRecord, fingerprint
 from nphm_core.scans.morphable import MorphableModel, load_model_cached
@@ -102,61 +102,89 @@ def folder_scan_ids(
     root: Path, manifest: FolderManifest | None = None
 ) -> tuple[dict[ScanId, str], list[ItemRecord], dict[str, str]]:
     """Every ``<subject>/<expression>`` folder in the listing of ``root`` (its
-    :class:`FolderManifest`; None lists it now, hashing every file), failure records for subjects that have no expression folder at all, and the
-    folder of each scan id.
+    :class:`FolderManifest`; None lists it now, hashing every file), failure records for
+    the entries that cannot be acquired, and the folder of each scan id.
 
     A folder name the layout cannot hold (spaces, accents, ...) gets a safe id
     (:func:`~nphm_core.pipeline.layout.safe_name`; ``Zoë Smith/neutral open`` ->
     ``Zoe_Smith/neutral_open``) and keeps its name in the map; a name with no safe id, or
     one whose safe id another folder already has, fails with the reason. Subject and
     expression folders may be links inside ``root`` (the map holds where they lead); a
-    second name for a folder already listed fails, as does a subject or expression entry
-    the listing refused (a link out of ``root``, a FIFO, ...). An expression folder
-    without a scan file is listed: its failure is reported with the other scans' when it
-    is acquired.
+    second name for a scan already listed (a linked folder, or a scan file linked to
+    another's) fails naming both, so no scan is acquired twice; so do a subject linking to
+    ``root`` itself and an entry the listing refused (a link out of ``root``, a FIFO, ...).
+    An expression folder without a scan file is listed: its failure is reported with the
+    other scans' when it is acquired. Failure ids are unique (``_2``, ``_3`` appended to
+    the last part where two entries map to one id) and reasons one line.
 
     Returns:
-        items: scan id -> a hash of its folder's files (:meth:`FolderManifest.content`),
-            so a scan replaced under the same name is acquired again.
-        failed: records of the folders that cannot be acquired.
+        items: scan id -> a hash of its folder's files and of the files directly in its
+            subject folder (:meth:`FolderManifest.scan_content`; a subject's scans may
+            share a texture there), so a scan or its texture replaced under the same name
+            is acquired again.
+        failed: records of the entries that cannot be acquired.
         folders: ``str(scan id)`` -> the folder's real path relative to ``root`` (links
             followed).
     """
     if not root.is_dir():
         raise ParamsError(f"params: data.root: {root} is not a folder (expected <subject>/<expression>/scan.ply under it)")
     manifest = manifest or list_folder(root, {})[0]
-    items, failed, folders = {}, [], {}
+    items, folders, listed_as = {}, {}, {}
+    failures: list[tuple[str, str]] = []
+
+    def fail(item: str, reason: str) -> None:
+        failures.append((item, one_line(reason)))
+
     for path, why in manifest.refused.items():
         if path.count("/") <= 1:  # where a subject or an expression folder would be
             subject, _, expression = path.partition("/")
-            item = f"{safe_name(subject) or 'unnamed'}/{safe_name(expression) or '-'}"
-            failed.append(ItemRecord(item, FAILED, f"{root / path}: refused, {why}"))
+            fail(f"{safe_name(subject) or 'unnamed'}/{safe_name(expression) or '-'}", f"{root / path}: refused, {why}")
     listed: list[tuple[ScanId, str]] = []
     for subject in (path for path in manifest.folders if "/" not in path):
         subject_id = safe_name(subject)
+        if manifest.resolve(subject) == "":
+            fail(f"{subject_id or 'unnamed'}/-", f"{root / subject}: a link to data.root itself; refused")
+            continue
         expressions = manifest.subfolders(subject)
         if not expressions:
-            failed.append(ItemRecord(f"{subject_id or 'unnamed'}/-", FAILED, f"{root / subject}: no expression folders (expected <subject>/<expression>/scan.ply)"))
+            fail(f"{subject_id or 'unnamed'}/-", f"{root / subject}: no expression folders (expected <subject>/<expression>/scan.ply)")
         for expression in expressions:
             relative = f"{subject}/{expression}"
             expression_id = safe_name(expression)
             if not subject_id or not expression_id:
-                failed.append(ItemRecord(f"{subject_id or 'unnamed'}/{expression_id or 'unnamed'}", FAILED, f"{root / relative}: no usable id in this folder name; rename it with letters or digits"))
+                fail(f"{subject_id or 'unnamed'}/{expression_id or 'unnamed'}", f"{root / relative}: no usable id in this folder name; rename it with letters or digits")
                 continue
             listed.append((ScanId(subject_id, expression_id), relative))
-    # A folder reached through no link is acquired under its own name before any link to it.
-    claimed: dict[str, str] = {}  # real folder -> the listed one acquired from it
+    # A scan reached through no link is acquired under its own name before any link to it.
+    claimed: dict[str, str] = {}  # real scan file (or folder) -> the listed folder acquired from it
     for scan_id, relative in sorted(listed, key=lambda entry: (manifest.resolve(entry[1]) != entry[1], entry[1])):
         real = manifest.resolve(relative)
+        scan_file = next((manifest.resolve(f"{real}/scan{suffix}") for suffix in SCAN_SUFFIXES if manifest.has_file(f"{real}/scan{suffix}")), real)
         if str(scan_id) in folders:
-            failed.append(ItemRecord(f"{scan_id}", FAILED, f"{root / relative}: its id {scan_id} is already {root / claimed[folders[str(scan_id)]]}'s; rename one of them"))
-        elif real in claimed:
-            failed.append(ItemRecord(f"{scan_id}", FAILED, f"{root / relative}: a link to {root / real}, which is acquired as {root / claimed[real]}; remove one of them"))
+            fail(f"{scan_id}", f"{root / relative}: its id {scan_id} is already {root / listed_as[str(scan_id)]}'s; rename one of them")
+        elif scan_file in claimed:
+            fail(f"{scan_id}", f"{root / relative}: its scan is {root / scan_file}, which is acquired as {root / claimed[scan_file]}; remove one of them")
         else:
-            claimed[real] = relative
-            items[scan_id] = manifest.content(real)
+            claimed[scan_file] = relative
+            items[scan_id] = manifest.scan_content(real)
             folders[str(scan_id)] = real
-    return items, failed, folders
+            listed_as[str(scan_id)] = relative
+    return items, _unique_failures(failures, set(folders)), folders
+
+
+def _unique_failures(failures: list[tuple[str, str]], taken: set[str]) -> list[ItemRecord]:
+    """Failure records of ``(item, reason)`` pairs, an item id that a scan or an earlier
+    failure has already taken given ``_2``, ``_3``, ... on its last part."""
+    records = []
+    for item, reason in failures:
+        subject, _, expression = item.partition("/")
+        unique, copy = item, 1
+        while unique in taken:
+            copy += 1
+            unique = f"{subject}/{expression}_{copy}" if expression != "-" else f"{subject}_{copy}/-"
+        taken.add(unique)
+        records.append(ItemRecord(unique, FAILED, reason))
+    return records
 
 
 @dataclasses.dataclass(frozen=True)

@@ -87,6 +87,19 @@ class FolderManifest:
             pending += [(f"{prefix}{name}/", f"{current}/{name}") for name in reversed(self.subfolders(current))]
         return digest.hexdigest()[:16]
 
+    def scan_content(self, folder: str) -> str:
+        """:meth:`content` of a scan's ``folder`` with the files directly in the folder
+        above it: a subject's scans may share a texture there (``../skin.png``)."""
+        parent = self.resolve(folder).rpartition("/")[0]
+        digest = hashlib.sha256(self.content(folder).encode())
+        for name, entry in sorted(self._files_by_folder.get(parent, {}).items()):
+            digest.update(f"../{name}:{entry['size']}:{entry['sha256']}:".encode())
+        return digest.hexdigest()[:16]
+
+    def has_file(self, path: str) -> bool:
+        """Whether ``path`` (through links) is a listed regular file."""
+        return self.resolve(path) in self.files
+
     def refused_in(self, folder: str) -> dict[str, str]:
         """The refused entries directly in ``folder`` (through links): name -> why."""
         return dict(self._refused_by_folder.get(self.resolve(folder), {}))

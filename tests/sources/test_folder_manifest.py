@@ -57,6 +57,17 @@ def test_a_texture_in_a_subfolder_is_part_of_its_scans_content(tmp_path):
     assert after.content("a/neutral") == before.content("a/neutral")
 
 
+def test_a_texture_shared_in_the_subject_folder_is_part_of_each_of_its_scans(tmp_path):
+    root = _folder(tmp_path / "scans")
+    (root / "a/skin.png").write_bytes(b"one texture")
+    before = list_folder(root, {})[0]
+    (root / "a/skin.png").write_bytes(b"another texture")
+    after = list_folder(root, {})[0]
+    assert after.scan_content("a/smile") != before.scan_content("a/smile")
+    assert after.scan_content("a/neutral") != before.scan_content("a/neutral")
+    assert after.scan_content("b/neutral") == before.scan_content("b/neutral")
+
+
 def test_links_to_folders_are_followed_for_subfolders_and_content(tmp_path):
     root = _folder(tmp_path / "scans")
     (root / "c").symlink_to(root / "a")
