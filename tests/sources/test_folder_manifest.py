@@ -37,21 +37,14 @@ def test_files_and_folders_are_listed_with_their_hashes(tmp_path):
     assert manifest.refused == {} and FolderManifest.from_json(manifest.to_json()) == manifest
 
 
-def test_a_changed_file_changes_its_folders_content_only(tmp_path):
+@pytest.mark.parametrize("changed", ["scan.ply", "textures/skin.png"])
+def test_a_changed_file_under_a_scan_changes_that_scans_content_only(tmp_path, changed):
     root = _folder(tmp_path / "scans")
+    path = root / "a/smile" / changed
+    path.parent.mkdir(exist_ok=True)
+    path.write_bytes(b"one version")
     before = list_folder(root, {})[0]
-    (root / "a/smile/scan.ply").write_bytes(b"another scan")
-    after = list_folder(root, {})[0]
-    assert after.content("a/smile") != before.content("a/smile")
-    assert after.content("a/neutral") == before.content("a/neutral")
-
-
-def test_a_texture_in_a_subfolder_is_part_of_its_scans_content(tmp_path):
-    root = _folder(tmp_path / "scans")
-    (root / "a/smile/textures").mkdir()
-    (root / "a/smile/textures/skin.png").write_bytes(b"one texture")
-    before = list_folder(root, {})[0]
-    (root / "a/smile/textures/skin.png").write_bytes(b"another texture")
+    path.write_bytes(b"another version")
     after = list_folder(root, {})[0]
     assert after.content("a/smile") != before.content("a/smile")
     assert after.content("a/neutral") == before.content("a/neutral")
