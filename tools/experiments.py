@@ -194,7 +194,7 @@ def advance_checkout(checkout: Path, at: str, head: str) -> None:
     Raises:
         CheckoutError: a dvc process still runs in ``checkout``, or a git command failed.
     """
-    running = _stage_lock_holders(checkout, running=True)
+    running = {pid for pid in _stage_lock_holders(checkout) if _runs(pid)}
     if running:
         raise CheckoutError(f"{checkout}: dvc processes {sorted(running)} run there; let them finish or stop them first")
     changed = _run(["git", "diff", "--name-only", "-z", "HEAD"], checkout).split("\0")
@@ -220,9 +220,8 @@ def _runs(pid: int) -> bool:
         return False
 
 
-def _stage_lock_holders(checkout: Path, running: bool) -> set[int]:
-    """The pids in ``checkout``'s :data:`STAGE_LOCKS` (only those still running with
-    ``running``); empty without the file.
+def _stage_lock_holders(checkout: Path) -> set[int]:
+    """The pids in ``checkout``'s :data:`STAGE_LOCKS`; empty without the file.
 
     Raises:
         CheckoutError: the file is unreadable.
@@ -236,7 +235,7 @@ def _stage_lock_holders(checkout: Path, running: bool) -> set[int]:
         return set()
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
         raise CheckoutError(f"{path}: unreadable DVC stage lock ({one_line(error, 200)}); remove it if no dvc runs there") from None
-    return {pid for pid in pids if _runs(pid)} if running else pids
+    return pids
 
 
 def clear_stale_stage_locks(checkout: Path) -> None:
@@ -247,8 +246,8 @@ def clear_stale_stage_locks(checkout: Path) -> None:
     where nothing reaps orphans (a container's init that does not), and DVC then refuses
     every later run as blocked by it. A lock held by a running process is left to DVC.
     """
-    pids = _stage_lock_holders(checkout, running=False)
-    if pids and not _stage_lock_holders(checkout, running=True):
+    pids = _stage_lock_holders(checkout)
+    if pids and not any(_runs(pid) for pid in pids):
         logger.info("%s: removing the stage locks of stopped dvc processes %s", checkout, sorted(pids))
         (checkout / STAGE_LOCKS).unlink()
 
