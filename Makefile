@@ -75,7 +75,7 @@ ICT_NPZ := $(shell awk '$$1 == "ict_path:" {print $$2}' params.yaml)
 # (training from its checkpoint, a per-scan stage after its finished scans).
 repro-ict: setup
 	$(BIN)/python -m tools.experiments experiments/ict-protocol.yaml
-	$(BIN)/python -m tools.export_experiment ict-protocol
+	$(BIN)/python -m tools.export_experiment ict-protocol --model models/nphm
 
 # The paper's Table 4 ablations (experiments/ablations.yaml) as DVC experiments on the
 # current params; `dvc exp show --only-changed` compares them.

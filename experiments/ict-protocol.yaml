@@ -8,6 +8,7 @@
 #
 #   make repro-ict      # = python -m tools.experiments experiments/ict-protocol.yaml,
 #                       #   then python -m tools.export_experiment ict-protocol
+#                       #   --model models/nphm (the model that ships)
 #
 # Each top-level key is one DVC experiment (`dvc repro`, then `dvc exp save -n <key>`, in a
 # checkout of its own under .dvc/tmp/protocols/<key>/, so that a killed run continues where

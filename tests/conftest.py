@@ -1,7 +1,9 @@
 """Shared fixtures: small meshes made here, the shared ICT data located without copying it."""
+
 from __future__ import annotations
 
 import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +79,9 @@ def browser():
         pytest.skip("no chromium on this machine (make test installs Debian's chromium where it can)")
     if not VIEWER_BUNDLE.is_file():
         pytest.skip(f"{VIEWER_BUNDLE}: the viewer is not built (make setup builds it with npm)")
-    playwright = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (requirements/base.txt)")
+    playwright = pytest.importorskip(
+        "playwright.sync_api", reason="playwright is not installed (requirements/base.txt)"
+    )
     with playwright.sync_playwright() as driver:
         launched = driver.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
         yield launched
@@ -106,3 +110,35 @@ def requires_ict():
         not ICT_NPZ.exists(),
         reason=f"ICT-FaceKit Light not found at {ICT_DIR} (shared data is not in this checkout)",
     )
+
+
+def git(root: Path, *args: str) -> str:
+    """Run git in ``root`` with a throwaway identity; its stdout, stripped."""
+    return subprocess.run(
+        ["git", "-c", "user.name=t", "-c", "user.email=t@t", *args],
+        cwd=root,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+
+
+def repo_with_experiment(
+    repo: Path, name: str, baseline: dict[str, str | bytes], experiment: dict[str, str | bytes]
+) -> tuple[str, str]:
+    """A git repo at ``repo`` whose HEAD holds the ``baseline`` files and whose DVC
+    experiment ``name`` (on ``refs/exps/``, as ``dvc exp save`` commits it) changes them to
+    ``experiment``; returns the (baseline, experiment) commits."""
+    repo.mkdir(parents=True, exist_ok=True)
+    git(repo, "init", "-q")
+    for files in (baseline, experiment):
+        for path, content in files.items():
+            (repo / path).parent.mkdir(parents=True, exist_ok=True)
+            (repo / path).write_bytes(content if isinstance(content, bytes) else content.encode())
+        git(repo, "add", "-A")
+        git(repo, "commit", "-qm", "files")
+    commit = git(repo, "rev-parse", "HEAD")
+    first = git(repo, "rev-parse", "HEAD^")
+    git(repo, "update-ref", f"refs/exps/{first[:2]}/{first[2:]}/{name}", commit)
+    git(repo, "reset", "-q", "--hard", first)
+    return first, commit

@@ -27,6 +27,15 @@ def _git(root: Path, *args: str) -> bytes:
     return result.stdout
 
 
+def file_at(root: Path, rev: str, path: str) -> bytes:
+    """The bytes of ``path`` (relative to ``root``, POSIX) at Git revision ``rev``.
+
+    Raises:
+        RuntimeError: no such file at that revision.
+    """
+    return _git(root, "show", f"{rev}:{path}")
+
+
 def evaluation_at(root: Path, rev: str) -> dict | None:
     """``metrics/evaluate.json`` at a revision (an experiment's commit), or in the work tree
     for ``"workspace"``; None where that revision has none (an experiment that stopped
@@ -61,7 +70,7 @@ def export_experiment(root: Path, name: str, destination: Path) -> list[Path]:
     written = []
     for path in listed:
         target = destination / path
-        write_bytes(target, _git(root, "show", f"{ref}:{path}"))
+        write_bytes(target, file_at(root, ref, path))
         written.append(target)
     commit = _git(root, "rev-parse", ref).decode().strip()
     baseline = _git(root, "rev-parse", f"{ref}^").decode().strip()

@@ -2,44 +2,27 @@
 
 from __future__ import annotations
 
-import subprocess
-from pathlib import Path
-
 import pytest
+from conftest import git, repo_with_experiment
 
 from nphm_core.evaluation.experiments import evaluation_at, experiment_ref, export_experiment
 
 
-def git(root: Path, *args: str) -> str:
-    return subprocess.run(
-        ["git", "-c", "user.name=t", "-c", "user.email=t@t", *args],
-        cwd=root,
-        check=True,
-        capture_output=True,
-        text=True,
-    ).stdout.strip()
-
-
 def test_an_experiments_metrics_and_report_are_copied_with_their_paths(tmp_path):
-    repo = tmp_path / "repo"
-    (repo / "metrics").mkdir(parents=True)
-    git(repo, "init", "-q")
-    (repo / "params.yaml").write_text("data: {source: synthetic}\n")
-    git(repo, "add", "-A")
-    git(repo, "commit", "-qm", "baseline")
-    baseline = git(repo, "rev-parse", "HEAD")
     # What dvc exp run commits: changed params, metrics and the report, on a ref of its own.
-    (repo / "params.yaml").write_text("data: {source: ict}\n")
-    (repo / "metrics" / "evaluate.json").write_text('{"identity": {}}')
-    (repo / "reports").mkdir()
-    (repo / "reports" / "evaluation.md").write_text("# Evaluation\n")
-    (repo / "reports" / "evaluation.png").write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff")
-    (repo / "reports" / "ablations.md").write_text("not exported\n")
-    git(repo, "add", "-A")
-    git(repo, "commit", "-qm", "experiment")
-    experiment = git(repo, "rev-parse", "HEAD")
-    git(repo, "update-ref", f"refs/exps/{baseline[:2]}/{baseline[2:]}/ict-protocol", experiment)
-    git(repo, "reset", "-q", "--hard", baseline)
+    baseline, experiment = repo_with_experiment(
+        tmp_path / "repo",
+        "ict-protocol",
+        {"params.yaml": "data: {source: synthetic}\n"},
+        {
+            "params.yaml": "data: {source: ict}\n",
+            "metrics/evaluate.json": '{"identity": {}}',
+            "reports/evaluation.md": "# Evaluation\n",
+            "reports/evaluation.png": b"\x89PNG\r\n\x1a\n\x00\xff",
+            "reports/ablations.md": "not exported\n",
+        },
+    )
+    repo = tmp_path / "repo"
 
     written = export_experiment(repo, "ict-protocol", repo / "reports" / "ict-protocol")
 
