@@ -19,7 +19,9 @@ points) or a folder of them, one person, the first by name the neutral one; it w
 each fitted mesh twice, ``<scan>.ply`` in the scan's own frame and units and
 ``<scan>_canonical.ply`` (``<scan>``: the file's stem, with its last folders where stems
 repeat), and ``codes.json`` with the codes, the residuals, the similarity
-and the landmarks it used. With ``--html`` each command also writes ``<out>/heads.html``, the
+and the landmarks it used, and for each mesh scan how well the fit matches it in its own
+frame and mm over the part of the head the scan covers (``surface_match``: L1-Chamfer,
+normal consistency, F-scores; :mod:`nphm_core.geometry.footprint`). With ``--html`` each command also writes ``<out>/heads.html``, the
 heads side by side in 3D (for ``fit``: each scan with its fit), opening offline in any
 browser. A tool, not a DVC stage: it reads the training stages' artifacts (or a model
 folder) and writes where it is told.
@@ -39,10 +41,11 @@ import trimesh
 
 from nphm_core.api import HeadModel
 from nphm_core.api.head_model import check_count, check_resolution
-from nphm_core.api.observations import observation_files, read_observation
+from nphm_core.api.observations import as_scan, observation_files, read_observation
 from nphm_core.evaluation.config import EvaluateFitParams
+from nphm_core.geometry.footprint import compare_on_footprint
 from nphm_core.geometry.raycast import MeshRaycaster, closest_points
-from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
+from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT, MM_PER_UNIT
 from nphm_core.pipeline.atomic import atomic_path, write_json
 from nphm_core.pipeline.errors import ParamsError, ScanError, WriteError
 from nphm_core.scans.previews import (
@@ -63,6 +66,11 @@ SHEET_SIZE = 256
 """Pixels of each image of a fit's sheet."""
 SHEET_MAX_MM = 3.0
 """Distance at the top of a fit sheet's colours (red), mm at the template's scale."""
+
+MATCH_SAMPLES = 250_000
+"""Surface samples per side of a fit's ``surface_match`` (as many as ``evaluate``'s metrics)."""
+
+logger = logging.getLogger("tools.head_model")
 
 HTML_HELP = "also write heads.html: the heads in 3D side by side, one shared camera (opens offline)"
 
@@ -169,6 +177,13 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
             "residual_mm_median": float(np.median(residual)),
             "residual_mm_p95": float(np.percentile(residual, 95)),
         }
+        surface = as_scan(observation) if isinstance(observation, Scan) else None
+        if surface is not None and len(surface.faces):
+            scans[name]["surface_match"] = compare_on_footprint(
+                in_scan_frame, np.asarray(mesh.faces), surface.vertices, surface.faces,
+                MM_PER_UNIT[fitted.units], MATCH_SAMPLES, np.random.default_rng(args.seed),
+            )  # fmt: skip
+            logger.info("%s: fit against the scan over its footprint: %s", name, scans[name]["surface_match"])
         camera = frontal_camera(np.asarray(mesh.vertices), RenderParams(width=SHEET_SIZE, height=SHEET_SIZE))
         to_fit = MeshRaycaster(np.asarray(mesh.vertices), np.asarray(mesh.faces))
         if isinstance(observation, Scan):

@@ -116,6 +116,7 @@ class FitResult:
         similarity: raw -> canonical (``x' = s R x + t``) used for the observations.
         landmarks: (68, 3) the first observation's landmarks the similarity was fitted to
             (given, or found on its mesh), its frame and units; None with a given similarity.
+        units: the observations' units, as given or (``units="auto"``) as estimated.
     """
 
     identity: torch.Tensor
@@ -124,6 +125,7 @@ class FitResult:
     residual_mm: list[np.ndarray]
     similarity: Similarity
     landmarks: np.ndarray | None = None
+    units: str = "mm"
 
     def to_json(self) -> dict:
         return {
@@ -133,6 +135,7 @@ class FitResult:
             "residual_mm_p95": [float(np.percentile(r, 95)) for r in self.residual_mm],
             "similarity": self.similarity.to_json(),
             "landmarks": None if self.landmarks is None else np.where(np.isnan(self.landmarks), None, self.landmarks).tolist(),
+            "units": self.units,
         }
 
 
@@ -532,7 +535,7 @@ class HeadModel:
             closest_points(MeshRaycaster(mesh.vertices, np.asarray(mesh.faces)), cloud.astype(np.float64))[1] * MM_PER_CANONICAL_UNIT
             for mesh, cloud in zip(meshes, canonical)
         ]
-        return FitResult(identity, codes, meshes, residual, similarity, landmarks)
+        return FitResult(identity, codes, meshes, residual, similarity, landmarks, units)
 
     def _check_extent(self, points: np.ndarray, source: str, units: str) -> None:
         if points.ndim != 2 or points.shape[1] != 3 or len(points) < 10:

@@ -447,3 +447,29 @@ def test_a_fifo_among_the_observations_is_refused_without_blocking(tmp_path):
     os.mkfifo(tmp_path / "mesh" / "scan.mtl")
     with pytest.raises(ScanError, match="names 'scan.mtl', which is a FIFO, not a regular file"):
         read_observation(tmp_path / "mesh" / "scan.obj")
+
+
+def test_the_cli_measures_a_mesh_scans_fit_over_the_scans_footprint(toy_model, tmp_path):
+    """A frontal cap of one of the model's own heads, in mm, with its landmarks: the fit
+    matches it over the cap (surface_match in the scan's mm) and the back of the fitted
+    head, which the scan does not cover, is left out of the figures."""
+    drawn = toy_model.sample_identity(1, seed=6)[0]
+    head = toy_model.mesh(drawn, resolution=48)
+    front = np.asarray(head.vertices)[np.asarray(head.faces)].min(axis=1)[:, 2] > 0.0
+    cap = trimesh.Trimesh(np.asarray(head.vertices) * 250.0, np.asarray(head.faces)[front], process=False)  # mm
+    cap.remove_unreferenced_vertices()
+    marked = copy.copy(toy_model)
+    marked.landmarks = np.asarray(head.vertices)[np.linspace(0, len(head.vertices) - 1, 68).astype(int)]
+    folder = tmp_path / "model"
+    marked.save(folder)
+    np.save(tmp_path / "landmarks.npy", marked.landmarks * 250.0)
+    cap.export(tmp_path / "cap.ply")
+    out = tmp_path / "fitted"
+    head_model.main([
+        "--model-dir", str(folder), "fit", str(out), str(tmp_path / "cap.ply"), "--units", "mm", "--mode", "identity",
+        "--landmarks", str(tmp_path / "landmarks.npy"), "--identity-steps", "60", "--points", "1500",
+        "--resolution", "48", "--fixed-pose",
+    ])  # fmt: skip
+    match = json.loads((out / "codes.json").read_text())["scans"]["cap"]["surface_match"]
+    assert match["normal_consistency"] > 0.98 and match["fscore_1mm"] > 0.9, match  # measured 0.999, 0.97
+    assert 0.3 < match["footprint_share"] < 0.7, match  # about the front half of the closed fit
