@@ -67,6 +67,10 @@ check-repro: repro
 # The kit's file, as params.yaml names it (data.ict_path), for the benchmarks that need it.
 ICT_NPZ := $(shell awk '$$1 == "ict_path:" {print $$2}' params.yaml)
 
+# A folder of real scans (one person's neutral scan per file) to fit the shipped model to:
+# `make bench REAL_SCANS=/my/scans`; none here by default (their licences are their owners').
+REAL_SCANS ?=
+
 # The realistic protocol (experiments/ict-protocol.yaml): ICT-FaceKit heads trained and
 # evaluated end to end as a DVC experiment in a checkout of its own under
 # .dvc/tmp/protocols/ (`dvc exp show` lists it; `dvc exp apply ict-protocol` brings it into
@@ -99,6 +103,8 @@ bench: setup
 	  --out bench/results/identity_spread_held_out.json; \
 	else echo "ICT-FaceKit not found at $(ICT_NPZ): ICT benchmark skipped"; fi
 	$(BIN)/python -m bench.scaleout --out bench/results/scaleout.json
+	if [ -n "$(REAL_SCANS)" ]; then $(BIN)/python -m bench.real_scans --scans $(REAL_SCANS) \
+	  --out bench/results/real_scans.json; else echo "REAL_SCANS not given: real-scan benchmark skipped"; fi
 	$(BIN)/python tools/bench_tables.py
 
 clean-data:

@@ -340,6 +340,31 @@ def own_scans(results: Results) -> list[str]:
     return lines
 
 
+def real_scans(results: Results) -> list[str]:
+    """``real_scans.json``: per scan of ``scans``, ``vertices``, ``colours``, ``seconds``,
+    ``residual_mm_median`` and of ``surface_match`` ``chamfer_l1_mm``,
+    ``normal_consistency``, ``fscore_1mm``, ``footprint_share``, and ``meets_bar``; the
+    model's ``folder``, ``source`` and ``code_version``, and ``bar``."""
+    name = "real_scans.json"
+    model = f"{results.get(name, 'model', 'folder')} ({results.get(name, 'model', 'source')} data, code {str(results.get(name, 'model', 'code_version'))[:10]})"
+    lines = header(
+        f"scan, fitted with {model}", "vertices", "colours", "fit s", "residual median, mm", "L1-Chamfer, mm",
+        "N.C.", "F@1mm", "fit share over the scan", "bar",
+    )  # fmt: skip
+    bar = f"N.C. >= {results.number(name, 'bar', 'normal_consistency'):g} and F@1mm >= {results.number(name, 'bar', 'fscore_1mm'):g}"
+    for scan in results.get(name, "scans"):
+        key = ("scans", scan)
+        match = (*key, "surface_match")
+        lines.append(row(
+            scan, count(results.number(name, *key, "vertices")), "yes" if results.get(name, *key, "colours") else "no",
+            fixed(results.number(name, *key, "seconds"), 0), fixed(results.number(name, *key, "residual_mm_median")),
+            fixed(results.number(name, *match, "chamfer_l1_mm")), fixed(results.number(name, *match, "normal_consistency"), 3),
+            fixed(results.number(name, *match, "fscore_1mm"), 3), fixed(results.number(name, *match, "footprint_share")),
+            f"{bar}: {'met' if results.get(name, *key, 'meets_bar') else 'not met'}",
+        ))  # fmt: skip
+    return lines
+
+
 @dataclass(frozen=True)
 class Table:
     render: Callable[[Results], list[str]]
@@ -390,6 +415,7 @@ TABLES: dict[str, Table] = {
     "identity-spread-held-out": Table(identity_spread_held_out, ("identity_spread_held_out.json",)),
     "own-scans": Table(own_scans, ("own_scans.json",)),
     "scaleout": Table(scaleout, ("scaleout.json",)),
+    "real-scans": Table(real_scans, ("real_scans.json",)),
 }
 """marker name -> its table."""
 
