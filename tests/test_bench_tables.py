@@ -164,3 +164,17 @@ def test_the_held_out_spread_table_has_a_row_per_seed_the_median_and_the_bars(tm
     tuning = bench_tables.Results(results_folder(tmp_path, identity_spread_held_out={**held_out, "role": "tuning"}))
     with pytest.raises(bench_tables.TableError, match='identity_spread_held_out.json: key role is not "held_out"'):
         bench_tables.identity_spread_held_out(tuning)
+
+
+def test_real_scans_shows_each_scan_and_a_missing_match_as_a_dash(tmp_path):
+    scan = {"vertices": 47591, "colours": False, "seconds": 150.2, "residual_mm_median": 0.59, "meets_bar": False}
+    match = {"chamfer_l1_mm": 4.54, "normal_consistency": 0.862, "fscore_1mm": 0.479, "footprint_share": 0.43}
+    content = {
+        "model": {"folder": "nphm", "source": "ict", "code_version": "f706be094d03f32a"},
+        "bar": {"normal_consistency": 0.96, "fscore_1mm": 0.7},
+        "scans": {"face.obj": {**scan, "surface_match": match}, "bust.ply": {**scan, "surface_match": None}},
+    }
+    lines = bench_tables.real_scans(bench_tables.Results(results_folder(tmp_path, real_scans=content)))
+    assert "nphm (ict data, code f706be094d)" in lines[0]
+    assert lines[2] == "| face.obj | 47,591 | no | 150 | 0.59 | 4.54 | 0.862 | 0.479 | 0.43 | N.C. >= 0.96 and F@1mm >= 0.7: not met |"
+    assert lines[3].startswith("| bust.ply | 47,591 | no | 150 | 0.59 | - | - | - | - |")

@@ -343,8 +343,8 @@ def own_scans(results: Results) -> list[str]:
 def real_scans(results: Results) -> list[str]:
     """``real_scans.json``: per scan of ``scans``, ``vertices``, ``colours``, ``seconds``,
     ``residual_mm_median`` and of ``surface_match`` ``chamfer_l1_mm``,
-    ``normal_consistency``, ``fscore_1mm``, ``footprint_share``, and ``meets_bar``; the
-    model's ``folder``, ``source`` and ``code_version``, and ``bar``."""
+    ``normal_consistency``, ``fscore_1mm``, ``footprint_share`` (``-`` where it is null), and
+    ``meets_bar``; the model's ``folder``, ``source`` and ``code_version``, and ``bar``."""
     name = "real_scans.json"
     model = f"{results.get(name, 'model', 'folder')} ({results.get(name, 'model', 'source')} data, code {str(results.get(name, 'model', 'code_version'))[:10]})"
     lines = header(
@@ -355,12 +355,15 @@ def real_scans(results: Results) -> list[str]:
     for scan in results.get(name, "scans"):
         key = ("scans", scan)
         match = (*key, "surface_match")
+        matched = results.get(name, *match) is not None  # None: the fit had no footprint to compare on
+        figures = [
+            fixed(results.number(name, *match, "chamfer_l1_mm")), fixed(results.number(name, *match, "normal_consistency"), 3),
+            fixed(results.number(name, *match, "fscore_1mm"), 3), fixed(results.number(name, *match, "footprint_share")),
+        ] if matched else ["-"] * 4  # fmt: skip
         lines.append(row(
             scan, count(results.number(name, *key, "vertices")), "yes" if results.get(name, *key, "colours") else "no",
             fixed(results.number(name, *key, "seconds"), 0), fixed(results.number(name, *key, "residual_mm_median")),
-            fixed(results.number(name, *match, "chamfer_l1_mm")), fixed(results.number(name, *match, "normal_consistency"), 3),
-            fixed(results.number(name, *match, "fscore_1mm"), 3), fixed(results.number(name, *match, "footprint_share")),
-            f"{bar}: {'met' if results.get(name, *key, 'meets_bar') else 'not met'}",
+            *figures, f"{bar}: {'met' if results.get(name, *key, 'meets_bar') else 'not met'}",
         ))  # fmt: skip
     return lines
 

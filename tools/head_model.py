@@ -179,11 +179,16 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
         }
         surface = as_scan(observation) if isinstance(observation, Scan) else None
         if surface is not None and len(surface.faces):
-            scans[name]["surface_match"] = compare_on_footprint(
-                in_scan_frame, np.asarray(mesh.faces), surface.vertices, surface.faces,
-                MM_PER_UNIT[fitted.units], MATCH_SAMPLES, np.random.default_rng(args.seed),
-            )  # fmt: skip
-            logger.info("%s: fit against the scan over its footprint: %s", name, scans[name]["surface_match"])
+            try:
+                scans[name]["surface_match"] = compare_on_footprint(
+                    in_scan_frame, np.asarray(mesh.faces), surface.vertices, surface.faces,
+                    MM_PER_UNIT[fitted.units], MATCH_SAMPLES, np.random.default_rng(args.seed),
+                )  # fmt: skip
+                logger.info("%s: fit against the scan over its footprint: %s", name, scans[name]["surface_match"])
+            except ValueError as error:  # an empty fit or footprint: recorded, the fit itself stands
+                scans[name]["surface_match"] = None
+                scans[name]["surface_match_error"] = str(error)
+                logger.warning("%s: no surface match: %s", name, error)
         camera = frontal_camera(np.asarray(mesh.vertices), RenderParams(width=SHEET_SIZE, height=SHEET_SIZE))
         to_fit = MeshRaycaster(np.asarray(mesh.vertices), np.asarray(mesh.faces))
         if isinstance(observation, Scan):

@@ -449,7 +449,7 @@ def test_a_fifo_among_the_observations_is_refused_without_blocking(tmp_path):
         read_observation(tmp_path / "mesh" / "scan.obj")
 
 
-def test_the_cli_measures_a_mesh_scans_fit_over_the_scans_footprint(toy_model, tmp_path):
+def test_the_cli_measures_a_mesh_scans_fit_over_the_scans_footprint(toy_model, tmp_path, monkeypatch):
     """A frontal cap of one of the model's own heads, in mm, with its landmarks: the fit
     matches it over the cap (surface_match in the scan's mm) and the back of the fitted
     head, which the scan does not cover, is left out of the figures."""
@@ -473,3 +473,17 @@ def test_the_cli_measures_a_mesh_scans_fit_over_the_scans_footprint(toy_model, t
     match = json.loads((out / "codes.json").read_text())["scans"]["cap"]["surface_match"]
     assert match["normal_consistency"] > 0.98 and match["fscore_1mm"] > 0.9, match  # measured 0.999, 0.97
     assert 0.3 < match["footprint_share"] < 0.7, match  # about the front half of the closed fit
+
+    def no_footprint(*args, **kwargs):
+        raise ValueError("no sample of the fit lies over the scan's surface")
+
+    # a fit with nothing over the scan keeps its meshes and codes; the match says why it is missing
+    monkeypatch.setattr(head_model, "compare_on_footprint", no_footprint)
+    head_model.main([
+        "--model-dir", str(folder), "fit", str(out), str(tmp_path / "cap.ply"), "--units", "mm", "--mode", "identity",
+        "--landmarks", str(tmp_path / "landmarks.npy"), "--identity-steps", "2", "--points", "500",
+        "--resolution", "24", "--fixed-pose",
+    ])  # fmt: skip
+    record = json.loads((out / "codes.json").read_text())["scans"]["cap"]
+    assert record["surface_match"] is None and "no sample of the fit" in record["surface_match_error"]
+    assert (out / "cap.ply").exists()
