@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -142,3 +143,22 @@ def repo_with_experiment(
     git(repo, "update-ref", f"refs/exps/{first[:2]}/{first[2:]}/{name}", commit)
     git(repo, "reset", "-q", "--hard", first)
     return first, commit
+
+
+def returns_within(seconds: float, call, *errors: type[BaseException]):
+    """``call()``'s result, or the exception of one of the ``errors`` types it raised; the
+    test fails, rather than hangs, when it has not returned within ``seconds`` (the call
+    runs on a daemon thread, left behind if it blocks)."""
+    outcome: list = []
+
+    def run() -> None:
+        try:
+            outcome.append(call())
+        except errors as error:
+            outcome.append(error)
+
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    worker.join(seconds)
+    assert not worker.is_alive(), f"did not return within {seconds} s"
+    return outcome[0]

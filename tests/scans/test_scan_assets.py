@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import struct
-import threading
 import zlib
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import numpy as np
 import PIL.Image
 import pytest
 import trimesh
+from conftest import returns_within
 
 from nphm_core.pipeline.errors import ScanError
 from nphm_core.pipeline.layout import Layout, ScanId
@@ -48,19 +48,7 @@ def _png_header(path: Path, width: int, height: int) -> None:
 def _loaded_within(scan: Path, root: Path, seconds: float = 20.0):
     """load_scan(scan, root), failing (not hanging) when it does not end in time; the
     ScanError it raises, if any, is returned."""
-    result: list = []
-
-    def load() -> None:
-        try:
-            result.append(load_scan(scan, asset_root=root))
-        except ScanError as error:
-            result.append(error)
-
-    worker = threading.Thread(target=load, daemon=True)
-    worker.start()
-    worker.join(seconds)
-    assert not worker.is_alive(), f"reading {scan} did not end within {seconds} s"
-    return result[0]
+    return returns_within(seconds, lambda: load_scan(scan, asset_root=root), ScanError)
 
 
 def test_an_ordinary_texture_and_a_missing_one_pass(tmp_path):

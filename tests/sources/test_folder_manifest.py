@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import hashlib
 import os
-import threading
 from pathlib import Path
 
 import pytest
+from conftest import returns_within
 
 from nphm_core.sources import folder_manifest
 from nphm_core.sources.folder_manifest import FolderManifest, list_folder, list_folder_cached
@@ -21,12 +21,7 @@ def _folder(root: Path) -> Path:
 
 def _listed_within(root: Path, seconds: float = 20.0) -> FolderManifest:
     """The listing, failing (not hanging) when it does not end in time."""
-    result: list[FolderManifest] = []
-    worker = threading.Thread(target=lambda: result.append(list_folder(root, {})[0]), daemon=True)
-    worker.start()
-    worker.join(seconds)
-    assert not worker.is_alive(), f"listing {root} did not end within {seconds} s"
-    return result[0]
+    return returns_within(seconds, lambda: list_folder(root, {})[0])
 
 
 def test_files_and_folders_are_listed_with_their_hashes(tmp_path):
