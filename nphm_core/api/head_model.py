@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import io
 import json
 import logging
 import zipfile
@@ -53,6 +54,7 @@ from nphm_core.pipeline.atomic import write_bytes, write_json, write_torch
 from nphm_core.pipeline.errors import ParamsError, ScanError, one_line
 from nphm_core.pipeline.layout import Layout
 from nphm_core.pipeline.provenance import provenance
+from nphm_core.pipeline.untrusted_files import read_regular_file
 from nphm_core.scans.scan_io import Scan
 
 logger = logging.getLogger(__name__)
@@ -97,6 +99,57 @@ def check_bounds(bounds: np.ndarray, anchors: np.ndarray) -> np.ndarray:
         raise ValueError(f"bounds {bounds.tolist()} leave out {int((~inside).sum())} of the template's {len(anchors)} anchors")
     return bounds
 """``model.json``'s format tag; :meth:`HeadModel.load` refuses others."""
+
+SHIPPED_MODEL = Path("models") / "nphm"
+"""Where a project keeps the trained model folder it ships (``make repro-ict`` writes it)."""
+
+MAX_CARD_BYTES = 64 << 20
+"""The largest ``model.json`` a model folder may have (the ICT protocol's is well under 1 MB)."""
+
+MAX_WEIGHTS_BYTES = 4 << 30
+"""The largest ``weights.pt`` (the paper-sized networks are ~15 MB)."""
+
+MAX_ANCHORS_BYTES = 64 << 20
+"""The largest ``anchors.npz``."""
+
+
+def _read_model_file(path: Path, limit: int) -> bytes:
+    """A model folder's file, refused in one line unless it is a regular file within ``limit``."""
+    try:
+        return read_regular_file(path, limit)
+    except FileNotFoundError:
+        raise ParamsError(f"{path}: missing from the model folder") from None
+    except (OSError, ValueError) as error:
+        raise ParamsError(f"{path}: {one_line(error, 200)}; refused") from None
+
+
+def _check_weights(weights: object, subjects: list[str], code_dim: int, description: dict) -> None:
+    """Raise ValueError (or KeyError) unless the weights, codes and card of a model folder agree:
+    a dict of state dicts and finite tensors, one (code_dim)-code per unique subject and one
+    expression code per listed scan."""
+    if not isinstance(weights, dict) or not isinstance(weights.get("identity"), dict):
+        raise ValueError(f"weights.pt holds {type(weights).__name__}, not the identity's state dict and codes")
+    if len(set(subjects)) != len(subjects):
+        raise ValueError("identity.subjects names a subject twice")
+    expected = {"identity_codes": (len(subjects), code_dim)}
+    if "expression" in description:
+        scans = description["expression"].get("scans")
+        if not isinstance(scans, list):
+            raise ValueError("expression.scans must list the expression codes' scans")
+        dim = int(description["expression"]["network"].get("expression_dim", -1))
+        expected["expression_codes"] = (len(scans), dim)
+    for name, shape in expected.items():
+        codes = weights.get(name)
+        if not isinstance(codes, torch.Tensor) or tuple(codes.shape) != shape:
+            found = tuple(codes.shape) if isinstance(codes, torch.Tensor) else type(codes).__name__
+            raise ValueError(f"weights.pt's {name} is {found}, the card asks for {shape}")
+    tensors = [*expected, *(f"identity.{key}" for key in weights["identity"])]
+    tensors += [f"expression.{key}" for key in weights.get("expression", {})] if "expression" in description else []
+    for name in tensors:
+        part, _, key = name.partition(".")
+        tensor = weights[part][key] if key else weights[part]
+        if not isinstance(tensor, torch.Tensor) or not torch.isfinite(tensor).all():
+            raise ValueError(f"weights.pt's {name} is not a finite tensor")
 
 COARSEST_LATTICE = 17
 """Marching cubes start on a lattice of at least this many points per axis."""
@@ -233,7 +286,9 @@ class HeadModel:
             identity = load_identity_model(layout, model)
         except TrainingError as error:
             stage = layout.training_stage("identity", model)
-            raise ParamsError(f"{path}: no trained {model} identity model ({error}); `dvc repro {stage}` makes it") from None
+            shipped = layout.root / SHIPPED_MODEL
+            hint = f"; or use the trained model that ships in {shipped} (--model-dir {SHIPPED_MODEL})" if (shipped / "model.json").exists() else ""
+            raise ParamsError(f"{path}: no trained {model} identity model ({error}); `dvc repro {stage}` makes it{hint}") from None
         try:
             expression = load_expression_model(layout, model)
         except TrainingError as error:
@@ -253,8 +308,10 @@ class HeadModel:
         """A model folder written by :meth:`save`, on any machine (no project needed).
 
         Raises:
-            ParamsError: no model folder there, one of another format, or weights that are
-                not plain tensors (refused before anything in them runs; one line).
+            ParamsError: no model folder there, one of another format, a file that is not a
+                regular file of a plausible size (a FIFO, a device), weights that are not
+                plain tensors (refused before anything in them runs), or weights, codes and
+                card that do not agree (one line each).
         """
         folder = Path(folder)
         if not (folder / "model.json").exists():
@@ -264,32 +321,52 @@ class HeadModel:
             )
         card_path = folder / "model.json"
         try:
-            description = json.loads(card_path.read_text())
-        except (OSError, ValueError) as error:
+            description = json.loads(_read_model_file(card_path, MAX_CARD_BYTES))
+        except (ValueError, RecursionError) as error:  # RecursionError: JSON nested past Python's stack
             raise ParamsError(f"{card_path}: not a model card ({one_line(error, 200)})") from None
         if not isinstance(description, dict) or description.get("format") != FORMAT:
             found = description.get("format") if isinstance(description, dict) else type(description).__name__
             raise ParamsError(f"{card_path}: format {found!r}, expected {FORMAT!r}")
+        weights_path = folder / "weights.pt"
+        data = _read_model_file(weights_path, MAX_WEIGHTS_BYTES)
         try:
-            weights = torch.load(folder / "weights.pt", map_location="cpu", weights_only=True)
+            weights = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
         except Exception as error:  # noqa: BLE001 - torch raises many types for a damaged or refused file
-            raise ParamsError(f"{folder / 'weights.pt'}: not a weights file ({one_line(error, 200)})") from None
+            # torch's own message goes on to suggest weights_only=False: not advice to pass on
+            raise ParamsError(
+                f"{weights_path}: not a file of plain tensors; refused unread, nothing in it ran "
+                f"({type(error).__name__})"
+            ) from None
+        anchors_path = folder / "anchors.npz"
         try:
-            anchors = AnchorLayout.load(folder / "anchors.npz")
+            anchors = AnchorLayout.load(io.BytesIO(_read_model_file(anchors_path, MAX_ANCHORS_BYTES)))
+        except ValueError as error:
+            raise ParamsError(f"{anchors_path}: not a readable anchor layout ({one_line(str(error).split(': ', 1)[-1], 200)})") from None
+        try:
             identity_config = IdentityModelParams.model_validate(description["identity"]["network"])
             subjects = [str(name) for name in description["identity"]["subjects"]]
             bounds = check_bounds(np.asarray(description["bounds"], dtype=np.float64), anchors.template_positions)
             identity = IdentityNetwork(identity_config, anchors, np.zeros((anchors.count, 3), np.float32))
+            _check_weights(weights, subjects, identity.code_dim, description)
             identity.load_state_dict(weights["identity"])
             expression = None
             if "expression" in description:
                 expression_config = ExpressionModelParams.model_validate(description["expression"]["network"])
-                expression = ExpressionNetwork(expression_config, description["expression"]["identity_features"])
+                features = identity.identity_features(torch.zeros(1, identity.code_dim)).shape[1]
+                if description["expression"]["identity_features"] != features:
+                    raise ValueError(
+                        f"expression.identity_features is {description['expression']['identity_features']!r}, "
+                        f"but the identity network gives {features}"
+                    )
+                expression = ExpressionNetwork(expression_config, features)
                 expression.load_state_dict(weights["expression"])
+            landmarks = description.get("landmarks")
+            if landmarks is not None and np.asarray(landmarks, dtype=np.float64).shape != (68, 3):
+                raise ValueError(f"landmarks must be (68, 3) template points, got {np.asarray(landmarks).shape}")
             return cls(
                 identity, weights["identity_codes"], subjects, bounds,
                 expression, weights.get("expression_codes"), description.get("expression", {}).get("scans"),
-                description.get("card"), description.get("landmarks"),
+                description.get("card"), landmarks,
                 LandmarkCalibration.from_json(description["landmark_calibration"]) if "landmark_calibration" in description else None,
             )  # fmt: skip
         except KeyError as error:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from conftest import PROJECT_ROOT, random_rotation
+from conftest import PROJECT_ROOT, random_rotation, returns_within
 from toy_training import identity_trainer, sphere_project
 
 from nphm_core.api import DepthMap, HeadModel
@@ -103,6 +103,11 @@ def test_a_model_folder_travels_and_loads_to_the_same_model(toy_model, tmp_path)
         (lambda card: card["bounds"].__setitem__(1, [0.0, 0.0, 0.0]), "leave out"),
         (lambda card: card["identity"].pop("subjects"), "the model folder has no 'subjects'"),
         (lambda card: card["identity"]["network"].__setitem__("hidden", -3), "not a usable model folder"),
+        (lambda card: card["identity"]["subjects"].append("extra"), "identity_codes is \\(4, \\d+\\), the card asks for \\(5,"),
+        (lambda card: card["identity"]["subjects"].__setitem__(1, card["identity"]["subjects"][0]), "names a subject twice"),
+        (lambda card: card["expression"].__setitem__("identity_features", 10**9), "but the identity network gives"),
+        (lambda card: card["expression"].pop("scans"), "expression.scans must list"),
+        (lambda card: card.__setitem__("landmarks", [[0.0, 0.0]]), "landmarks must be \\(68, 3\\)"),
     ],
 )
 def test_a_hostile_model_card_is_refused_in_one_line(toy_model, tmp_path, change, message):
@@ -113,6 +118,41 @@ def test_a_hostile_model_card_is_refused_in_one_line(toy_model, tmp_path, change
     with pytest.raises(ParamsError, match=message) as error:
         HeadModel.load(folder)
     assert "\n" not in str(error.value)
+
+
+class _RunsCode:
+    def __reduce__(self):
+        return (os.system, ("touch pwned",))
+
+
+@pytest.mark.parametrize(
+    "tamper, message",
+    [
+        (lambda folder: (folder / "weights.pt").unlink() or os.mkfifo(folder / "weights.pt"), "is a FIFO, not a regular file; refused"),
+        (lambda folder: (folder / "model.json").unlink() or (folder / "model.json").symlink_to("/dev/zero"), "is a character device"),
+        (lambda folder: (folder / "anchors.npz").unlink() or os.mkfifo(folder / "anchors.npz"), "is a FIFO"),
+        (lambda folder: (folder / "model.json").write_text("[" * 100_000 + "]" * 100_000), "not a model card"),
+        (lambda folder: torch.save(_RunsCode(), folder / "weights.pt"), "not a file of plain tensors; refused unread, nothing in it ran"),
+        (lambda folder: torch.save(torch.zeros(3), folder / "weights.pt"), "holds Tensor, not the identity's state dict"),
+        (lambda folder: _rewrite_weights(folder, lambda w: w.pop("expression_codes")), "expression_codes is NoneType"),
+        (lambda folder: _rewrite_weights(folder, lambda w: w["identity_codes"].__setitem__(0, float("nan"))), "identity_codes is not a finite"),
+        (lambda folder: _rewrite_weights(folder, lambda w: next(iter(w["identity"].values())).fill_(float("nan"))), "is not a finite tensor"),
+    ],
+    ids=["fifo-weights", "dev-zero-card", "fifo-anchors", "deep-json", "pickle", "one-tensor", "no-expression-codes", "nan-codes", "nan-weights"],
+)
+def test_a_hostile_model_folder_is_refused_in_one_line_without_running_or_blocking(toy_model, tmp_path, monkeypatch, tamper, message):
+    folder = toy_model.save(tmp_path / "model")
+    tamper(folder)
+    monkeypatch.chdir(tmp_path)
+    refused = returns_within(30, lambda: HeadModel.load(folder), ParamsError)
+    assert isinstance(refused, ParamsError) and message in str(refused) and "\n" not in str(refused), refused
+    assert "weights_only" not in str(refused) and not (tmp_path / "pwned").exists()
+
+
+def _rewrite_weights(folder, change) -> None:
+    weights = torch.load(folder / "weights.pt", weights_only=True)
+    change(weights)
+    torch.save(weights, folder / "weights.pt")
 
 
 def test_a_model_folder_keeps_the_landmark_calibration_it_finds_landmarks_with(toy_model, tmp_path):
@@ -158,7 +198,11 @@ def _scene(html: str) -> dict:
 
 
 def test_a_folder_without_a_model_names_the_stage_that_makes_it(tmp_path):
-    with pytest.raises(ParamsError, match=r"no trained nphm identity model .*`dvc repro train_identity` makes it"):
+    with pytest.raises(ParamsError, match=r"no trained nphm identity model .*`dvc repro train_identity` makes it$"):
+        HeadModel.from_project(tmp_path)
+    (tmp_path / "models" / "nphm").mkdir(parents=True)
+    (tmp_path / "models" / "nphm" / "model.json").write_text("{}")
+    with pytest.raises(ParamsError, match=r"makes it; or use the trained model that ships in .* \(--model-dir models/nphm\)"):
         HeadModel.from_project(tmp_path)
 
 
