@@ -409,7 +409,8 @@ class HeadModel:
         write_torch(folder / "weights.pt", weights)
         self.identity.layout.save(folder / "anchors.npz")
         write_json(folder / "model.json", description)
-        write_bytes(folder / "README.md", model_card(description, folder.name).encode())
+        shown = None if folder.is_absolute() else folder.as_posix()  # a relative path loads as written
+        write_bytes(folder / "README.md", model_card(description, folder.name, shown).encode())
         return folder
 
     # codes ----------------------------------------------------------------------------------

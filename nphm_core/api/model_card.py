@@ -8,6 +8,8 @@ the folder cannot disagree; a part the description lacks (a model trained withou
 
 from __future__ import annotations
 
+import yaml
+
 from nphm_core.geometry.units import MM_PER_CANONICAL_UNIT
 
 METHOD_NAMES = {
@@ -21,9 +23,15 @@ METHOD_NAMES = {
 """Evaluation method keys -> the names the report's tables use."""
 
 
-def model_card(description: dict, folder_name: str) -> str:
+SOURCE_NOTES = {
+    "synthetic": "heads this project's generator drew, not scans of real people: expect smooth, generic fits to real scans",
+}
+"""Data sources whose card says what training on them means for a user's own scans."""
+
+
+def model_card(description: dict, folder_name: str, load_path: str | None = None) -> str:
     """The Markdown card of a model folder named ``folder_name`` whose ``model.json``
-    holds ``description``."""
+    holds ``description``; its example loads it from ``load_path`` (default: the name)."""
     card = description.get("card") or {}
     identity = description["identity"]["network"]
     lines = [f"# Head model `{folder_name}`", ""]
@@ -33,7 +41,7 @@ def model_card(description: dict, folder_name: str) -> str:
         "",
         "```python",
         "from nphm_core.api import HeadModel",
-        f'model = HeadModel.load("{folder_name}")',
+        f'model = HeadModel.load("{load_path or folder_name}")',
         "```",
         "",
         "## Data",
@@ -42,8 +50,9 @@ def model_card(description: dict, folder_name: str) -> str:
     data = card.get("data") or {}
     subjects = description["identity"]["subjects"]
     scans = (description.get("expression") or {}).get("scans") or []
+    source = data.get("source", "not recorded")
     lines += [
-        f"- source: {data.get('source', 'not recorded')}",
+        f"- source: {source}" + (f" ({SOURCE_NOTES[source]})" if source in SOURCE_NOTES else ""),
         f"- {len(subjects)} training people ({', '.join(subjects[:8])}{', ...' if len(subjects) > 8 else ''}), "
         f"{len(scans)} training scans (people x expressions)",
         "",
@@ -77,16 +86,26 @@ def model_card(description: dict, folder_name: str) -> str:
                 f"- {phase} training: {training.get('steps')} steps on {training.get('processes', 1)} process(es), "
                 f"final loss {loss:.4g}" if loss is not None else f"- {phase} training: {training.get('steps')} steps"
             )
-    lines += ["", *evaluation_lines(card.get("evaluation")), ""]
+    lines += ["", *evaluation_lines(card.get("evaluation"), _held_out(card.get("params"))), ""]
     lines += ["The full params the stages ran with are in `model.json` (`card.params`)."]
     return "\n".join(lines) + "\n"
 
 
-def evaluation_lines(evaluation: dict | None) -> list[str]:
+def _held_out(params: str | None) -> int | None:
+    """``split.held_out`` of the params text the card carries, None where it has none."""
+    try:
+        value = (yaml.safe_load(params or "") or {}).get("split", {}).get("held_out")
+    except (yaml.YAMLError, AttributeError):
+        return None
+    return value if isinstance(value, int) else None
+
+
+def evaluation_lines(evaluation: dict | None, held_out: int | None = None) -> list[str]:
     """The card's evaluation section from ``metrics/evaluate.json``'s content: per task,
     each method's face L1-Chamfer with its 95 % interval, face F@1.5mm and whole-head
-    Chamfer, mm."""
-    lines = ["## Evaluation (held-out people, one frontal depth map each; 95 % interval of the mean, bootstrap over people)", ""]
+    Chamfer, mm; ``held_out`` people (when known) are named in its heading."""
+    people = f"{held_out} held-out people" if held_out is not None else "held-out people"
+    lines = [f"## Evaluation ({people}, one frontal depth map each; 95 % interval of the mean, bootstrap over people)", ""]
     if not evaluation:
         return [*lines, "Not evaluated: the project that trained it had no `metrics/evaluate.json`."]
     for task in ("identity", "expression"):

@@ -45,3 +45,19 @@ def test_a_card_without_evaluation_or_expression_says_so():
     del description["card"]["evaluation"]
     card = model_card(description, "m")
     assert "expression: none (identity only)" in card and "Not evaluated" in card and "0 training scans" in card
+
+
+def test_the_card_counts_the_held_out_people_and_loads_from_where_it_was_saved():
+    description = copy.deepcopy(DESCRIPTION)
+    description["card"]["params"] = "split:\n  held_out: 6\n"
+    card = model_card(description, "nphm", "models/nphm")
+    assert card.startswith("# Head model `nphm`") and 'HeadModel.load("models/nphm")' in card
+    assert "## Evaluation (6 held-out people," in card
+    assert "## Evaluation (held-out people," in model_card(DESCRIPTION, "nphm")  # no params: no count
+
+
+def test_a_synthetic_model_warns_about_real_scans():
+    description = copy.deepcopy(DESCRIPTION)
+    description["card"]["data"]["source"] = "synthetic"
+    assert "not scans of real people" in model_card(description, "m")
+    assert "not scans of real people" not in model_card(DESCRIPTION, "m")
