@@ -159,7 +159,7 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
     )
     fitted = model.fit(
         observations, landmarks=landmarks, units=args.units, mode=args.mode, params=params, points=args.points,
-        resolution=args.resolution, seed=args.seed, refine_pose=not args.fixed_pose,
+        resolution=args.resolution, seed=args.seed, refine_pose=not args.fixed_pose, names=[str(path) for path in files],
     )  # fmt: skip
     scans, renders, panels = {}, [], []
     to_scan = fitted.similarity
@@ -207,7 +207,7 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
                 seen,
                 render_mesh(mesh.vertices, mesh.faces, camera=camera),
                 colour_bar(SHEET_SIZE, SHEET_MAX_MM),
-                labels=[f"{name}: distance to the fit", f"fit: {np.median(residual):.2f} mm median", ""],
+                labels=[f"{name}: distance to the fit", _fit_caption(residual, scans[name].get("surface_match")), ""],
             )
         )
         if args.html:
@@ -223,12 +223,21 @@ def _fit(model: HeadModel, args: argparse.Namespace) -> int:
             "scans": scans,
             "similarity": summary["similarity"],
             "landmarks": summary["landmarks"],
+            "units": fitted.units,
         },
     )
     save_png(args.out / "sheet.png", grid(renders, min(2, len(renders))))
     if args.html:
         write_viewer(args.out / "heads.html", f"fit ({args.mode}), canonical frame", panels)
     return len(scans)
+
+
+def _fit_caption(residual: np.ndarray, match: dict | None) -> str:
+    """A fit's caption on its sheet: the residual, and the match over the scan where there is one."""
+    caption = f"fit: {np.median(residual):.2f} mm median"
+    if match:
+        caption += f"; over the scan F@1mm {match['fscore_1mm']:.2f}, N.C. {match['normal_consistency']:.2f}"
+    return caption
 
 
 def _pick(names: list[str], codes: torch.Tensor, wanted: str, what: str) -> tuple[str, torch.Tensor]:
@@ -284,7 +293,8 @@ def main(argv: list[str] | None = None) -> None:
         if args.command == "fit":
             count = _fit(model, args)
             page = ", heads.html" if args.html else ""
-            print(f"head_model: {count} fitted meshes (scan frame and canonical), codes.json, sheet.png{page} in {args.out}")
+            meshes = "1 fitted mesh" if count == 1 else f"{count} fitted meshes"
+            print(f"head_model: {meshes} (scan frame and canonical), codes.json, sheet.png{page} in {args.out}")
             return
         renders, codes, panels = [], {}, []
         for name, (identity, expression, caption) in _heads(model, args).items():

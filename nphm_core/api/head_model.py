@@ -522,6 +522,7 @@ class HeadModel:
         resolution: int = 128,
         seed: int = 0,
         refine_pose: bool = True,
+        names: list[str] | None = None,
     ) -> FitResult:
         """Fit the model to one person's observations, the first of them the canonical
         (neutral) expression.
@@ -551,6 +552,7 @@ class HeadModel:
                 landmarks misjudge its size or pose is still fitted at its size; the
                 result's ``similarity`` is the corrected one. False keeps it as given or
                 found.
+            names: what errors call each observation (its file; default ``observation i``).
 
         Raises:
             ScanError: the observations cannot be in the declared units or frame, or no
@@ -559,6 +561,9 @@ class HeadModel:
         items = observations if isinstance(observations, list) else [observations]
         if not items:
             raise ValueError("fit needs at least one observation")
+        names = list(names) if names is not None else [f"observation {index}" for index in range(len(items))]
+        if len(names) != len(items):
+            raise ValueError(f"names: {len(names)} for {len(items)} observations")
         if units not in (*MM_PER_UNIT, "auto"):
             raise ValueError(f"units must be one of {', '.join(MM_PER_UNIT)} or auto, got {units!r}")
         if mode not in FIT_MODES:
@@ -572,7 +577,7 @@ class HeadModel:
         if similarity is None and landmarks is None:
             surface = items[0] if isinstance(items[0], Scan) else as_scan(items[0])  # a depth map triangulated here
             if surface is not None:
-                found = self._landmarks_on(surface, units, "observation 0")
+                found = self._landmarks_on(surface, units, names[0])
                 landmarks, units = found.template_points, found.units
         if units == "auto":
             given = "a similarity" if similarity is not None else "landmarks" if landmarks is not None else None
@@ -580,12 +585,14 @@ class HeadModel:
                 raise ValueError(f"units='auto' estimates the units from landmarks found here, not from {given} given; declare the units")
             raise ValueError("units='auto' needs a mesh or depth map to find the landmarks on; declare the units")
         if similarity is None and landmarks is not None:
-            similarity = self.similarity_from_landmarks(landmarks, units, "observation 0")
+            similarity = self.similarity_from_landmarks(landmarks, units, names[0])
+        # neither given nor found (a point cloud): the points are taken as canonical already
+        taken_as_canonical = similarity is None
         similarity = similarity or Similarity(1.0, np.eye(3), np.zeros(3))
         samples = [sample_points(item, points, seed + index) for index, item in enumerate(items)]
         canonical = [similarity.apply(sample).astype(np.float32) for sample in samples]
         for index, cloud in enumerate(canonical):
-            self._check_extent(cloud, f"observation {index}", units)
+            self._check_extent(cloud, names[index], units, taken_as_canonical)
         params = params or EvaluateFitParams()
         start = self.identity_codes.mean(dim=0)
         codes: list[torch.Tensor | None] = [None]
@@ -615,7 +622,7 @@ class HeadModel:
         ]
         return FitResult(identity, codes, meshes, residual, similarity, landmarks, units)
 
-    def _check_extent(self, points: np.ndarray, source: str, units: str) -> None:
+    def _check_extent(self, points: np.ndarray, source: str, units: str, taken_as_canonical: bool = False) -> None:
         if points.ndim != 2 or points.shape[1] != 3 or len(points) < 10:
             raise ScanError(f"{source}: expected (N, 3) points with N >= 10, got {points.shape}")
         if not np.isfinite(points).all():
@@ -624,9 +631,14 @@ class HeadModel:
         head = float(np.linalg.norm(self.bounds[1] - self.bounds[0]))
         low, high = HEAD_EXTENT
         if not low * head <= extent <= high * head:
+            why = (
+                "without landmarks or a similarity its points are taken to be in the canonical frame already, and they are not"
+                if taken_as_canonical
+                else f"its frame or units ({units}) cannot be right"
+            )
             raise ScanError(
                 f"{source}: spans {extent:.3g} NPHM units in the canonical frame where a head spans about {head:.2g}: "
-                f"its frame or units ({units}) cannot be right; give its landmarks or similarity"
+                f"{why}; give its landmarks or similarity"
             )
 
     def _expression_network(self) -> ExpressionNetwork:

@@ -154,6 +154,8 @@ def observation_files(paths: list[Path]) -> list[Path]:
             raise ParamsError(f"{paths[0]}: no scan files ({', '.join(OBSERVATION_SUFFIXES)})")
         return files
     for path in paths:
+        if path.exists() and not path.is_file():  # a FIFO or device would block a reader or never end
+            raise ParamsError(f"{path}: not a regular file")
         if not path.is_file():
             raise ParamsError(f"{path}: no such scan file")
         if path.suffix.lower() not in OBSERVATION_SUFFIXES:
@@ -175,6 +177,8 @@ def read_observation(path: Path) -> Scan | np.ndarray:
         points = np.asarray(np.load(path), dtype=np.float64)
     except (OSError, ValueError) as error:
         raise ScanError(f"{path}: cannot read points ({one_line(error)})") from None
-    if points.ndim != 2 or points.shape[1] != 3 or not len(points) or not np.isfinite(points).all():
-        raise ScanError(f"{path}: expected finite (N, 3) points, got {points.shape}")
+    if points.ndim != 2 or points.shape[1] != 3 or not len(points):
+        raise ScanError(f"{path}: expected (N, 3) points, got {points.shape}")
+    if not np.isfinite(points).all():
+        raise ScanError(f"{path}: {int((~np.isfinite(points)).any(axis=1).sum())} of {len(points)} points have NaN or infinite coordinates")
     return points

@@ -312,10 +312,12 @@ def test_a_misjudged_scale_is_corrected_by_the_fit(toy_model, mode):
 def test_points_in_the_wrong_unit_or_frame_fail_with_one_line(toy_model):
     points = toy_model.mesh(toy_model.identity_codes[0], resolution=33).vertices
     raw_mm = points / 0.004
-    with pytest.raises(ScanError, match=r"observation 0: spans .* cannot be right; give its landmarks or similarity"):
+    with pytest.raises(ScanError, match=r"observation 0: spans .* taken to be in the canonical frame already, and they are not; give its landmarks or similarity"):
         toy_model.fit(raw_mm, units="mm")  # no similarity: taken as canonical, 250x too large
-    with pytest.raises(ScanError, match="observation 0: spans"):
+    with pytest.raises(ScanError, match=r"observation 0: spans .* its frame or units \(mm\) cannot be right"):
         toy_model.fit(raw_mm / 1000.0, similarity=Similarity(0.004, np.eye(3), np.zeros(3)), units="mm")
+    with pytest.raises(ScanError, match=r"^person/scan.npy: spans"):  # errors name what the caller names
+        toy_model.fit(raw_mm, units="mm", names=["person/scan.npy"])
 
 
 def test_a_depth_maps_points_and_mesh_lie_on_the_surface_it_was_rendered_from(toy_model):
@@ -466,11 +468,16 @@ def test_observation_files_and_points_are_checked_with_one_line_each(tmp_path):
     with pytest.raises(ParamsError, match="notes.txt: unsupported format"):
         observation_files([tmp_path / "notes.txt"])
     np.save(tmp_path / "flat.npy", np.zeros((5, 2)))
-    with pytest.raises(ScanError, match=r"flat.npy: expected finite \(N, 3\) points, got \(5, 2\)"):
+    with pytest.raises(ScanError, match=r"flat.npy: expected \(N, 3\) points, got \(5, 2\)"):
         read_observation(tmp_path / "flat.npy")
+    holed = np.ones((6, 3))
+    holed[[1, 4], 2] = np.nan
+    np.save(tmp_path / "holed.npy", holed)
+    with pytest.raises(ScanError, match=r"holed.npy: 2 of 6 points have NaN or infinite coordinates"):
+        read_observation(tmp_path / "holed.npy")
     np.save(tmp_path / "b.npy", np.ones((4, 3)))
     np.save(tmp_path / "a.npy", np.ones((4, 3)))
-    assert [p.name for p in observation_files([tmp_path])] == ["a.npy", "b.npy", "flat.npy"]
+    assert [p.name for p in observation_files([tmp_path])] == ["a.npy", "b.npy", "flat.npy", "holed.npy"]
     assert read_observation(tmp_path / "a.npy").shape == (4, 3)
 
 
@@ -485,6 +492,8 @@ def test_a_fifo_among_the_observations_is_refused_without_blocking(tmp_path):
     for path in listed:
         with pytest.raises(ScanError, match=rf"{path.name}: not a regular file"):
             read_observation(path)
+        with pytest.raises(ParamsError, match=rf"{path.name}: not a regular file"):  # given by name, not as missing
+            observation_files([path])
     # a mesh whose material library is a FIFO: refused before the mesh reader opens it
     (tmp_path / "mesh").mkdir()
     (tmp_path / "mesh" / "scan.obj").write_text("mtllib scan.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
