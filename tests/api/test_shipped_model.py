@@ -19,7 +19,7 @@ def test_the_readme_example_runs_on_the_shipped_model(tmp_path, monkeypatch):
     (tmp_path / "models").symlink_to(PROJECT_ROOT / "models")
     monkeypatch.chdir(tmp_path)
     exec(compile(example, "README.md", "exec"), {})
-    head = load_scan(tmp_path / "head.ply")
+    head = load_scan(tmp_path / "out" / "head.ply")
     # a head, not a blob or an empty lattice: ~0.2 units (50 mm) and more across, closed
     extent = head.vertices.max(axis=0) - head.vertices.min(axis=0)
     assert head.vertices.shape[0] > 5000 and (extent > 0.2).all() and (extent < 1.6).all()
