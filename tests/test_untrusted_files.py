@@ -83,5 +83,5 @@ def test_a_model_folder_with_a_payload_is_refused(tmp_path):
     torch.save({"identity": {"w": torch.zeros(2)}, "extra": Payload(marker)}, folder / "weights.pt")
     with pytest.raises(ParamsError) as error:
         HeadModel.load(folder)
-    assert "weights.pt: not a weights file" in _one_line(error)
+    assert "weights.pt: not a file of plain tensors; refused unread, nothing in it ran" in _one_line(error)
     assert not marker.exists()
