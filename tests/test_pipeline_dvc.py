@@ -301,8 +301,8 @@ def _api_fit_matches_evaluate(root: Path, scan: ScanId) -> None:
     assert abs(through_api - through_evaluate) <= 0.1 * through_evaluate, (through_api, through_evaluate)
     with pytest.raises(ScanError, match="looks like it is in m, not mm as units= says"):
         model.fit(raw_points / 1000.0, landmarks=raw_landmarks / 1000.0, units="mm", params=params)
-    with pytest.raises(ScanError, match=r"observation 0: spans .* its frame or units \(mm\) cannot be right"):
-        model.fit(raw_points, units="mm", params=params)
+    with pytest.raises(ScanError, match=r"observation 0: spans .* taken to be in the canonical frame already, and they are not"):
+        model.fit(raw_points, units="mm", params=params)  # a point cloud with neither landmarks nor a similarity
     _api_front_half_matches_the_stages(model, layout, scan, transform, params)
 
 
