@@ -332,7 +332,7 @@ class HeadModel:
         try:
             weights = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
         except Exception as error:  # noqa: BLE001 - torch raises many types for a damaged or refused file
-            # torch's own message goes on to suggest weights_only=False: not advice to pass on
+            # torch's own message goes on to suggest switching the safe loader off: not advice to pass on
             raise ParamsError(
                 f"{weights_path}: not a file of plain tensors; refused unread, nothing in it ran "
                 f"({type(error).__name__})"
