@@ -76,9 +76,10 @@ REAL_SCANS ?=
 # .dvc/tmp/protocols/ (`dvc exp show` lists it; `dvc exp apply ict-protocol` brings it into
 # the workspace); its params, metrics and report are then copied to reports/ict-protocol/.
 # A killed run, started again, skips its finished stages and continues the killed one
-# (training from its checkpoint, a per-scan stage after its finished scans).
+# (training from its checkpoint, a per-scan stage after its finished scans); ICT_AT=<commit>
+# finishes a protocol on the commit it started on while stage code moves on.
 repro-ict: setup
-	$(BIN)/python -m tools.experiments experiments/ict-protocol.yaml
+	$(BIN)/python -m tools.experiments experiments/ict-protocol.yaml $(if $(ICT_AT),--at $(ICT_AT))
 	$(BIN)/python -m tools.export_experiment ict-protocol --model models/nphm
 
 # The paper's Table 4 ablations (experiments/ablations.yaml) as DVC experiments on the

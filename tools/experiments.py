@@ -12,7 +12,9 @@ An experiment runs in a clone of the project's committed ``HEAD`` under
 ``.dvc/tmp/protocols/<name>/`` (sharing the project's DVC cache and viewer bundle; a
 clone left at an earlier commit is moved to ``HEAD`` with the run's work kept): its
 params are written into the clone's ``params.yaml`` (comments kept), ``dvc repro`` runs
-it, and ``dvc exp save -n <name>`` records it. Not ``dvc exp run``: with ``--temp`` DVC's
+it, and ``dvc exp save -n <name>`` records it. ``--at <commit>`` runs an earlier commit
+instead: a protocol longer than a few sittings then finishes on the commit it started on
+while stage code changes on ``HEAD`` (moving the checkout would rerun those stages). Not ``dvc exp run``: with ``--temp`` DVC's
 run cache takes no stage with a ``persist: true`` output, and every stage but
 ``scan_manifest`` and ``train_pca`` persists its outputs (the per-scan runner reuses them,
 training resumes from its checkpoint), so a killed temporary copy loses every finished
@@ -260,15 +262,45 @@ def finished_ref(checkout: Path, head: str, name: str) -> str | None:
     return ref if listed == ref else None
 
 
-def run_experiment(root: Path, name: str, settings: dict[str, object], dvc: str, env: dict[str, str]) -> bool:
-    """Run one experiment in its checkout, continuing from where it stopped, save it and
-    fetch its ref into ``root``; False when ``dvc repro`` or ``dvc exp save`` failed.
+def resolve_commit(root: Path, rev: str) -> str:
+    """The full commit id of ``rev`` in ``root``.
+
+    Raises:
+        CheckoutError: ``rev`` names no commit there.
+    """
+    result = subprocess.run(["git", "rev-parse", "--verify", "--quiet", f"{rev}^{{commit}}"], cwd=root, capture_output=True, text=True, check=False)
+    if result.returncode != 0:
+        raise CheckoutError(f"{root}: {rev!r} names no commit")
+    return result.stdout.strip()
+
+
+def params_at(root: Path, commit: str) -> dict:
+    """``params.yaml`` as committed at ``commit`` in ``root``.
+
+    Raises:
+        ParamsError: the commit has no readable ``params.yaml``.
+    """
+    result = subprocess.run(["git", "show", f"{commit}:params.yaml"], cwd=root, capture_output=True, text=True, check=False)
+    try:
+        params = yaml.safe_load(result.stdout) if result.returncode == 0 else None
+    except yaml.YAMLError as error:
+        raise ParamsError(f"{root}: params.yaml at {commit[:10]} is not YAML ({one_line(error, 200)})") from None
+    if not isinstance(params, dict):
+        raise ParamsError(f"{root}: no params.yaml at {commit[:10]}")
+    return params
+
+
+def run_experiment(root: Path, name: str, settings: dict[str, object], dvc: str, env: dict[str, str], head: str | None = None) -> bool:
+    """Run one experiment in its checkout at commit ``head`` (``root``'s ``HEAD`` when
+    None), continuing from where it stopped, save it and fetch its ref into ``root``;
+    False when ``dvc repro`` or ``dvc exp save`` failed.
 
     Raises:
         CheckoutError: the checkout cannot be made or runs another commit.
     """
-    head = _run(["git", "rev-parse", "HEAD"], root)
-    if _run(["git", "status", "--porcelain", "--untracked-files=no"], root):
+    at_head = head is None
+    head = _run(["git", "rev-parse", "HEAD"], root) if head is None else head
+    if at_head and _run(["git", "status", "--porcelain", "--untracked-files=no"], root):
         logger.warning("%s: uncommitted changes are not part of experiment %s (it runs %s)", root, name, head[:10])
     checkout = root / CHECKOUTS / name
     prepare_checkout(root, checkout, head, dvc)
@@ -292,14 +324,19 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m tools.experiments", description=__doc__.split("\n\n")[0])
     parser.add_argument("protocol", type=Path, help="a protocol file, e.g. experiments/ict-protocol.yaml")
     parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root (a DVC repo)")
+    parser.add_argument(
+        "--at", metavar="COMMIT",
+        help="run the experiments on this commit instead of HEAD (one started on an earlier commit finishes there)",
+    )  # fmt: skip
     parser.add_argument("--print", action="store_true", help="print each experiment's checkout, params and commands instead of running them")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     root = args.root.resolve()
     try:
-        params = load_params_file(root / "params.yaml")
+        head = None if args.at is None else resolve_commit(root, args.at)
+        params = load_params_file(root / "params.yaml") if head is None else params_at(root, head)
         protocol = read_protocol(args.protocol, params)
-    except ParamsError as error:
+    except (ParamsError, CheckoutError) as error:
         print(f"experiments: {error}", file=sys.stderr)
         raise SystemExit(1) from None
     bin_dir = Path(sys.executable).parent
@@ -312,7 +349,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{name}: in {root / CHECKOUTS / name}, params.yaml with {flags}; dvc repro && dvc exp save -n {name}")
             continue
         try:
-            done = run_experiment(root, name, settings, str(bin_dir / "dvc"), env)
+            done = run_experiment(root, name, settings, str(bin_dir / "dvc"), env, head)
         except CheckoutError as error:
             print(f"experiments: {error}", file=sys.stderr)
             raise SystemExit(1) from None

@@ -208,3 +208,30 @@ def test_a_checkout_is_not_moved_under_a_running_dvc(tmp_path):
     with pytest.raises(CheckoutError, match="run there") as raised:
         advance_checkout(tmp_path, "a" * 40, "b" * 40)
     assert str(tmp_path) in str(raised.value)
+
+
+def test_a_protocol_run_at_an_earlier_commit_stays_there(tmp_path):
+    """``--at`` pins a long protocol to the commit it started on: the project's later stage
+    code neither moves the checkout nor reruns the stage it changed."""
+    repo, runs, flag, env = _toy_project(tmp_path)
+    flag.write_text("")
+    started = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True).stdout.strip()
+    (repo / "first.py").write_text((repo / "first.py").read_text() + "# changed\n")
+    subprocess.run(["git", "commit", "-qam", "changed"], cwd=repo, env=env, check=True, timeout=60)
+    tool = [sys.executable, "-m", "tools.experiments", str(repo / "protocol.yaml"), "--root", str(repo), "--at", started[:8]]
+    for _ in range(2):
+        run = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    checkout = repo / CHECKOUTS / "toy"
+    at = subprocess.run(["git", "rev-parse", "HEAD"], cwd=checkout, capture_output=True, text=True).stdout.strip()
+    assert at == started and "# changed" not in (checkout / "first.py").read_text()
+    assert runs.read_text() == "x" and "finished" in run.stderr, "the second run found the experiment done"
+    refs = subprocess.run(["git", "for-each-ref", "--format=%(refname)", "refs/exps/"], cwd=repo, capture_output=True, text=True).stdout
+    assert refs.strip() == f"refs/exps/{started[:2]}/{started[2:]}/toy"
+
+
+def test_a_protocol_at_an_unknown_commit_is_refused_in_one_line(tmp_path):
+    repo, _, _, env = _toy_project(tmp_path)
+    tool = [sys.executable, "-m", "tools.experiments", str(repo / "protocol.yaml"), "--root", str(repo), "--at", "no-such-rev"]
+    run = subprocess.run(tool, cwd=repo, env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 1 and "'no-such-rev' names no commit" in run.stderr and run.stderr.count("\n") == 1
