@@ -106,3 +106,21 @@ def test_a_tool_that_imports_torch_prints_its_help_alone():
     )
     assert shown.returncode == 0 and shown.stderr == "", shown.stderr
     assert shown.stdout.startswith("usage: python -m tools.head_model")
+
+
+@pytest.mark.parametrize("command", ["fit", "sample", "interpolate"])
+def test_a_tool_subcommands_help_shows_each_default_once(command, capsys):
+    """Every option with a value given by default says it in ``--help``; a flag, an option
+    left unset and one whose help already names its default do not repeat it."""
+    from tools import head_model
+
+    with pytest.raises(SystemExit):
+        head_model.main([command, "--help"])
+    shown = " ".join(capsys.readouterr().out.split())
+    expected = {
+        "fit": ["(default: 300)", "(default: 5000)", "(default: auto)", "(default: sequential)", "(default: 0)"],
+        "sample": ["heads to draw (default: 4)", "seed of the draw (default: 0)", "at least (default: 128)"],
+        "interpolate": ["both included (default: 5)"],
+    }[command]
+    assert all(text in shown for text in expected), shown
+    assert "(default: None)" not in shown and "(default: False)" not in shown and shown.count("default: found on its render") <= 1

@@ -75,16 +75,28 @@ logger = logging.getLogger("tools.head_model")
 HTML_HELP = "also write heads.html: the heads in 3D side by side, one shared camera (opens offline)"
 
 
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The description as written; each option's default after its help, unless it has
+    none to show (a flag, an option left unset) or its help already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default is None or action.default is False or action.default == argparse.SUPPRESS:
+            return text
+        if "default" in text or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m tools.head_model", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-        allow_abbrev=False,
+        prog="python -m tools.head_model", description=__doc__, formatter_class=_HelpFormatter, allow_abbrev=False,
     )  # fmt: skip
     parser.add_argument("--model-dir", type=Path, help="a model folder (from `save`); default: this project's trained model")
-    parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root whose data/ holds the trained model")
+    parser.add_argument("--root", type=Path, default=Path.cwd(), help="project root whose data/ holds the trained model (default: the current folder)")
     parser.add_argument("--model", default="nphm", choices=["nphm", "npm"], help="which of the project's models")
     commands = parser.add_subparsers(dest="command", required=True)
-    save = commands.add_parser("save", help="write a model folder (config, weights, code statistics, model card)")
+    save = commands.add_parser("save", formatter_class=_HelpFormatter, help="write a model folder (config, weights, code statistics, model card)")
     save.add_argument("out", type=Path)
     for name, text in (
         ("sample", "random heads from the training codes' Gaussian"),
@@ -92,14 +104,14 @@ def _parser() -> argparse.ArgumentParser:
         ("interpolate", "heads between two training subjects"),
         ("transfer", "a training scan's expression on a training subject's head"),
     ):
-        command = commands.add_parser(name, help=text)
+        command = commands.add_parser(name, formatter_class=_HelpFormatter, help=text)
         command.add_argument("out", type=Path, help="folder for the meshes, codes.json and sheet.png")
-        command.add_argument("--resolution", type=int, default=128, help="marching cubes points per axis (at least)")
+        command.add_argument("--resolution", type=int, default=128, help="marching cubes points per axis, at least")
         command.add_argument("--html", action="store_true", help=HTML_HELP)
         if name == "sample":
             command.add_argument("--count", type=int, default=4, help="heads to draw")
             command.add_argument("--seed", type=int, default=0, help="seed of the draw")
-            command.add_argument("--expressions", action="store_true", help="also draw an expression for each")
+            command.add_argument("--expressions", action="store_true", help="also pose each head with an expression code drawn from the training expression codes' Gaussian (default: the heads unposed)")
         if name in ("mesh", "interpolate", "transfer"):
             command.add_argument("--identity", required=True, help="a training subject (its id, or its index)")
         if name in ("mesh", "transfer"):
@@ -107,16 +119,16 @@ def _parser() -> argparse.ArgumentParser:
         if name == "interpolate":
             command.add_argument("--to", required=True, help="the other training subject")
             command.add_argument("--steps", type=int, default=5, help="heads from one to the other, both included")
-    fit = commands.add_parser("fit", help="fit the model to scans of one person (the first: the neutral expression)")
+    fit = commands.add_parser("fit", formatter_class=_HelpFormatter, help="fit the model to scans of one person (the first: the neutral expression)")
     fit.add_argument("out", type=Path, help="folder for the fitted meshes, codes.json and sheet.png")
     fit.add_argument("scans", type=Path, nargs="+", help="scan files, or one folder of them")
-    fit.add_argument("--units", default="auto", choices=["auto", "um", "mm", "cm", "m"], help="the scans' units (auto: estimated from the face)")
+    fit.add_argument("--units", default="auto", choices=["auto", "um", "mm", "cm", "m"], help="the scans' units (auto: estimated from the face size)")
     fit.add_argument("--mode", default="sequential", choices=["identity", "sequential", "joint"], help="identity alone (first scan), identity then each expression, or all jointly")
     fit.add_argument("--landmarks", type=Path, help="(68, 3) iBUG landmarks of the first scan (.npy or .json), its frame and units; default: found on its render")
     fit.add_argument("--identity-steps", type=int, default=300, help="Adam steps of the identity (and joint) fit")
     fit.add_argument("--expression-steps", type=int, default=300, help="Adam steps of each expression fit")
     fit.add_argument("--points", type=int, default=5000, help="points fitted per scan (mesh surface samples); 1000 of them per step")
-    fit.add_argument("--resolution", type=int, default=128, help="marching cubes points per axis (at least)")
+    fit.add_argument("--resolution", type=int, default=128, help="marching cubes points per axis, at least")
     fit.add_argument("--seed", type=int, default=0, help="seed of the samples and the point subsets")
     fit.add_argument("--fixed-pose", action="store_true", help="keep the similarity from the landmarks as it is (default: refined with the codes)")
     fit.add_argument("--html", action="store_true", help=HTML_HELP)
