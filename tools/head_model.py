@@ -3,7 +3,7 @@ random heads, mesh a training subject (with an expression), interpolate two iden
 transfer an expression onto another head, fit the model to your own scans of a person.
 
     python -m tools.head_model save my_model/              # from this project's data/
-    python -m tools.head_model sample out/ --count 8 --model-dir my_model/
+    python -m tools.head_model --model-dir my_model/ sample out/ --count 8
     python -m tools.head_model mesh out/ --identity 003 --expression 001/smile --resolution 256
     python -m tools.head_model interpolate out/ --identity 000 --to 003 --steps 5
     python -m tools.head_model transfer out/ --expression 001/smile --identity 003
@@ -121,7 +121,7 @@ def _parser() -> argparse.ArgumentParser:
             command.add_argument("--steps", type=int, default=5, help="heads from one to the other, both included")
     fit = commands.add_parser("fit", formatter_class=_HelpFormatter, help="fit the model to scans of one person (the first: the neutral expression)")
     fit.add_argument("out", type=Path, help="folder for the fitted meshes, codes.json and sheet.png")
-    fit.add_argument("scans", type=Path, nargs="+", help="scan files, or one folder of them")
+    fit.add_argument("scans", type=Path, nargs="+", help="scan files, the neutral one first; or one folder of them (its files, not its subfolders; the first by name is the neutral one)")
     fit.add_argument("--units", default="auto", choices=["auto", "um", "mm", "cm", "m"], help="the scans' units (auto: estimated from the face size)")
     fit.add_argument("--mode", default="sequential", choices=["identity", "sequential", "joint"], help="identity alone (first scan), identity then each expression, or all jointly")
     fit.add_argument("--landmarks", type=Path, help="(68, 3) iBUG landmarks of the first scan (.npy or .json), its frame and units; default: found on its render")

@@ -151,7 +151,9 @@ def observation_files(paths: list[Path]) -> list[Path]:
     if len(paths) == 1 and paths[0].is_dir():
         files = sorted(path for path in paths[0].iterdir() if path.suffix.lower() in OBSERVATION_SUFFIXES)
         if not files:
-            raise ParamsError(f"{paths[0]}: no scan files ({', '.join(OBSERVATION_SUFFIXES)})")
+            nested = sorted(path for path in paths[0].glob("*/*") if path.suffix.lower() in OBSERVATION_SUFFIXES)
+            hint = f"; its subfolders hold some ({nested[0].relative_to(paths[0])}, ...): give those files" if nested else ""
+            raise ParamsError(f"{paths[0]}: no scan files ({', '.join(OBSERVATION_SUFFIXES)}) directly in it{hint}")
         return files
     for path in paths:
         if path.exists() and not path.is_file():  # a FIFO or device would block a reader or never end

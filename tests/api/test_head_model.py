@@ -462,8 +462,13 @@ def test_a_meshs_interior_shell_gives_no_points_to_fit():
 
 def test_observation_files_and_points_are_checked_with_one_line_each(tmp_path):
     (tmp_path / "empty").mkdir()
-    with pytest.raises(ParamsError, match="empty: no scan files"):
+    with pytest.raises(ParamsError, match="empty: no scan files") as refused:
         observation_files([tmp_path / "empty"])
+    assert "subfolders" not in str(refused.value)
+    (tmp_path / "person" / "smile").mkdir(parents=True)
+    (tmp_path / "person" / "smile" / "scan.ply").write_text("ply")
+    with pytest.raises(ParamsError, match=r"person: no scan files .* its subfolders hold some \(smile/scan.ply, ...\): give those files"):
+        observation_files([tmp_path / "person"])
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(ParamsError, match="notes.txt: unsupported format"):
         observation_files([tmp_path / "notes.txt"])
