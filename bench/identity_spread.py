@@ -178,7 +178,7 @@ def main() -> None:
     parser.add_argument("--expressions", nargs="+", default=["neutral_open"])
     parser.add_argument("--vertices", type=int, default=60000, help="scanner vertices per scan")
     parser.add_argument("--ict-path", default=str(REPO / DataParams().ict_path), help="default: data.ict_path's default")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="params overrides, e.g. rigid_align.shape_components=10")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="params overrides, e.g. flame_fit.shape_components=10")
     parser.add_argument("--work", type=Path, help="keep the projects here (default: a temporary folder)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
