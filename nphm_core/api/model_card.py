@@ -60,7 +60,7 @@ def model_card(description: dict, folder_name: str, load_path: str | None = None
         "",
         f"- identity: {identity['anchors']} anchors, symmetric sharing {'on' if identity['symmetric'] else 'off'}; "
         f"members {identity['layers']} x {identity['hidden']}; codes {identity['global_dim']} global + "
-        f"{identity['anchors']} x {identity['local_dim']} local",
+        f"{identity['anchors'] + 1} x {identity['local_dim']} local (one per anchor, one for the global member)",
     ]
     if "expression" in description:
         expression = description["expression"]["network"]

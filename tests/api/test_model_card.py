@@ -33,7 +33,7 @@ def test_the_card_gives_the_data_networks_code_and_each_evaluated_figure():
     card = model_card(DESCRIPTION, "nphm-ict")
     assert 'HeadModel.load("nphm-ict")' in card
     assert "source: ict" in card and "34 training people" in card and "170 training scans" in card
-    assert "members 4 x 200; codes 64 global + 39 x 32 local" in card and "4 x 256, code 32" in card
+    assert "members 4 x 200; codes 64 global + 40 x 32 local (one per anchor, one for the global member)" in card and "4 x 256, code 32" in card
     assert "commit 5295554abc" in card and "2000 steps on 2 process(es), final loss 0.0123" in card
     assert "| NPHM | 0.912 | 0.800-1.010 | 0.880 | 2.500 |" in card
     assert "**expression**" not in card, "a task the evaluation lacks gets no table"

@@ -8,6 +8,7 @@ import json
 from conftest import PROJECT_ROOT
 
 from nphm_core.api import HeadModel
+from nphm_core.api.model_card import model_card
 from nphm_core.scans.scan_io import load_scan
 
 SHIPPED = PROJECT_ROOT / "models" / "nphm"
@@ -32,3 +33,10 @@ def test_the_shipped_model_card_names_its_data_code_and_evaluation():
     model = HeadModel.load(SHIPPED)
     assert len(model.subjects) == model.identity_codes.shape[0] >= 2 and model.expression is not None
     assert (SHIPPED / "README.md").read_text().startswith("# Head model `nphm`")
+
+
+def test_the_shipped_model_card_is_the_one_its_model_json_gives():
+    """The Markdown card is written from ``model.json``; after a change to how cards read,
+    the shipped one is written again, not left saying what the code no longer says."""
+    description = json.loads((SHIPPED / "model.json").read_text())
+    assert (SHIPPED / "README.md").read_text() == model_card(description, "nphm", "models/nphm")
