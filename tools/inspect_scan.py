@@ -11,6 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from nphm_core.pipeline.errors import ParamsError
 from nphm_core.pipeline.layout import Layout, ScanId, safe_name
 from nphm_core.pipeline.params import load_params_file, parse_section
 from nphm_core.pipeline.runner import read_report
@@ -51,7 +52,11 @@ def main(argv: list[str] | None = None) -> None:
     summaries = summarise(layout, scan)
     print(format_summary(scan, summaries, layout.root))
     params = layout.root / "params.yaml"
-    subdivisions = parse_section(load_params_file(params) if params.exists() else {}, "arap_refine", ArapRefineParams).subdivisions
+    try:
+        subdivisions = parse_section(load_params_file(params) if params.exists() else {}, "arap_refine", ArapRefineParams).subdivisions
+    except ParamsError as error:
+        print(f"inspect: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
     for stage, figures in scan_quality(layout, scan, subdivisions).items():
         print(f"  {stage}, from the scan alone (the heat map in its preview, mm):")
         for key, value in figures.items():

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from nphm_core.pipeline.layout import Layout, ScanId
 from nphm_core.pipeline.params import ExecutorParams
@@ -32,6 +33,19 @@ def test_inspect_lists_outputs_failures_and_writes_a_contact_sheet(tmp_path, cap
     assert "rigid_align: not run" in out
     sheet = layout.contact_sheet(scan)
     assert sheet.exists() and f"contact sheet: {sheet}" in out
+
+
+def test_inspect_refuses_a_bad_params_file_in_one_line(tmp_path, capsys):
+    layout = Layout(tmp_path)
+    scan = ScanId("000", "neutral_open")
+    run_stage("acquire", layout, _work_ok, "fp", ExecutorParams(workers=1), items=[scan])
+    (tmp_path / "params.yaml").write_text("arap_refine:\n  subdivisions: many\n")
+    capsys.readouterr()  # the runner's progress bar
+    with pytest.raises(SystemExit) as stopped:
+        inspect_scan.main([str(scan), "--root", str(tmp_path)])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert stopped.value.code == 2 and len(lines) == 1
+    assert lines[0].startswith("inspect: ") and "subdivisions" in lines[0], lines
 
 
 def test_the_contact_sheet_wraps_into_rows_of_equal_tiles(tmp_path):
